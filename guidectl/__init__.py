@@ -1,0 +1,27 @@
+"""guidectl: a hardware-in-the-loop controller for servo-positioned web guides.
+
+The physics is J. J. Shelton, *Lateral Dynamics of a Moving Web*, PhD thesis,
+Oklahoma State University, 1968 (see :mod:`guidectl.web`).
+"""
+
+from guidectl.errors import (
+    ConfigError,
+    GuidectlError,
+    LinkError,
+    LinkTimeoutError,
+    ProtocolError,
+    RigProfileError,
+    StrokeRangeError,
+)
+
+__all__ = [
+    "ConfigError",
+    "GuidectlError",
+    "LinkError",
+    "LinkTimeoutError",
+    "ProtocolError",
+    "RigProfileError",
+    "StrokeRangeError",
+]
+
+__version__ = "0.1.0"

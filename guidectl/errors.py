@@ -1,0 +1,58 @@
+"""The one exception root of guidectl.
+
+Every error raised on purpose by guidectl, firmware_sim or hil derives from
+:class:`GuidectlError`, and also from the builtin it resembles, so callers may
+catch either::
+
+    GuidectlError
+    ├── PhysicsInputError   (ValueError)   non-physical argument to guidectl.web
+    ├── StrokeRangeError    (ValueError)   stroke / angle beyond the mechanism's reach
+    ├── ConfigError         (ValueError)   bad configuration value or type
+    │   └── RigProfileError                bad rig profile (names the key)
+    ├── ProtocolError       (ValueError)   undecodable frame (names the reason)
+    ├── LinkError           (OSError)      the rig link failed
+    │   └── LinkTimeoutError (TimeoutError) nothing arrived in time
+    └── ExperimentError     (RuntimeError) a sweep / bench plan could not run
+"""
+
+from __future__ import annotations
+
+
+class GuidectlError(Exception):
+    """Root of every guidectl error."""
+
+
+class PhysicsInputError(GuidectlError, ValueError):
+    """A non-physical argument was given to a physics function (names the field)."""
+
+
+class StrokeRangeError(GuidectlError, ValueError):
+    """A stroke or roller angle lies beyond the mechanism's reach."""
+
+
+class ConfigError(GuidectlError, ValueError):
+    """A configuration value is missing, of the wrong type or non-physical."""
+
+
+class RigProfileError(ConfigError):
+    """A rig profile is invalid; the message names the offending key."""
+
+
+class ProtocolError(GuidectlError, ValueError):
+    """A frame could not be decoded; ``reason`` is a short machine-readable tag."""
+
+    def __init__(self, message: str, reason: str = "invalid") -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+class LinkError(GuidectlError, OSError):
+    """The link to the rig failed (closed, refused, lost)."""
+
+
+class LinkTimeoutError(LinkError, TimeoutError):
+    """Nothing arrived from the rig within the timeout."""
+
+
+class ExperimentError(GuidectlError, RuntimeError):
+    """An experiment plan could not be executed."""
