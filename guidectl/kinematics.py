@@ -123,8 +123,10 @@ class DoubleSlider:
     def _check_stroke(self, stroke: ArrayLike) -> NDArray[np.float64]:
         d = np.asarray(stroke, dtype=float)
         lo, hi = self.stroke_limits
-        bad = ~np.isfinite(d) | (d <= lo) | (d >= hi) if self.max_stroke is None else (
-            ~np.isfinite(d) | (d < lo) | (d > hi)
+        bad = (
+            ~np.isfinite(d) | (d <= lo) | (d >= hi)
+            if self.max_stroke is None
+            else (~np.isfinite(d) | (d < lo) | (d > hi))
         )
         if np.any(bad):
             raise StrokeRangeError(
@@ -252,8 +254,9 @@ class DoubleSlider:
         """Distance ``L1`` from the roller to its instant centre, m.
 
         The instant centre is the intersection of the normals to the raceways at the
-        two pivots; ``L1`` is its distance from the roller axis, measured along the
-        machine direction upstream of the roller midpoint.
+        two pivots; ``L1`` is its distance upstream of the roller midpoint, measured
+        along the machine direction (the web's centre line), so that a small lateral
+        roller motion ``dz`` turns the roller by exactly ``dz / L1``.
 
         Parameters
         ----------
@@ -273,9 +276,7 @@ class DoubleSlider:
         s = np.linalg.solve(a, p2 - p1)
         ic = p1 + s[0] * n1
         mid = 0.5 * (p1 + p2)
-        axis = (p2 - p1) / np.linalg.norm(p2 - p1)
-        normal = np.array([-axis[1], axis[0]])  # upstream normal of the roller axis
-        return float(np.dot(ic - mid, normal))
+        return float(ic[1] - mid[1])
 
     @property
     def L1(self) -> float:

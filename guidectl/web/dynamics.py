@@ -314,7 +314,9 @@ def transport_lag_guide_response(
     return (T1 * s + 1.0 + np.exp(-s * tau)) / (T1 * s + 1.0)
 
 
-def transport_lag_guide(T1: float, D1_over_L: float, pade_order: int = 6) -> control.TransferFunction:
+def transport_lag_guide(
+    T1: float, D1_over_L: float, pade_order: int = 6
+) -> control.TransferFunction:
     """Eq. 3.6.6 as a rational model, the delay replaced by a Padé approximant.
 
     Parameters

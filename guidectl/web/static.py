@@ -29,7 +29,6 @@ from guidectl.web._hyper import (
     check_kl,
     check_shear,
     one_minus_sech,
-    sech,
     x_minus_tanh,
 )
 
@@ -152,7 +151,9 @@ def critical_angle(KL: ArrayLike, width_over_length: ArrayLike, shear: ArrayLike
     phi = check_shear(shear)
     wl = np.asarray(width_over_length, dtype=float)
     if not np.all(np.isfinite(wl)) or np.any(wl <= 0):
-        raise PhysicsInputError(f"width_over_length must be finite and > 0 (got {width_over_length!r})")
+        raise PhysicsInputError(
+            f"width_over_length must be finite and > 0 (got {width_over_length!r})"
+        )
     return as_result(u / 6.0 * wl * _normal_force_inverse(u, phi) / np.sinh(u))
 
 
@@ -226,11 +227,7 @@ def elastic_curve(x_over_L: ArrayLike, KL: ArrayLike, shear: ArrayLike = 0.0) ->
     phi = check_shear(shear)
     a = (1.0 + 2.0 * phi) / (1.0 + phi)
     ux = u * xi
-    body = (
-        (a - 1.0) * xi
-        + (xi - np.sinh(ux) / u)
-        + np.tanh(u) * 2.0 * np.sinh(0.5 * ux) ** 2 / u
-    )
+    body = (a - 1.0) * xi + (xi - np.sinh(ux) / u) + np.tanh(u) * 2.0 * np.sinh(0.5 * ux) ** 2 / u
     return as_result(body / ((a - 1.0) + one_minus_sech(u)))
 
 

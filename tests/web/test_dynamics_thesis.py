@@ -88,8 +88,9 @@ def test_second_order_tends_to_first_order_as_KL_grows() -> None:
 def test_shear_response_lies_between_first_and_second_order() -> None:
     """§4.3: Eq. 4.3.8 "generally" lies between Eqs. 3.2.3 and 4.2.7 for a given K_eL.
 
-    It does up to about omega T1 = 1.5; above ~2 the shear response dips slightly
-    (3 % at omega T1 = 3) below the first-order one, which the thesis' "generally" allows.
+    Magnitude: up to about omega T1 = 1.5; above ~2 the shear response dips slightly
+    (3 % at omega T1 = 3) below the first-order one. Phase: up to omega T1 ~ 0.6; the
+    shear phase lag passes the first-order one near 0.8. The thesis says "generally".
     """
     for kel, phi in [(0.3, 0.1), (0.5, 0.25), (1.0, 0.05)]:
         wts = np.logspace(-1, np.log10(1.5), 20)
@@ -99,7 +100,7 @@ def test_shear_response_lies_between_first_and_second_order() -> None:
         lo = np.minimum(np.abs(first), np.abs(second))
         hi = np.maximum(np.abs(first), np.abs(second))
         assert np.all((np.abs(shear) >= lo - 1e-12) & (np.abs(shear) <= hi + 1e-12))
-        keep = wts <= 1.0  # the two phase curves cross near omega T1 = 1.3
+        keep = wts <= 0.6  # the shear phase crosses the first-order one near omega T1 = 0.8
         ph = np.unwrap(np.angle(shear))[keep]
         p1, p2 = np.unwrap(np.angle(first))[keep], np.unwrap(np.angle(second))[keep]
         assert np.all((ph >= np.minimum(p1, p2) - 1e-12) & (ph <= np.maximum(p1, p2) + 1e-12))
@@ -110,17 +111,25 @@ def test_shear_dynamics_reduce_to_bending_dynamics() -> None:
     for KL in (0.3, 2.0):
         np.testing.assert_allclose(
             freq(dynamics.fixed_roller(KL, 1.0, shear=1e-12), W),
-            freq(dynamics.fixed_roller(KL, 1.0), W), rtol=1e-7)
+            freq(dynamics.fixed_roller(KL, 1.0), W),
+            rtol=1e-7,
+        )
         np.testing.assert_allclose(
             freq(dynamics.steering_guide(KL, 1.0, 3.0, shear=1e-12), W),
-            freq(dynamics.steering_guide(KL, 1.0, 3.0), W), rtol=1e-7)
+            freq(dynamics.steering_guide(KL, 1.0, 3.0), W),
+            rtol=1e-7,
+        )
 
 
 def test_between_rollers_end_points_and_limits() -> None:
     """4.6.10: at x = 0 the input, at x = L the fixed-roller response; -> 3.4.4 as KL grows."""
     np.testing.assert_allclose(freq(dynamics.between_rollers(2.0, 1.0, 0.0), W), 1.0, atol=1e-12)
-    np.testing.assert_allclose(freq(dynamics.between_rollers(2.0, 1.0, 1.0), W),
-                               freq(dynamics.fixed_roller(2.0, 1.0), W), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        freq(dynamics.between_rollers(2.0, 1.0, 1.0), W),
+        freq(dynamics.fixed_roller(2.0, 1.0), W),
+        rtol=1e-9,
+        atol=1e-12,
+    )
     low = W[W <= 2.0]
     g2 = freq(dynamics.between_rollers(60.0, 1.0, 0.5), low)
     g1 = freq(dynamics.between_rollers(60.0, 1.0, 0.5, order=1), low)
@@ -137,8 +146,11 @@ def test_two_roller_displacement_guide_factors_and_limit() -> None:
     assert control.dcgain(sys) == pytest.approx(2.0)
     lim = dynamics.two_roller_displacement_guide(T3, 1e-9, 2.0)
     # With L/L3 -> 0 the span L has time constant T = T3 L/L3 -> 0; compare with 3.3.4 for T1 = T.
-    np.testing.assert_allclose(freq(lim, W[:40], T1=T3), freq(
-        dynamics.steering_guide(1.0, T3, 2.0, order=1), W[:40], T1=T3), rtol=1e-6)
+    np.testing.assert_allclose(
+        freq(lim, W[:40], T1=T3),
+        freq(dynamics.steering_guide(1.0, T3, 2.0, order=1), W[:40], T1=T3),
+        rtol=1e-6,
+    )
 
 
 def test_transport_lag_guide() -> None:
@@ -146,8 +158,10 @@ def test_transport_lag_guide() -> None:
     wT1 = np.logspace(-2, 1, 30)
     exact = dynamics.transport_lag_guide_response(wT1, 1.0, 0.2)
     assert abs(dynamics.transport_lag_guide_response([1e-6], 1.0, 0.2)[0] - 2.0) < 1e-5
-    np.testing.assert_allclose(dynamics.transport_lag_guide_response(wT1, 1.0, 0.0),
-                               freq(dynamics.steering_guide(1.0, 1.0, 2.0, order=1), wT1))
+    np.testing.assert_allclose(
+        dynamics.transport_lag_guide_response(wT1, 1.0, 0.0),
+        freq(dynamics.steering_guide(1.0, 1.0, 2.0, order=1), wT1),
+    )
     pade = freq(dynamics.transport_lag_guide(1.0, 0.2, pade_order=6), wT1)
     np.testing.assert_allclose(pade, exact, atol=1e-6)
     # D1/L = 1 changes drastically with frequency (Fig. 3.6.3): the delay term rotates.

@@ -32,14 +32,16 @@ def test_table_I_KL_column_follows_from_the_polystyrene_web() -> None:
         span = Span.from_inch_units(
             modulus=450_000, thickness=0.009, width=W, length=L, tension=T, speed=100
         )
-        assert span.KL == pytest.approx(KL, rel=0.02)
+        assert pytest.approx(KL, rel=0.02) == span.KL
 
 
 @pytest.mark.parametrize(
     ("shear", "expected", "tol"),
     [(0.0, 1.0, 0.03), (0.005, 1.0, 0.05), (0.1, 0.72, 0.01), (0.25, 0.31, 0.02)],
 )
-def test_section_2_4_KeL_for_five_percent_correction(shear: float, expected: float, tol: float) -> None:
+def test_section_2_4_KeL_for_five_percent_correction(
+    shear: float, expected: float, tol: float
+) -> None:
     """§2.4: (y_L/W)cr = 0.05 needs K_eL ~ 1 (nT/AG < 0.01), 0.72 (0.1), 0.31 (0.25)."""
     kel = brentq(lambda u: static.critical_correction(u, shear) - 0.05, 0.05, 5.0)
     assert kel == pytest.approx(expected, abs=tol)
@@ -49,15 +51,25 @@ def test_section_2_5_velocity_effect_steel() -> None:
     """§2.5: steel at 2500 psi, the velocity effect is 10 % at about 2920 ft/min."""
     ft_min = 2920.0
     span = Span.from_inch_units(
-        modulus=2.9e7, thickness=0.05, width=60, length=1840, tension=2500 * 0.05 * 60,
-        speed=ft_min * 12 / 60, density=0.283,
+        modulus=2.9e7,
+        thickness=0.05,
+        width=60,
+        length=1840,
+        tension=2500 * 0.05 * 60,
+        speed=ft_min * 12 / 60,
+        density=0.283,
     )
     assert span.velocity_effect == pytest.approx(0.10, rel=0.005)
     assert span.KvL == pytest.approx(span.KL * math.sqrt(1 - span.velocity_effect), rel=1e-12)
     # Paper: 0.02 lb/in^3 at 600 psi gives 10 % at 5400 ft/min.
     paper = Span.from_inch_units(
-        modulus=5e5, thickness=0.004, width=100, length=100, tension=600 * 0.4,
-        speed=5400 * 12 / 60, density=0.02,
+        modulus=5e5,
+        thickness=0.004,
+        width=100,
+        length=100,
+        tension=600 * 0.4,
+        speed=5400 * 12 / 60,
+        density=0.02,
     )
     assert paper.velocity_effect == pytest.approx(0.10, rel=0.01)
 
@@ -67,14 +79,19 @@ def test_section_5_3_steel_example() -> None:
     W4 = 0.0271 at 1500 ft/min."""
     t = 0.05
     span = Span.from_inch_units(
-        modulus=2.9e7, thickness=t, width=60, length=1840, tension=2500 * t * 60,
-        speed=1500 * 12 / 60, density=0.283,
+        modulus=2.9e7,
+        thickness=t,
+        width=60,
+        length=1840,
+        tension=2500 * t * 60,
+        speed=1500 * 12 / 60,
+        density=0.283,
     )
     # KL = (L/W) sqrt(12 S1/E): 5.36e-4 per inch (the thesis rounds to 5.32e-4).
-    assert span.KL / 1840 == pytest.approx(5.32e-4, rel=0.01)
-    assert 0.98 / (span.KL / 1840) == pytest.approx(1840, rel=0.01)
-    assert span.T1 == pytest.approx(6.14, abs=0.01)
-    assert span.W4 == pytest.approx(0.0271, rel=0.01)
+    assert pytest.approx(5.32e-4, rel=0.01) == span.KL / 1840
+    assert pytest.approx(1840, rel=0.01) == 0.98 / (span.KL / 1840)
+    assert pytest.approx(6.14, abs=0.01) == span.T1
+    assert pytest.approx(0.0271, rel=0.01) == span.W4
     # nT/AG = 0.0003 barely moves the answer, as the thesis says (Fig. 2.4.8).
     assert static.critical_correction(0.98, 0.0003) == pytest.approx(0.05, rel=0.05)
 
@@ -87,14 +104,19 @@ def test_section_4_7_test_webs(width: float, tension: float, length: float, KL: 
     span = Span.from_inch_units(
         modulus=510_000, thickness=0.009, width=width, length=length, tension=tension, speed=300
     )
-    assert span.KL == pytest.approx(KL, abs=0.02)
+    assert pytest.approx(KL, abs=0.02) == span.KL
 
 
 def test_section_2_4_shear_parameter_of_steel() -> None:
     """§2.4: nT/AG for steel at 2500 psi is 0.0003 (G = E / 2.6)."""
     span = Span.from_inch_units(
-        modulus=2.9e7, thickness=0.05, width=60, length=1840, tension=2500 * 0.05 * 60,
-        speed=300, shear_modulus=2.9e7 / 2.6,
+        modulus=2.9e7,
+        thickness=0.05,
+        width=60,
+        length=1840,
+        tension=2500 * 0.05 * 60,
+        speed=300,
+        shear_modulus=2.9e7 / 2.6,
     )
     assert span.shear_parameter == pytest.approx(0.0003, rel=0.12)
     assert span.KeL == pytest.approx(span.KL / math.sqrt(1 + span.shear_parameter))
@@ -111,14 +133,20 @@ def test_curvature_factor_limits() -> None:
 def test_shear_forms_reduce_to_bending_forms() -> None:
     """Every shear form -> its no-shear form as nT/AG -> 0."""
     kl = np.array([0.1, 0.5, 1.0, 3.0, 10.0])
-    for fn in (static.curvature_factor, static.normal_force_ratio, static.max_moment_ratio,
-               static.critical_correction):
+    for fn in (
+        static.curvature_factor,
+        static.normal_force_ratio,
+        static.max_moment_ratio,
+        static.critical_correction,
+    ):
         np.testing.assert_allclose(fn(kl, 1e-12), fn(kl), rtol=1e-9)
-    np.testing.assert_allclose(static.critical_angle(kl, 0.1, 1e-12), static.critical_angle(kl, 0.1),
-                               rtol=1e-9)
+    np.testing.assert_allclose(
+        static.critical_angle(kl, 0.1, 1e-12), static.critical_angle(kl, 0.1), rtol=1e-9
+    )
     xi = np.linspace(0, 1, 11)
-    np.testing.assert_allclose(static.elastic_curve(xi, 2.0, 1e-12), static.elastic_curve(xi, 2.0),
-                               rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(
+        static.elastic_curve(xi, 2.0, 1e-12), static.elastic_curve(xi, 2.0), rtol=1e-9, atol=1e-15
+    )
 
 
 def test_bending_closed_forms_match_thesis_printed_equations() -> None:
@@ -130,8 +158,9 @@ def test_bending_closed_forms_match_thesis_printed_equations() -> None:
     np.testing.assert_allclose(static.normal_force_ratio(kl), 1 / (ch - 1), rtol=1e-12)
     np.testing.assert_allclose(static.max_moment_ratio(kl), -sh / (ch - 1) / (kl * kc), rtol=1e-12)
     np.testing.assert_allclose(static.critical_correction(kl), (kl * ch - sh) / sh / 6, rtol=1e-12)
-    np.testing.assert_allclose(static.critical_angle(kl, 0.05), kl / 6 * 0.05 * (ch - 1) / sh,
-                               rtol=1e-12)
+    np.testing.assert_allclose(
+        static.critical_angle(kl, 0.05), kl / 6 * 0.05 * (ch - 1) / sh, rtol=1e-12
+    )
 
 
 def test_stress_ratio_is_two_at_the_critical_correction() -> None:
@@ -162,7 +191,9 @@ def _numeric_static_beam(kel: float, phi: float, theta0: float = 0.0):
     return sol
 
 
-@pytest.mark.parametrize(("kel", "phi"), [(0.3, 0.0), (1.0, 0.0), (4.0, 0.0), (0.5, 0.1), (1.0, 0.25)])
+@pytest.mark.parametrize(
+    ("kel", "phi"), [(0.3, 0.0), (1.0, 0.0), (4.0, 0.0), (0.5, 0.1), (1.0, 0.25)]
+)
 def test_static_closed_forms_against_numeric_bvp(kel: float, phi: float) -> None:
     """Elastic curve, K_c, N_L and M_0 against an independent numeric solution."""
     sol = _numeric_static_beam(kel, phi)
@@ -192,9 +223,11 @@ def test_misaligned_entry_against_numeric_bvp() -> None:
     # 2.1.31/2.1.32: the critical angle and correction shift by theta_0.
     th0 = 0.001
     assert static.critical_angle_misaligned(kl, 0.1, th0) == pytest.approx(
-        static.critical_angle(kl, 0.1) + th0)
+        static.critical_angle(kl, 0.1) + th0
+    )
     assert static.critical_correction_misaligned(kl, 0.1, th0) == pytest.approx(
-        static.critical_correction(kl) + th0 / 0.1)
+        static.critical_correction(kl) + th0 / 0.1
+    )
 
 
 def test_exit_span_error_is_one_minus_Kc() -> None:
