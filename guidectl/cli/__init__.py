@@ -1,0 +1,1 @@
+"""Command-line front ends (argparse). Printing to stdout is allowed here only."""

@@ -1,0 +1,131 @@
+"""``guidectl web``: look at the thesis' physics (Bode plots, the static table)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from guidectl.cli.common import emit_json
+from guidectl.plots import BodeCurve, bode_figure
+from guidectl.web import dynamics, static
+from guidectl.web.ends import end_functions
+
+__all__ = ["add_parser"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``web bode`` and ``web static``."""
+    web = sub.add_parser("web", help="web physics of the thesis: Bode plots, static table")
+    wsub = web.add_subparsers(dest="web_cmd", required=True)
+
+    bode = wsub.add_parser(
+        "bode",
+        help="first- vs second-order steering-guide Bode plot (Figs. 3.3.2 / 4.4.3)",
+        description="Draw Y_L/Z of a steering guide against omega*T1 by Eq. 3.3.4 (first "
+        "order) and Eq. 4.4.4 / 4.5.5 (second order).",
+    )
+    bode.add_argument("--KL", type=float, required=True, help="K L (K_e L with --shear)")
+    bode.add_argument("--L-over-L1", type=float, required=True, help="L / L1 of the guide")
+    bode.add_argument("--shear", type=float, default=0.0, help="nT/AG (default 0)")
+    bode.add_argument("--wT1-min", type=float, default=0.01)
+    bode.add_argument("--wT1-max", type=float, default=100.0)
+    bode.add_argument("--points", type=int, default=200, help="number of frequencies")
+    bode.add_argument("--out", help="PNG file to write")
+    bode.add_argument("--json", action="store_true", help="print the curves as one JSON line")
+    bode.set_defaults(func=_bode)
+
+    st = wsub.add_parser(
+        "static",
+        help="print the static table of Ch. II for one or more KL values",
+        description="Curvature factor, side force, entry moment and critical correction "
+        "(Eqs. 2.1.17-2.1.24, 2.4.17-2.4.21).",
+    )
+    st.add_argument("--KL", type=float, nargs="+", required=True, help="K L (K_e L with shear)")
+    st.add_argument("--shear", type=float, default=0.0, help="nT/AG (default 0)")
+    st.add_argument("--W-over-L", type=float, help="W/L, to print the critical angle too")
+    st.add_argument("--json", action="store_true", help="print one JSON line")
+    st.set_defaults(func=_static)
+
+
+def _bode(args: argparse.Namespace) -> int:
+    wT1 = np.logspace(math.log10(args.wT1_min), math.log10(args.wT1_max), args.points)
+    g1 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, order=1)
+    g2 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, shear=args.shear, order=2)
+    r1 = np.array([complex(g1(1j * w)) for w in wT1])
+    r2 = np.array([complex(g2(1j * w)) for w in wT1])
+    ssf = float(static.curvature_factor(args.KL, args.shear)) * args.L_over_L1
+    if args.out:
+        bode_figure(
+            [
+                BodeCurve(wT1, r1, "first order (3.3.4)", "--"),
+                BodeCurve(wT1, r2, f"second order ({'4.5.5' if args.shear else '4.4.4'})"),
+            ],
+            args.out,
+            title=f"Steering guide, KL = {args.KL:g}, L/L1 = {args.L_over_L1:g}, "
+            f"Kc L/L1 = {ssf:.3g}",
+        )
+    if args.json:
+        emit_json(
+            {
+                "KL": args.KL,
+                "L_over_L1": args.L_over_L1,
+                "shear": args.shear,
+                "static_steering_factor": ssf,
+                "out": args.out,
+                "points": [
+                    {
+                        "wT1": float(w),
+                        "first": {"mag_db": _db(a), "phase_deg": _deg(a)},
+                        "second": {"mag_db": _db(b), "phase_deg": _deg(b)},
+                    }
+                    for w, a, b in zip(wT1, r1, r2, strict=True)
+                ],
+            }
+        )
+    elif not args.out:
+        print(f"static steering factor Kc*L/L1 = {ssf:.4f}")
+        for w, a, b in list(zip(wT1, r1, r2, strict=True))[:: max(1, args.points // 12)]:
+            print(
+                f"wT1={w:9.3f}  1st {_db(a):7.2f} dB {_deg(a):7.1f} deg   "
+                f"2nd {_db(b):7.2f} dB {_deg(b):7.1f} deg"
+            )
+    else:
+        print(f"wrote {args.out} (Kc*L/L1 = {ssf:.4f})")
+    return 0
+
+
+def _db(z: complex) -> float:
+    return float(20 * np.log10(abs(z)))
+
+
+def _deg(z: complex) -> float:
+    return float(np.degrees(np.angle(z)))
+
+
+def _static(args: argparse.Namespace) -> int:
+    rows = []
+    for kl in args.KL:
+        ef = end_functions(kl, args.shear)
+        row = {
+            "KL": kl,
+            "shear": args.shear,
+            "Kc": float(static.curvature_factor(kl, args.shear)),
+            "NL_over_T_thetaL": float(static.normal_force_ratio(kl, args.shear)),
+            "M0_over_T_yL": float(static.max_moment_ratio(kl, args.shear)),
+            "yL_over_W_cr": float(static.critical_correction(kl, args.shear)),
+            "f1": float(ef.f1),
+            "f2": float(ef.f2),
+        }
+        if args.W_over_L is not None:
+            row["thetaL_cr_rad"] = float(static.critical_angle(kl, args.W_over_L, args.shear))
+        rows.append(row)
+    if args.json:
+        emit_json({"rows": rows})
+        return 0
+    keys = list(rows[0])
+    print("  ".join(f"{k:>16}" for k in keys))
+    for row in rows:
+        print("  ".join(f"{row[k]:>16.6g}" for k in keys))
+    return 0

@@ -1,0 +1,1 @@
+"""hil: automated experiments (sine sweeps, bench scenarios) against a real or virtual rig."""
