@@ -48,6 +48,7 @@ __all__ = [
     "transport_lag_guide",
     "transport_lag_guide_response",
     "two_roller_displacement_guide",
+    "web_at_roller",
 ]
 
 
@@ -150,6 +151,54 @@ def steering_guide(
     num = [A * T1**2, (kc + r * g2_f1) * T1, r * kc]
     den = [A * T1**2, B * T1, 1.0]
     return control.tf(num, den)
+
+
+def web_at_roller(
+    KL: float, T1: float, shear: float = 0.0, order: int = 2
+) -> control.TransferFunction:
+    """The web at a moving, turning roller for arbitrary roller motion (2 inputs, 1 output).
+
+    This is the general form behind :func:`steering_guide` for a mechanism whose
+    roller angle ``theta_r`` and lateral position ``z`` are not tied by ``theta_r =
+    z/L1`` (a real double slider is nonlinear). In coordinates relative to the
+    roller, ``w = y_L - z``, the steering laws 4.1.2 and 4.1.6 give (``T1 = L/V``)::
+
+        (1+g2) T1^2 w'' + (f2+g1) T1 w' + f1 w
+            = f1 e0 + g1 T1 e0' + f2 (L theta_r) + g2 T1 (L theta_r)'
+
+    with ``e0 = y_0 - z`` (the web at the entering roller relative to the guide
+    roller). First order (Ch. III): ``T1 w' + w = e0 + L theta_r``.
+
+    Parameters
+    ----------
+    KL : float
+        ``K L`` (``K_e L`` with shear); > 0. Ignored for ``order=1``.
+    T1 : float
+        Entering-span time constant ``L/V`` in s.
+    shear : float, optional
+        ``nT/AG`` (>= 0); second order only.
+    order : {1, 2}
+        Chapter III or Chapter IV model.
+
+    Returns
+    -------
+    control.TransferFunction
+        Inputs ``["e0", "Ltheta"]`` (m, m), output ``["w"]`` (m). Both paths are
+        strictly proper, so no input derivatives are needed to simulate it.
+    """
+    T1 = _time_constant("T1", T1)
+    if _order(order) == 1:
+        den = [T1, 1.0]
+        return control.tf([[[1.0], [1.0]]], [[den, den]], inputs=["e0", "Ltheta"], outputs=["w"])
+    ef = end_functions(KL, shear)
+    f1, f2, g1, g2 = (float(v) for v in ef)
+    den = [(1.0 + g2) * T1**2, (f2 + g1) * T1, f1]
+    return control.tf(
+        [[[g1 * T1, f1], [g2 * T1, f2]]],
+        [[den, den]],
+        inputs=["e0", "Ltheta"],
+        outputs=["w"],
+    )
 
 
 def steering_guide_disturbance(

@@ -193,3 +193,16 @@ def test_steering_guide_disturbance_and_mimo() -> None:
 def test_dynamics_reject_non_physical_input(call) -> None:
     with pytest.raises(PhysicsInputError, match=r"\w"):
         call()
+
+
+@pytest.mark.parametrize(("order", "shear"), [(1, 0.0), (2, 0.0), (2, 0.1)])
+def test_web_at_roller_recovers_the_steering_guide(order: int, shear: float) -> None:
+    """With theta_r = z/L1 and y0 = 0: y_L = z + W_e0 (-z) + W_Lth (L z/L1) = G_z z."""
+    KL, T1, r = 1.5, 0.9, 2.7
+    model = dynamics.web_at_roller(KL, T1, shear=shear, order=order)
+    gz = dynamics.steering_guide(KL, T1, r, shear=shear, order=order)
+    g0 = dynamics.fixed_roller(KL, T1, shear=shear, order=order)
+    for w in (0.05, 0.5, 2.0, 20.0):
+        h = model(1j * w)
+        assert 1 - h[0, 0] + r * h[0, 1] == pytest.approx(complex(gz(1j * w)), rel=1e-12)
+        assert h[0, 0] == pytest.approx(complex(g0(1j * w)), rel=1e-12)

@@ -1,0 +1,287 @@
+"""Rig profiles: TOML files describing a web-guiding machine, with units on every value.
+
+A profile is either the name of one shipped with the package (``shelton1968``,
+``shelton1968-oversteer``, ``shelton1968-understeer``) or a path to a user's TOML
+file. Every numeric value is a string with its unit (``"63 in"``, ``"30 lbf"``,
+``"1500 ft/min"``); loading converts to SI. Unknown keys, missing keys, wrong
+types and non-physical values raise :class:`~guidectl.errors.RigProfileError`
+naming the key (``spans.entering: ...``).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, fields
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from guidectl.errors import ConfigError, PhysicsInputError, RigProfileError
+from guidectl.kinematics import DoubleSlider
+from guidectl.units import parse_quantity
+from guidectl.web.span import Span
+
+__all__ = [
+    "DEFAULT_PROFILE",
+    "RigProfile",
+    "list_profiles",
+    "load_profile",
+]
+
+DEFAULT_PROFILE = "shelton1968"
+
+# section -> key -> (dimension, required)
+_SCHEMA: dict[str, dict[str, tuple[str, bool]]] = {
+    "rig": {"name": ("text", True), "description": ("text", False)},
+    "web": {
+        "modulus": ("pressure", True),
+        "thickness": ("length", True),
+        "width": ("length", True),
+        "density": ("density", False),
+        "shear_modulus": ("pressure", False),
+        "belt_length": ("length", True),
+    },
+    "machine": {"speed": ("speed", True), "max_speed": ("speed", True), "tension": ("force", True)},
+    "spans": {
+        "entering": ("length", True),
+        "exiting": ("length", True),
+        "exit_sensor": ("length", True),
+    },
+    "guide": {
+        "pivot_spacing": ("length", True),
+        "ramp_angle": ("angle", True),
+        "max_stroke": ("length", True),
+    },
+    "servo": {"corner_frequency": ("frequency", True), "max_rate": ("speed", True)},
+    "sensors": {
+        "proportional_band": ("length", True),
+        "noise": ("length", True),
+        "timeout": ("time", True),
+    },
+    "disturbance": {
+        "upstream_step": ("length", True),
+        "step_period": ("time", True),
+        "sine_amplitude": ("length", True),
+        "sine_frequency": ("frequency", True),
+        "splice_bump": ("length", True),
+        "splice_duration": ("time", True),
+        "camber_drift": ("length", True),
+        "camber_period": ("time", True),
+    },
+    "loop": {"rate": ("frequency", True)},
+}
+
+# Values allowed to be zero (everything else numeric must be > 0).
+_MAY_BE_ZERO = {
+    "sensors.noise",
+    "disturbance.upstream_step",
+    "disturbance.sine_amplitude",
+    "disturbance.splice_bump",
+    "disturbance.camber_drift",
+}
+
+
+@dataclass(frozen=True)
+class RigProfile:
+    """A web-guiding rig in SI units (m, N, m/s, Pa, kg/m^3, rad, Hz, s).
+
+    Attributes are flattened ``section_key`` names of the TOML file, e.g.
+    ``spans_entering`` for ``[spans] entering``. Use :func:`load_profile`.
+    """
+
+    rig_name: str
+    rig_description: str
+    web_modulus: float
+    web_thickness: float
+    web_width: float
+    web_density: float | None
+    web_shear_modulus: float | None
+    web_belt_length: float
+    machine_speed: float
+    machine_max_speed: float
+    machine_tension: float
+    spans_entering: float
+    spans_exiting: float
+    spans_exit_sensor: float
+    guide_pivot_spacing: float
+    guide_ramp_angle: float
+    guide_max_stroke: float
+    servo_corner_frequency: float
+    servo_max_rate: float
+    sensors_proportional_band: float
+    sensors_noise: float
+    sensors_timeout: float
+    disturbance_upstream_step: float
+    disturbance_step_period: float
+    disturbance_sine_amplitude: float
+    disturbance_sine_frequency: float
+    disturbance_splice_bump: float
+    disturbance_splice_duration: float
+    disturbance_camber_drift: float
+    disturbance_camber_period: float
+    loop_rate: float
+    source: str = ""
+
+    # -- physics views -----------------------------------------------------------------
+    def entering_span(self, speed: float | None = None, tension: float | None = None) -> Span:
+        """The test guide's entering span as a :class:`~guidectl.web.Span`.
+
+        Parameters
+        ----------
+        speed, tension : float, optional
+            Override the profile's web speed (m/s) and tension (N).
+
+        Returns
+        -------
+        Span
+        """
+        return self._span(self.spans_entering, speed, tension)
+
+    def exiting_span(self, speed: float | None = None, tension: float | None = None) -> Span:
+        """The span from the guide roller to the next roller."""
+        return self._span(self.spans_exiting, speed, tension)
+
+    def _span(self, length: float, speed: float | None, tension: float | None) -> Span:
+        return Span(
+            modulus=self.web_modulus,
+            thickness=self.web_thickness,
+            width=self.web_width,
+            length=length,
+            tension=self.machine_tension if tension is None else tension,
+            speed=self.machine_speed if speed is None else speed,
+            shear_modulus=self.web_shear_modulus,
+            density=self.web_density,
+        )
+
+    def guide(self) -> DoubleSlider:
+        """The double-slider test steering guide."""
+        return DoubleSlider(self.guide_pivot_spacing, self.guide_ramp_angle, self.guide_max_stroke)
+
+    @property
+    def exit_sensor_fraction(self) -> float:
+        """``x_2 / L2`` of the exiting-span sensing head."""
+        return self.spans_exit_sensor / self.spans_exiting
+
+    def header(self) -> dict[str, Any]:
+        """A flat, JSON-able description for result-file headers."""
+        d = asdict(self)
+        span = self.entering_span()
+        d.update(
+            {
+                "KL": span.KL,
+                "KeL": span.KeL,
+                "shear_parameter": span.shear_parameter,
+                "T1_s": span.T1,
+                "L1_m": self.guide().L1,
+                "L_over_L1": self.spans_entering / self.guide().L1,
+            }
+        )
+        return d
+
+
+def list_profiles() -> list[str]:
+    """Names of the rig profiles shipped with guidectl."""
+    root = resources.files("guidectl.rig") / "profiles"
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def load_profile(profile: str | Path | None = None) -> RigProfile:
+    """Load a rig profile by shipped name or path.
+
+    Parameters
+    ----------
+    profile : str or Path, optional
+        A shipped name (see :func:`list_profiles`) or a TOML path; default
+        ``shelton1968``.
+
+    Returns
+    -------
+    RigProfile
+
+    Raises
+    ------
+    RigProfileError
+        For an unknown name, unreadable file, bad TOML, or any invalid key (named).
+    """
+    name = DEFAULT_PROFILE if profile is None else str(profile)
+    path = Path(name)
+    if path.suffix == ".toml" or path.exists():
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise RigProfileError(f"rig profile {name!r}: cannot read ({exc.strerror})") from exc
+        source = str(path)
+    else:
+        res = resources.files("guidectl.rig") / "profiles" / f"{name}.toml"
+        if not res.is_file():
+            raise RigProfileError(
+                f"unknown rig profile {name!r}; shipped: {', '.join(list_profiles())}, "
+                "or give a path to a .toml file"
+            )
+        text = res.read_text(encoding="utf-8")
+        source = f"guidectl:{name}"
+    return parse_profile(text, source)
+
+
+def parse_profile(text: str, source: str = "<string>") -> RigProfile:
+    """Parse the TOML text of a rig profile (see :func:`load_profile`)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RigProfileError(f"{source}: not valid TOML: {exc}") from exc
+    for section in data:
+        if section not in _SCHEMA:
+            raise RigProfileError(
+                f"{source}: unknown section [{section}]; expected {', '.join(_SCHEMA)}"
+            )
+    values: dict[str, Any] = {"source": source}
+    for section, keys in _SCHEMA.items():
+        table = data.get(section, {})
+        if not isinstance(table, dict):
+            raise RigProfileError(f"{source}: [{section}] must be a table")
+        for key in table:
+            if key not in keys:
+                raise RigProfileError(
+                    f"{source}: unknown key {section}.{key}; expected {', '.join(keys)}"
+                )
+        for key, (dim, required) in keys.items():
+            dotted = f"{section}.{key}"
+            field = f"{section}_{key}"
+            if key not in table:
+                if required:
+                    raise RigProfileError(f"{source}: missing key {dotted}")
+                values[field] = "" if dim == "text" else None
+                continue
+            raw = table[key]
+            if dim == "text":
+                if not isinstance(raw, str):
+                    raise RigProfileError(f"{source}: {dotted} must be a string (got {raw!r})")
+                values[field] = raw
+                continue
+            try:
+                v = parse_quantity(raw, dim, dotted)
+            except ConfigError as exc:
+                raise RigProfileError(f"{source}: {exc}") from None
+            if v < 0 or (v == 0 and dotted not in _MAY_BE_ZERO) or not math.isfinite(v):
+                raise RigProfileError(f"{source}: {dotted} must be > 0 (got {raw!r})")
+            values[field] = v
+    names = {f.name for f in fields(RigProfile)}
+    prof = RigProfile(**{k: v for k, v in values.items() if k in names})
+    _check_consistency(prof)
+    return prof
+
+
+def _check_consistency(p: RigProfile) -> None:
+    src = p.source
+    if p.machine_speed > p.machine_max_speed:
+        raise RigProfileError(f"{src}: machine.speed exceeds machine.max_speed")
+    if p.spans_exit_sensor >= p.spans_exiting:
+        raise RigProfileError(f"{src}: spans.exit_sensor must lie inside spans.exiting")
+    if p.guide_ramp_angle >= math.pi / 4:
+        raise RigProfileError(f"{src}: guide.ramp_angle must be below 45 deg")
+    try:
+        p.guide()
+        p.entering_span()
+    except PhysicsInputError as exc:
+        raise RigProfileError(f"{src}: {exc}") from None

@@ -1,0 +1,60 @@
+"""Rig profiles: shipped ones load with the thesis' numbers; bad ones name the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from guidectl.errors import RigProfileError
+from guidectl.rig import list_profiles, load_profile
+from guidectl.units import INCH
+from guidectl.web import static
+
+DEFAULT = (Path(__file__).parents[1] / "guidectl/rig/profiles/shelton1968.toml").read_text()
+
+
+def test_shipped_profiles_match_section_4_7() -> None:
+    assert {"shelton1968", "shelton1968-oversteer", "shelton1968-understeer"} <= set(
+        list_profiles()
+    )
+    p = load_profile()
+    assert pytest.approx(9.6, abs=0.02) == p.entering_span().KL
+    assert p.guide_pivot_spacing == pytest.approx(13.75 * INCH)
+    for name, ssf in [("shelton1968-oversteer", 3.12), ("shelton1968-understeer", 0.25)]:
+        h = load_profile(name).header()
+        assert static.curvature_factor(h["KL"]) * h["L_over_L1"] == pytest.approx(ssf, abs=0.005)
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    f = tmp_path / "rig.toml"
+    f.write_text(text)
+    return f
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        ('entering = "63 in"', 'entering = "63"', "spans.entering"),
+        ('entering = "63 in"', "entering = 63", "spans.entering"),
+        ('entering = "63 in"', 'entering = "63 furlongs"', "spans.entering"),
+        ('tension = "30 lbf"', 'tension = "-30 lbf"', "machine.tension"),
+        ('tension = "30 lbf"', "", "machine.tension"),
+        ('width = "1.5 in"', 'width = "1.5 in"\ncolour = "white"', "web.colour"),
+        ('ramp_angle = "15 deg"', 'ramp_angle = "50 deg"', "guide.ramp_angle"),
+        ('exit_sensor = "10 in"', 'exit_sensor = "40 in"', "spans.exit_sensor"),
+    ],
+)
+def test_bad_profiles_name_the_key(tmp_path: Path, old: str, new: str, key: str) -> None:
+    assert old in DEFAULT
+    with pytest.raises(RigProfileError, match=key.replace(".", r"\.")):
+        load_profile(_write(tmp_path, DEFAULT.replace(old, new)))
+
+
+def test_unknown_profile_and_bad_toml(tmp_path: Path) -> None:
+    with pytest.raises(RigProfileError, match="unknown rig profile"):
+        load_profile("no-such-rig")
+    with pytest.raises(RigProfileError, match="not valid TOML"):
+        load_profile(_write(tmp_path, "[web\n"))
+    with pytest.raises(ValueError):
+        load_profile(tmp_path / "missing.toml")
