@@ -278,6 +278,35 @@ class DoubleSlider:
         mid = 0.5 * (p1 + p2)
         return float(ic[1] - mid[1])
 
+    def pose(self, stroke: float) -> tuple[float, float, float, float]:
+        """Roller angle, lateral shift and their slopes for one stroke (fast scalar path).
+
+        Parameters
+        ----------
+        stroke : float
+            Slider stroke in m (must be within reach; not re-checked here beyond
+            finiteness, for use inside a simulation step).
+
+        Returns
+        -------
+        (theta, z, dtheta_dd, dz_dd) : tuple of float
+            Roller angle (rad, Eq. A.1.4), lateral shift of the roller midpoint (m,
+            :meth:`lateral_displacement`), and their derivatives with respect to the
+            stroke (rad/m, dimensionless).
+        """
+        L, phi = self.pivot_spacing, self.ramp_angle
+        sp, cp = math.sin(phi), math.cos(phi)
+        arg = sp * (1.0 - 2.0 * stroke / L * cp)
+        theta = phi - math.asin(arg)
+        dth = 2.0 * sp * cp / (L * math.sqrt(1.0 - arg * arg))
+        s2p = math.sin(2.0 * phi)
+        r1 = L / (2.0 * cp) - stroke
+        r2 = L * math.sin(phi + theta) / s2p
+        z = 0.5 * (r2 - r1) * cp
+        dr2 = L * math.cos(phi + theta) / s2p * dth
+        dz = 0.5 * (dr2 + 1.0) * cp
+        return theta, z, dth, dz
+
     @property
     def L1(self) -> float:
         """Mid-stroke instant-centre distance ``(L/2) cot(phi)``, m."""

@@ -107,3 +107,14 @@ def test_bad_geometry_is_refused() -> None:
         DoubleSlider(0.35, 15.0)  # degrees by mistake
     with pytest.raises(PhysicsInputError, match="pivot_spacing"):
         DoubleSlider(-0.35, 0.2)
+
+
+def test_pose_fast_path_agrees_with_the_vector_methods() -> None:
+    for d in np.linspace(-1.5, 1.5, 13) * INCH:
+        th, z, dth, dz = GUIDE.pose(d)
+        assert th == pytest.approx(GUIDE.roller_angle(d), abs=1e-15)
+        assert z == pytest.approx(GUIDE.lateral_displacement(d), abs=1e-15)
+        assert dth == pytest.approx(GUIDE.gain(d) / GUIDE.pivot_spacing, rel=1e-12)
+        h = 1e-7
+        num = (GUIDE.lateral_displacement(d + h) - GUIDE.lateral_displacement(d - h)) / (2 * h)
+        assert dz == pytest.approx(num, rel=1e-6)

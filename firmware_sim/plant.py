@@ -1,0 +1,508 @@
+"""The simulated 1968 web guiding test machine (thesis §2.2, §4.7).
+
+What is simulated, in the order the web meets it:
+
+* **error-input displacement guide** -- positions the web entering the test span
+  (``y0``) through its own servo (a first-order lag) from a command made of the
+  disturbance program (upstream steps, a sine, the splice bump once per belt
+  revolution, slow camber drift) and the §4.7 sine oscillator (exciter), whose
+  frequency may be locked to the web speed so that ``omega T1`` stays fixed;
+* **test steering guide** -- a double slider (App. A, exact nonlinear kinematics,
+  not its slope) driven by a servo positioner with a 15 Hz corner, a rate limit and
+  end stops; the slider stroke sets the roller angle ``theta_r`` and lateral shift
+  ``z`` independently;
+* **entering span** -- the web at the guide roller, ``y_L``, from the steering laws
+  (Ch. III first order, Ch. IV second order with shear, or the numeric beam model);
+* **exiting span** -- from the guide roller to the next roller, sensed at ``x_2``
+  (Eq. 3.4.4 / 4.6.10, or the numeric beam model);
+* **sensing heads** at the input span (``y0``), at the guide roller (``y_L``) and in
+  the exiting span (``y_2``): a proportional band (saturating), noise.
+
+Physics comes from :mod:`guidectl.web` (transfer functions, numeric beam) and
+:mod:`guidectl.kinematics`; this module only connects the blocks and integrates
+them. The linear blocks are realised with states that keep their meaning when the
+web speed or tension changes (filtered inputs ``x, x'``), and discretised exactly
+(zero-order hold) at the plant step.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import expm
+
+from guidectl.errors import ConfigError
+from guidectl.rig.profile import RigProfile
+from guidectl.web import dynamics
+from guidectl.web.numeric import NumericSpan
+
+__all__ = [
+    "ActuatorMode",
+    "ExciterTarget",
+    "Fidelity",
+    "Plant",
+    "PlantOutputs",
+    "SensorReading",
+    "SensorStatus",
+    "SliderStatus",
+]
+
+log = logging.getLogger(__name__)
+
+Fidelity = Literal["first", "second", "numeric"]
+FIDELITIES: tuple[str, ...] = ("first", "second", "numeric")
+
+
+class ActuatorMode(enum.IntEnum):
+    """Servo positioner modes (the values are the DBC's)."""
+
+    OFF = 0
+    POSITION = 1
+    VELOCITY = 2
+    CENTRE = 3
+
+
+class ExciterTarget(enum.IntEnum):
+    """Which guide the §4.7 oscillator drives."""
+
+    ERROR_INPUT_GUIDE = 0
+    STEERING_GUIDE = 1
+
+
+class SensorStatus(enum.IntEnum):
+    """Sensing-head status."""
+
+    VALID = 0
+    SATURATED = 1
+    NO_WEB = 2
+    FAULT = 3
+
+
+class SliderStatus(enum.IntEnum):
+    """Slider feedback status."""
+
+    OK = 0
+    LEFT_LIMIT = 1
+    RIGHT_LIMIT = 2
+    FAULT = 3
+
+
+@dataclass(frozen=True)
+class SensorReading:
+    """One sensing head: position in m (clipped to the band) and status."""
+
+    position: float
+    status: SensorStatus
+
+
+@dataclass(frozen=True)
+class PlantOutputs:
+    """Everything the rig reports (and the true values, for tests and sweeps)."""
+
+    time: float
+    sensors: tuple[SensorReading, SensorReading, SensorReading]
+    stroke: float
+    slider_status: SliderStatus
+    speed: float
+    tension: float
+    # true (noise-free) values, not on the wire
+    y0: float
+    yL: float
+    y2: float
+    z: float
+    theta_r: float
+    exciter_phase: float
+
+
+class _Filter2:
+    """A proper SISO transfer function of order <= 2, realised as ``a x'' + b x' + c x = u``,
+    ``y = d u + e1 x' + e0 x`` so that ``(x, x')`` keeps its meaning when the coefficients
+    change; ZOH-discretised at ``dt``."""
+
+    def __init__(self, num: NDArray[np.float64], den: NDArray[np.float64], dt: float) -> None:
+        self.dt = dt
+        self.x = np.zeros(2)
+        self.set(num, den)
+
+    def set(self, num: NDArray[np.float64], den: NDArray[np.float64]) -> None:
+        num = np.atleast_1d(np.asarray(num, dtype=float))
+        den = np.atleast_1d(np.asarray(den, dtype=float))
+        if den.size == 2:  # first order: b x' + c x = u
+            den = np.concatenate([[0.0], den])
+        num = np.concatenate([np.zeros(3 - num.size), num])
+        a, b, c = den
+        if a == 0.0:  # first order
+            self._order = 1
+            d = num[1] / b
+            e0 = num[2] - d * c
+            self.d, self.e1, self.e0 = d, 0.0, e0
+            A = np.array([[-c / b]])
+            B = np.array([[1.0 / b]])
+        else:
+            self._order = 2
+            d = num[0] / a
+            self.d = d
+            self.e1 = num[1] - d * b
+            self.e0 = num[2] - d * c
+            A = np.array([[0.0, 1.0], [-c / a, -b / a]])
+            B = np.array([[0.0], [1.0 / a]])
+        n = A.shape[0]
+        M = np.zeros((n + 1, n + 1))
+        M[:n, :n] = A * self.dt
+        M[:n, n:] = B * self.dt
+        E = expm(M)
+        self._Ad = E[:n, :n]
+        self._Bd = E[:n, n]
+
+    def step(self, u: float) -> float:
+        """Advance one step with ``u`` held; return the output at the end of the step."""
+        if self._order == 1:
+            x = self._Ad[0, 0] * self.x[0] + self._Bd[0] * u
+            self.x[0] = x
+            return self.d * u + self.e0 * x
+        x0, x1 = self.x
+        n0 = self._Ad[0, 0] * x0 + self._Ad[0, 1] * x1 + self._Bd[0] * u
+        n1 = self._Ad[1, 0] * x0 + self._Ad[1, 1] * x1 + self._Bd[1] * u
+        self.x[0], self.x[1] = n0, n1
+        return self.d * u + self.e1 * n1 + self.e0 * n0
+
+    def reset(self) -> None:
+        self.x[:] = 0.0
+
+
+@dataclass
+class _Faults:
+    """Faults the plant itself models (transport faults live in the server)."""
+
+    slider_stall: bool = False
+    actuator_saturation: float | None = None  # reduced travel, m
+    sensor_stuck: dict[int, float] = field(default_factory=dict)  # channel -> frozen value
+    sensor_fault: set[int] = field(default_factory=set)
+
+
+class Plant:
+    """The virtual 1968 test machine.
+
+    Parameters
+    ----------
+    profile : RigProfile
+        The rig (see :func:`guidectl.rig.load_profile`).
+    fidelity : {"first", "second", "numeric"}
+        Web model: Ch. III, Ch. IV (massless, with shear when the profile gives a shear
+        modulus), or the numeric beam model of :mod:`guidectl.web.numeric`.
+    dt : float
+        Plant integration step in s (default 0.5 ms).
+    seed : int
+        Seed of the sensor-noise generator (deterministic runs).
+    disturbances : bool
+        Apply the profile's disturbance program (steps, sine, splice, camber).
+    noise : bool
+        Add the profile's sensor noise.
+    """
+
+    def __init__(
+        self,
+        profile: RigProfile,
+        fidelity: str = "second",
+        dt: float = 5e-4,
+        seed: int = 0,
+        disturbances: bool = True,
+        noise: bool = True,
+    ) -> None:
+        if fidelity not in FIDELITIES:
+            raise ConfigError(f"fidelity must be one of {', '.join(FIDELITIES)} (got {fidelity!r})")
+        if not (math.isfinite(dt) and 0 < dt <= 0.01):
+            raise ConfigError(f"dt must lie in (0, 0.01] s (got {dt!r})")
+        self.profile = profile
+        self.fidelity = fidelity
+        self.dt = float(dt)
+        self.disturbances = disturbances
+        self.noise = noise
+        self._rng = np.random.default_rng(seed)
+        self.guide = profile.guide()
+        self._servo_tau = 1.0 / (2.0 * math.pi * profile.servo_corner_frequency)
+        self._error_guide_tau = self._servo_tau  # the error-input guide's hydraulic servo
+        self.reset()
+
+    # -- state ----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Return to power-on state (rig restart): web centred, slider centred, t = 0."""
+        p = self.profile
+        self.time = 0.0
+        self.speed = p.machine_speed
+        self.tension = p.machine_tension
+        self.stroke = 0.0
+        self.stroke_rate = 0.0
+        self.mode = ActuatorMode.OFF
+        self.enable = False
+        self.setpoint = 0.0
+        self.velocity_cmd = 0.0
+        self.y0 = 0.0
+        self.y0_rate = 0.0
+        self.yL = 0.0
+        self.y2 = 0.0
+        self.faults = _Faults()
+        self.exciter_on = False
+        self.exciter_amplitude = 0.0
+        self.exciter_target = ExciterTarget.ERROR_INPUT_GUIDE
+        self.exciter_hz: float | None = None
+        self.exciter_wT1: float | None = None
+        self.exciter_phase = 0.0
+        self.extra_offset = 0.0  # scenario-driven upstream error
+        self._theta, self._z, _, _ = self.guide.pose(0.0)
+        self._num_ent: NumericSpan | None = None
+        self._f_e0: _Filter2 | None = None
+        self._w_state = (0.0, 0.0)
+        self._e_state = (0.0, 0.0)
+        self._build_web()
+
+    def _build_web(self) -> None:
+        """(Re)build the span models for the current speed and tension."""
+        p = self.profile
+        ent = p.entering_span(speed=self.speed, tension=self.tension)
+        ext = p.exiting_span(speed=self.speed, tension=self.tension)
+        self._L = ent.length
+        self._T1 = ent.T1
+        self._built_for = (self.speed, self.tension)
+        order = 1 if self.fidelity == "first" else 2
+        if self.fidelity == "numeric":
+            old = self._num_ent
+            self._num_ent = NumericSpan(ent.KeL, ent.T1, ent.shear_parameter, 0.0, L=ent.length)
+            self._num_ext = NumericSpan(ext.KeL, ext.T1, ext.shear_parameter, None, L=ext.length)
+            if old is not None:  # keep the physical state across a speed / tension change
+                self._num_ent.reset(yL=self._w_state[0], yL_dot=self._w_state[1])
+                self._num_ext.reset(yL=self._e_state[0], yL_dot=self._e_state[1])
+            return
+        war = dynamics.web_at_roller(ent.KeL, ent.T1, ent.shear_parameter, order=order)
+        ext_tf = dynamics.between_rollers(ext.KeL, ext.T1, p.exit_sensor_fraction, order=order)
+        blocks = [
+            (war.num[0][0], war.den[0][0]),
+            (war.num[0][1], war.den[0][1]),
+            (ext_tf.num[0][0], ext_tf.den[0][0]),
+        ]
+        if self._f_e0 is None:
+            self._f_e0, self._f_th, self._f_ext = (_Filter2(n, d, self.dt) for n, d in blocks)
+        else:
+            for f, (n, d) in zip((self._f_e0, self._f_th, self._f_ext), blocks, strict=True):
+                f.set(n, d)
+
+    @property
+    def T1(self) -> float:
+        """Entering-span time constant ``L/V`` at the current speed, s."""
+        return self._T1
+
+    # -- commands ---------------------------------------------------------------------------
+    def command_actuator(
+        self, mode: int, stroke_setpoint: float, velocity: float = 0.0, enable: bool = True
+    ) -> None:
+        """Apply an ActuatorCommand (stroke setpoint m, velocity m/s)."""
+        self.mode = ActuatorMode(int(mode))
+        self.enable = bool(enable)
+        if self.mode == ActuatorMode.POSITION:
+            self.setpoint = float(stroke_setpoint)
+        self.velocity_cmd = float(velocity)
+
+    def set_exciter(
+        self,
+        enable: bool,
+        amplitude: float = 0.0,
+        *,
+        frequency_hz: float | None = None,
+        wT1: float | None = None,
+        target: int = ExciterTarget.ERROR_INPUT_GUIDE,
+    ) -> None:
+        """Configure the §4.7 oscillator: a fixed frequency, or ``omega T1`` locked to speed."""
+        if enable and (frequency_hz is None) == (wT1 is None):
+            raise ConfigError("exciter: give exactly one of frequency_hz or wT1")
+        self.exciter_on = bool(enable)
+        self.exciter_amplitude = float(amplitude)
+        self.exciter_hz = frequency_hz
+        self.exciter_wT1 = wT1
+        self.exciter_target = ExciterTarget(int(target))
+
+    def exciter_omega(self) -> float:
+        """Current oscillator angular frequency, rad/s."""
+        if self.exciter_wT1 is not None:
+            return self.exciter_wT1 / self._T1
+        return 2.0 * math.pi * (self.exciter_hz or 0.0)
+
+    def set_speed(self, speed: float) -> None:
+        """Change the web speed (m/s); models are rebuilt, states carried over."""
+        if not (math.isfinite(speed) and 0 < speed <= self.profile.machine_max_speed * 1.0001):
+            raise ConfigError(f"speed must lie in (0, max_speed] (got {speed!r} m/s)")
+        self.speed = float(speed)
+
+    def set_tension(self, tension: float) -> None:
+        """Change the web tension (N)."""
+        if not (math.isfinite(tension) and tension > 0):
+            raise ConfigError(f"tension must be > 0 N (got {tension!r})")
+        self.tension = float(tension)
+
+    def inject(self, fault: str, channel: int = 0, active: bool = True) -> None:
+        """Start (or clear) a plant-level fault: ``slider_stall``, ``actuator_saturation``,
+        ``sensor_stuck`` (channel 1-3), ``sensor_fault`` (channel 1-3)."""
+        f = self.faults
+        if fault == "slider_stall":
+            f.slider_stall = active
+        elif fault == "actuator_saturation":
+            f.actuator_saturation = 0.2 * self.guide_travel if active else None
+        elif fault == "sensor_stuck":
+            if active:
+                f.sensor_stuck[channel] = self._true_positions()[channel - 1]
+            else:
+                f.sensor_stuck.pop(channel, None)
+        elif fault == "sensor_fault":
+            (f.sensor_fault.add if active else f.sensor_fault.discard)(channel)
+        else:
+            raise ConfigError(f"unknown plant fault {fault!r}")
+
+    @property
+    def guide_travel(self) -> float:
+        """Slider travel either side of centre, m."""
+        return self.profile.guide_max_stroke
+
+    # -- integration ------------------------------------------------------------------------
+    def advance(self, duration: float) -> None:
+        """Integrate for ``duration`` seconds in steps of :attr:`dt`."""
+        n = max(1, round(duration / self.dt)) if duration > 0 else 0
+        for _ in range(n):
+            self._step()
+
+    def _upstream_command(self, t: float) -> float:
+        """The error-input guide's position command (disturbance + exciter), m."""
+        p = self.profile
+        e = self.extra_offset
+        if self.disturbances:
+            if p.disturbance_upstream_step > 0:
+                e += p.disturbance_upstream_step * (int(t // p.disturbance_step_period) % 2)
+            e += p.disturbance_sine_amplitude * math.sin(
+                2 * math.pi * p.disturbance_sine_frequency * t
+            )
+            e += p.disturbance_camber_drift * math.sin(
+                2 * math.pi * t / p.disturbance_camber_period
+            )
+            rev = p.web_belt_length / self.speed
+            tau = t % rev
+            if tau < p.disturbance_splice_duration:
+                e += p.disturbance_splice_bump * math.sin(
+                    math.pi * tau / p.disturbance_splice_duration
+                )
+        if self.exciter_on and self.exciter_target == ExciterTarget.ERROR_INPUT_GUIDE:
+            e += self.exciter_amplitude * math.sin(self.exciter_phase)
+        return e
+
+    def _servo(self, dt: float) -> None:
+        """Servo positioner: first-order lag (15 Hz corner), rate limit, end stops, faults."""
+        travel = self.guide_travel
+        if self.faults.actuator_saturation is not None:
+            travel = self.faults.actuator_saturation
+        target = self.stroke
+        if self.enable:
+            if self.mode == ActuatorMode.POSITION:
+                target = self.setpoint
+            elif self.mode == ActuatorMode.CENTRE:
+                target = 0.0
+            elif self.mode == ActuatorMode.VELOCITY:
+                self.setpoint = min(max(self.setpoint + self.velocity_cmd * dt, -travel), travel)
+                target = self.setpoint
+        if self.exciter_on and self.exciter_target == ExciterTarget.STEERING_GUIDE:
+            target = target + self.exciter_amplitude * math.sin(self.exciter_phase)
+        target = min(max(target, -travel), travel)
+        if self.faults.slider_stall:
+            self.stroke_rate = 0.0
+            return
+        a = math.exp(-dt / self._servo_tau)
+        new = target + (self.stroke - target) * a
+        max_step = self.profile.servo_max_rate * dt
+        new = min(max(new, self.stroke - max_step), self.stroke + max_step)
+        new = min(max(new, -travel), travel)
+        self.stroke_rate = (new - self.stroke) / dt
+        self.stroke = new
+
+    def _step(self) -> None:
+        dt = self.dt
+        if (self.speed, self.tension) != self._built_for:
+            self._build_web()
+        self.exciter_phase = (self.exciter_phase + self.exciter_omega() * dt) % (2 * math.pi)
+        t = self.time + dt
+        # error-input guide (first-order hydraulic servo)
+        cmd = self._upstream_command(t)
+        a = math.exp(-dt / self._error_guide_tau)
+        y0_new = cmd + (self.y0 - cmd) * a
+        self.y0_rate = (y0_new - self.y0) / dt
+        self.y0 = y0_new
+        # test steering guide
+        self._servo(dt)
+        theta, z, dth, dzd = self.guide.pose(self.stroke)
+        self._theta, self._z = theta, z
+        e0 = self.y0 - z
+        if self.fidelity == "numeric":
+            ent, ext = self._num_ent, self._num_ext
+            de0 = self.y0_rate - dzd * self.stroke_rate
+            w = ent.step(dt, y0=e0, dy0=de0, theta_r=theta, dtheta_r=dth * self.stroke_rate)
+            yL = z + w
+            yL_rate = ent.yL_dot + dzd * self.stroke_rate
+            ext.step(dt, y0=yL, dy0=yL_rate)
+            self._w_state = (ent.yL, ent.yL_dot)
+            self._e_state = (ext.yL, ext.yL_dot)
+            y2 = float(ext.position(self.profile.exit_sensor_fraction))
+        else:
+            w = self._f_e0.step(e0) + self._f_th.step(self._L * theta)
+            yL = z + w
+            y2 = self._f_ext.step(yL)
+        self.yL, self.y2 = yL, y2
+        self.time = t
+
+    # -- outputs ----------------------------------------------------------------------------
+    def _true_positions(self) -> tuple[float, float, float]:
+        return (self.y0, self.yL, self.y2)
+
+    def outputs(self) -> PlantOutputs:
+        """Sensor readings (noisy, saturating) plus the true values."""
+        half_band = 0.5 * self.profile.sensors_proportional_band
+        sigma = self.profile.sensors_noise if self.noise else 0.0
+        readings = []
+        for ch, true in enumerate(self._true_positions(), start=1):
+            if ch in self.faults.sensor_fault:
+                readings.append(SensorReading(0.0, SensorStatus.FAULT))
+                continue
+            value = self.faults.sensor_stuck.get(ch, true)
+            if sigma > 0 and ch not in self.faults.sensor_stuck:
+                value += float(self._rng.normal(0.0, sigma))
+            if abs(value) >= half_band:
+                readings.append(
+                    SensorReading(math.copysign(half_band, value), SensorStatus.SATURATED)
+                )
+            else:
+                readings.append(SensorReading(value, SensorStatus.VALID))
+        travel = self.guide_travel
+        if self.faults.actuator_saturation is not None:
+            travel = self.faults.actuator_saturation
+        if self.faults.slider_stall:
+            sstat = SliderStatus.FAULT
+        elif self.stroke <= -travel + 1e-9:
+            sstat = SliderStatus.LEFT_LIMIT
+        elif self.stroke >= travel - 1e-9:
+            sstat = SliderStatus.RIGHT_LIMIT
+        else:
+            sstat = SliderStatus.OK
+        return PlantOutputs(
+            time=self.time,
+            sensors=(readings[0], readings[1], readings[2]),
+            stroke=self.stroke,
+            slider_status=sstat,
+            speed=self.speed,
+            tension=self.tension,
+            y0=self.y0,
+            yL=self.yL,
+            y2=self.y2,
+            z=self._z,
+            theta_r=self._theta,
+            exciter_phase=self.exciter_phase,
+        )
