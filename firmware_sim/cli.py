@@ -1,33 +1,182 @@
-"""The ``firmware-sim`` command (the virtual rig)."""
+"""The ``firmware-sim`` command: the virtual rig as its own process."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import logging
+import signal
 import sys
+import threading
 from collections.abc import Sequence
+from typing import Any
 
-__all__ = ["main"]
+import can
+
+from firmware_sim.node import RigNode
+from firmware_sim.plant import FIDELITIES, Plant
+from firmware_sim.transports import SerialFramedBus, SlcanAdapterBus, SocketcandServerBus
+from guidectl.errors import GuidectlError
+from guidectl.rig import DEFAULT_PROFILE, list_profiles, load_profile
+
+__all__ = ["build_parser", "main", "open_server_bus"]
+
+log = logging.getLogger("firmware_sim")
+
+EPILOG = """\
+links (all bind loopback only):
+  socketcand  TCP server speaking the socketcand raw-mode protocol; connect with
+              python-can: can.Bus(interface="socketcand", host=HOST, port=PORT,
+              channel=CHANNEL). Several clients may connect; each sees every frame.
+  slcan       a Lawicel/CANable slcan adapter on a pseudo-terminal; connect with
+              can.Bus(interface="slcan", channel=TTY, sleep_after_open=0).
+  serial      guidectl's serial framing (COBS + CRC-16 + seq, docs/protocol.md) on a
+              pseudo-terminal; open TTY with pyserial (guidectl link kind "serial").
+  virtual     python-can's in-process virtual bus (channel CHANNEL); only useful when
+              the sim runs inside the test process (firmware_sim.node.RigNode).
+
+clocks:
+  --realtime  the plant follows the wall clock (1 ms cycle on absolute deadlines)
+  --lockstep  the plant advances only on SimControl(advance, N us); each advance is
+              acknowledged by SimStatus.StepAck = the request's counter
+
+When ready, one JSON line is printed on stdout, e.g.
+  {"link": "socketcand", "host": "127.0.0.1", "port": 29536, "channel": "rig", ...}
+  {"link": "slcan", "tty": "/dev/pts/5", ...}
+SIGINT / SIGTERM stop it cleanly (port closed, final statistics on stderr).
+
+faults (SimControl inject_fault, see docs/protocol.md): sensor_silence, sensor_stuck,
+slider_stall, actuator_saturation, corrupt_frames, link_drop, rig_restart.
+"""
 
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the ``firmware-sim`` argument parser."""
     parser = argparse.ArgumentParser(
         prog="firmware-sim",
-        description="Virtual rig: the 1968 web guiding test machine, served over "
-        "socketcand, slcan, serial or the in-process virtual bus (loopback only).",
+        description="The virtual rig: Shelton's 1968 web guiding test machine (endless "
+        "polystyrene belt, error-input guide with a speed-locked oscillator, double-slider "
+        "test steering guide, sensing heads, servo positioner) served over the rig "
+        "protocol from its own process.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
         "--link", choices=["socketcand", "slcan", "serial", "virtual"], default="socketcand"
     )
-    parser.add_argument("--rig", help="rig profile (shipped name or TOML path)")
+    parser.add_argument(
+        "--rig",
+        default=DEFAULT_PROFILE,
+        help=f"rig profile: a shipped name ({', '.join(list_profiles())}) or a TOML path",
+    )
+    clock = parser.add_mutually_exclusive_group()
+    clock.add_argument("--realtime", dest="clock", action="store_const", const="realtime")
+    clock.add_argument("--lockstep", dest="clock", action="store_const", const="lockstep")
+    parser.set_defaults(clock="realtime")
+    parser.add_argument(
+        "--fidelity",
+        choices=FIDELITIES,
+        default="second",
+        help="web model: first (Ch. III), second (Ch. IV, massless, with shear), numeric "
+        "(the span's boundary-value problem solved numerically); default second",
+    )
+    parser.add_argument("--host", default="127.0.0.1", help="socketcand bind address")
+    parser.add_argument("--port", type=int, default=0, help="socketcand port (0: any free)")
+    parser.add_argument("--channel", default="rig", help="bus / channel name")
+    parser.add_argument(
+        "--allow-remote",
+        action="store_true",
+        help="allow a non-loopback --host (off by default; the rig is for this machine)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="noise and fault seed")
+    parser.add_argument("--no-disturbance", action="store_true", help="no disturbance program")
+    parser.add_argument("--no-noise", action="store_true", help="no sensor noise")
+    parser.add_argument("--dt", type=float, default=5e-4, help="plant step, s (default 0.5 ms)")
+    parser.add_argument("--debug", action="store_true", help="debug logging, tracebacks")
     return parser
+
+
+def open_server_bus(args: argparse.Namespace) -> tuple[can.BusABC, dict[str, Any]]:
+    """Open the rig side of the chosen link; return it and the ready-line fields."""
+    if args.link == "socketcand":
+        bus = SocketcandServerBus(
+            channel=args.channel, host=args.host, port=args.port, allow_remote=args.allow_remote
+        )
+        return bus, {"host": bus.host, "port": bus.port, "channel": args.channel}
+    if args.link == "slcan":
+        bus = SlcanAdapterBus(channel=args.channel)
+        return bus, {"tty": bus.tty}
+    if args.link == "serial":
+        bus = SerialFramedBus(channel=args.channel)
+        return bus, {"tty": bus.tty}
+    bus = can.Bus(interface="virtual", channel=args.channel, receive_own_messages=False)
+    return bus, {"channel": args.channel, "note": "in-process only"}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``firmware-sim``."""
-    build_parser().parse_args(argv)
-    print("firmware-sim: not yet available in this release (see issue 3)", file=sys.stderr)
-    return 2
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.debug else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        profile = load_profile(args.rig)
+        plant = Plant(
+            profile,
+            fidelity=args.fidelity,
+            dt=args.dt,
+            seed=args.seed,
+            disturbances=not args.no_disturbance,
+            noise=not args.no_noise,
+        )
+        bus, info = open_server_bus(args)
+    except GuidectlError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    node = RigNode(bus, plant, clock=args.clock, seed=args.seed)
+    stop = threading.Event()
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        node.stop()
+        stop.set()
+
+    signal.signal(signal.SIGINT, _on_signal)
+    signal.signal(signal.SIGTERM, _on_signal)
+    ready = {
+        "link": args.link,
+        **info,
+        "rig": profile.rig_name,
+        "clock": args.clock,
+        "fidelity": args.fidelity,
+        "truth": {
+            "KL": profile.entering_span().KL,
+            "T1_s": profile.entering_span().T1,
+            "L_over_L1": profile.spans_entering / profile.guide().L1,
+            "speed_m_s": profile.machine_speed,
+            "tension_N": profile.machine_tension,
+        },
+    }
+    print(json.dumps(ready), flush=True)
+    try:
+        node.run()
+    finally:
+        bus.shutdown()
+        print(
+            json.dumps(
+                {
+                    "stopped": True,
+                    "stats": node.stats.to_dict(),
+                    "transport_rejected": dict(getattr(bus, "rejected", {})),
+                }
+            ),
+            file=sys.stderr,
+            flush=True,
+        )
+    return 0
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ web speed or tension changes (filtered inputs ``x, x'``), and discretised exactl
 
 from __future__ import annotations
 
-import enum
 import logging
 import math
 from dataclasses import dataclass, field
@@ -38,20 +37,12 @@ from numpy.typing import NDArray
 from scipy.linalg import expm
 
 from guidectl.errors import ConfigError
+from guidectl.protocol.messages import ActuatorMode, EdgeStatus, ExciterTarget, SliderStatus
 from guidectl.rig.profile import RigProfile
 from guidectl.web import dynamics
 from guidectl.web.numeric import NumericSpan
 
-__all__ = [
-    "ActuatorMode",
-    "ExciterTarget",
-    "Fidelity",
-    "Plant",
-    "PlantOutputs",
-    "SensorReading",
-    "SensorStatus",
-    "SliderStatus",
-]
+__all__ = ["FIDELITIES", "Fidelity", "Plant", "PlantOutputs", "SensorReading"]
 
 log = logging.getLogger(__name__)
 
@@ -59,46 +50,12 @@ Fidelity = Literal["first", "second", "numeric"]
 FIDELITIES: tuple[str, ...] = ("first", "second", "numeric")
 
 
-class ActuatorMode(enum.IntEnum):
-    """Servo positioner modes (the values are the DBC's)."""
-
-    OFF = 0
-    POSITION = 1
-    VELOCITY = 2
-    CENTRE = 3
-
-
-class ExciterTarget(enum.IntEnum):
-    """Which guide the §4.7 oscillator drives."""
-
-    ERROR_INPUT_GUIDE = 0
-    STEERING_GUIDE = 1
-
-
-class SensorStatus(enum.IntEnum):
-    """Sensing-head status."""
-
-    VALID = 0
-    SATURATED = 1
-    NO_WEB = 2
-    FAULT = 3
-
-
-class SliderStatus(enum.IntEnum):
-    """Slider feedback status."""
-
-    OK = 0
-    LEFT_LIMIT = 1
-    RIGHT_LIMIT = 2
-    FAULT = 3
-
-
 @dataclass(frozen=True)
 class SensorReading:
     """One sensing head: position in m (clipped to the band) and status."""
 
     position: float
-    status: SensorStatus
+    status: EdgeStatus
 
 
 @dataclass(frozen=True)
@@ -299,10 +256,14 @@ class Plant:
 
     # -- commands ---------------------------------------------------------------------------
     def command_actuator(
-        self, mode: int, stroke_setpoint: float, velocity: float = 0.0, enable: bool = True
+        self,
+        mode: ActuatorMode | str,
+        stroke_setpoint: float,
+        velocity: float = 0.0,
+        enable: bool = True,
     ) -> None:
-        """Apply an ActuatorCommand (stroke setpoint m, velocity m/s)."""
-        self.mode = ActuatorMode(int(mode))
+        """Apply an ActuatorCommand (mode, stroke setpoint m, velocity m/s, enable)."""
+        self.mode = ActuatorMode(mode)
         self.enable = bool(enable)
         if self.mode == ActuatorMode.POSITION:
             self.setpoint = float(stroke_setpoint)
@@ -315,7 +276,7 @@ class Plant:
         *,
         frequency_hz: float | None = None,
         wT1: float | None = None,
-        target: int = ExciterTarget.ERROR_INPUT_GUIDE,
+        target: ExciterTarget | str = ExciterTarget.ERROR_INPUT_GUIDE,
     ) -> None:
         """Configure the §4.7 oscillator: a fixed frequency, or ``omega T1`` locked to speed."""
         if enable and (frequency_hz is None) == (wT1 is None):
@@ -324,7 +285,7 @@ class Plant:
         self.exciter_amplitude = float(amplitude)
         self.exciter_hz = frequency_hz
         self.exciter_wT1 = wT1
-        self.exciter_target = ExciterTarget(int(target))
+        self.exciter_target = ExciterTarget(target)
 
     def exciter_omega(self) -> float:
         """Current oscillator angular frequency, rad/s."""
@@ -470,17 +431,17 @@ class Plant:
         readings = []
         for ch, true in enumerate(self._true_positions(), start=1):
             if ch in self.faults.sensor_fault:
-                readings.append(SensorReading(0.0, SensorStatus.FAULT))
+                readings.append(SensorReading(0.0, EdgeStatus.FAULT))
                 continue
             value = self.faults.sensor_stuck.get(ch, true)
             if sigma > 0 and ch not in self.faults.sensor_stuck:
                 value += float(self._rng.normal(0.0, sigma))
             if abs(value) >= half_band:
                 readings.append(
-                    SensorReading(math.copysign(half_band, value), SensorStatus.SATURATED)
+                    SensorReading(math.copysign(half_band, value), EdgeStatus.SATURATED)
                 )
             else:
-                readings.append(SensorReading(value, SensorStatus.VALID))
+                readings.append(SensorReading(value, EdgeStatus.VALID))
         travel = self.guide_travel
         if self.faults.actuator_saturation is not None:
             travel = self.faults.actuator_saturation

@@ -7,7 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.plant import ExciterTarget, Plant, SensorStatus, SliderStatus
+from firmware_sim.plant import Plant
+from guidectl.protocol.messages import EdgeStatus, ExciterTarget, SliderStatus
 from guidectl.rig import load_profile
 from guidectl.units import INCH
 from guidectl.web import dynamics, static
@@ -39,7 +40,7 @@ def test_steady_state_web_shift_is_the_static_steering_factor() -> None:
     """Hold the guide at a stroke: y_L -> K_c L theta_r (static theory, Eq. 2.1.17)."""
     p = quiet()
     d = 0.5 * INCH
-    p.command_actuator(1, d, enable=True)
+    p.command_actuator("position", d, enable=True)
     p.advance(6.0)
     out = p.outputs()
     span = PROFILE.entering_span()
@@ -92,7 +93,7 @@ def test_fixed_roller_and_exit_span(fidelity: str) -> None:
 
 def test_speed_change_is_bumpless() -> None:
     p = quiet()
-    p.command_actuator(1, 0.3 * INCH, enable=True)
+    p.command_actuator("position", 0.3 * INCH, enable=True)
     p.advance(5.0)
     before = p.outputs().yL
     p.set_speed(0.8 * p.speed)
@@ -102,7 +103,7 @@ def test_speed_change_is_bumpless() -> None:
 
 def test_servo_rate_limit_and_travel() -> None:
     p = quiet()
-    p.command_actuator(1, 10 * INCH, enable=True)  # beyond travel
+    p.command_actuator("position", 10 * INCH, enable=True)  # beyond travel
     p.advance(0.1)
     assert p.outputs().stroke == pytest.approx(PROFILE.servo_max_rate * 0.1, rel=0.02)
     p.advance(3.0)
@@ -113,19 +114,19 @@ def test_servo_rate_limit_and_travel() -> None:
 
 def test_plant_faults() -> None:
     p = quiet()
-    p.command_actuator(1, 0.2 * INCH, enable=True)
+    p.command_actuator("position", 0.2 * INCH, enable=True)
     p.inject("slider_stall")
     p.advance(0.5)
     assert p.outputs().stroke == 0.0
     assert p.outputs().slider_status == SliderStatus.FAULT
     p.inject("slider_stall", active=False)
     p.inject("actuator_saturation")
-    p.command_actuator(1, 1.0 * INCH, enable=True)
+    p.command_actuator("position", 1.0 * INCH, enable=True)
     p.advance(2.0)
     assert p.outputs().stroke == pytest.approx(0.2 * PROFILE.guide_max_stroke)
     p.inject("sensor_stuck", channel=2)
     frozen = p.outputs().sensors[1].position
-    p.command_actuator(1, -0.2 * INCH, enable=True)
+    p.command_actuator("position", -0.2 * INCH, enable=True)
     p.advance(1.0)
     assert p.outputs().sensors[1].position == frozen
 
@@ -140,5 +141,5 @@ def test_sensor_band_saturates_and_noise_is_as_configured() -> None:
     p.extra_offset = 0.1  # 100 mm: beyond the 2 in half band
     p.advance(1.0)
     r = p.outputs().sensors[0]
-    assert r.status == SensorStatus.SATURATED
+    assert r.status == EdgeStatus.SATURATED
     assert r.position == pytest.approx(2 * INCH)

@@ -1,0 +1,388 @@
+"""The rig's node: the plant behind the rig protocol, on any python-can bus.
+
+:class:`RigNode` mirrors guidectl's :class:`~guidectl.link.base.RigLink` the way
+canopen's ``LocalNode`` mirrors ``RemoteNode``: the same codec
+(:mod:`guidectl.protocol`), the other direction. It
+
+* decodes every incoming frame with the DBC (strictly); undecodable frames are
+  counted by reason in :attr:`RigNode.rejected` and otherwise ignored;
+* applies ActuatorCommand / ExciterCommand to the :class:`~firmware_sim.plant.Plant`,
+  with a command watchdog (a stale command holds the slider, as a servo amplifier
+  does);
+* publishes the sensing heads, slider feedback, web state, heartbeat and sim status
+  at the DBC's cycle times;
+* runs in one of two clocks: **realtime** (wall clock, absolute deadlines) or
+  **lockstep** (the plant advances only when a ``SimControl advance`` arrives, then
+  every due frame is published and ``SimStatus.StepAck`` echoes the request's
+  counter) -- deterministic and faster than real time;
+* injects the faults of ``SimControl inject_fault``: ``sensor_silence``,
+  ``sensor_stuck``, ``slider_stall``, ``actuator_saturation`` (in the plant),
+  ``corrupt_frames``, ``link_drop`` and ``rig_restart`` (here), each for a duration
+  (0 = until ``clear_faults``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import random
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import can
+
+from firmware_sim.plant import Plant
+from guidectl.errors import ProtocolError
+from guidectl.protocol.codec import Codec, get_codec
+from guidectl.protocol.counters import CounterGen
+from guidectl.protocol.messages import (
+    EDGE_SENSOR_MESSAGES,
+    ActuatorCommand,
+    EdgeReading,
+    ExciterCommand,
+    FaultCode,
+    Heartbeat,
+    NodeState,
+    SimCommand,
+    SimControl,
+    SimMode,
+    SliderFeedback,
+    WebStateReading,
+)
+
+__all__ = ["Clock", "RigNode", "RigNodeStats"]
+
+log = logging.getLogger(__name__)
+
+Clock = Literal["realtime", "lockstep"]
+
+CYCLE_US = 1000
+"""The rig's base cycle (the 1 ms messages of rig.dbc)."""
+COMMAND_WATCHDOG_S = 0.1
+"""An ActuatorCommand older than this (sim time) makes the servo hold position."""
+RESTART_S = 0.2
+"""How long a rig restart keeps the rig silent."""
+PLANT_FAULTS = {
+    FaultCode.SENSOR_STUCK: "sensor_stuck",
+    FaultCode.SLIDER_STALL: "slider_stall",
+    FaultCode.ACTUATOR_SATURATION: "actuator_saturation",
+}
+
+
+@dataclass
+class RigNodeStats:
+    """Counters of a running node."""
+
+    rx_messages: Counter[str] = field(default_factory=Counter)
+    rejected: Counter[str] = field(default_factory=Counter)
+    tx_frames: int = 0
+    corrupted_sent: int = 0
+    steps: int = 0
+    faults_injected: Counter[str] = field(default_factory=Counter)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "rx_messages": dict(self.rx_messages),
+            "rejected": dict(self.rejected),
+            "tx_frames": self.tx_frames,
+            "corrupted_sent": self.corrupted_sent,
+            "steps": self.steps,
+            "faults_injected": dict(self.faults_injected),
+        }
+
+
+@dataclass
+class _ActiveFault:
+    code: FaultCode
+    channel: int
+    until_us: int | None  # sim time; None = until cleared
+
+
+class RigNode:
+    """The virtual rig on a bus.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        Any python-can bus: a :mod:`firmware_sim.transports` server, python-can's
+        ``virtual`` bus, or a real interface.
+    plant : Plant
+        The simulated machine.
+    clock : {"realtime", "lockstep"}
+        Initial clock (``SimControl enter_lockstep / leave_lockstep`` switch it).
+    codec : Codec, optional
+        Defaults to the packaged rig.dbc.
+    seed : int
+        Seed for the frame-corruption fault.
+    """
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        plant: Plant,
+        clock: Clock = "realtime",
+        codec: Codec | None = None,
+        seed: int = 0,
+    ) -> None:
+        self.bus = bus
+        self.plant = plant
+        self.clock: Clock = clock
+        self.codec = codec or get_codec()
+        self.stats = RigNodeStats()
+        self._rng = random.Random(seed)
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._reset_protocol_state()
+        self._t0 = time.monotonic()
+        self.faults: list[_ActiveFault] = []
+        self._silent_until_us = -1
+
+    def _reset_protocol_state(self) -> None:
+        self.sim_us = 0
+        self._counters = {name: CounterGen() for name in self.codec.names}
+        self._step_ack = 0
+        self._last_cmd_us: int | None = None
+        self.state = NodeState.READY
+
+    # -- inbound --------------------------------------------------------------------------
+    def handle(self, msg: can.Message) -> None:
+        """Decode and apply one incoming frame (never raises on bad input)."""
+        if msg.is_error_frame or msg.is_remote_frame:
+            self.stats.rejected["error_or_remote_frame"] += 1
+            return
+        if self._link_down():
+            self.stats.rejected["link_down"] += 1
+            return
+        try:
+            name, signals = self.codec.decode(
+                msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id
+            )
+            self._apply(name, signals)
+        except ProtocolError as exc:
+            self.stats.rejected[exc.reason] += 1
+            log.debug("rejected frame 0x%X: %s", msg.arbitration_id, exc)
+            return
+        self.stats.rx_messages[name] += 1
+
+    def _apply(self, name: str, signals: dict[str, Any]) -> None:
+        if name == "ActuatorCommand":
+            cmd = ActuatorCommand.from_signals(signals)
+            self.plant.command_actuator(
+                cmd.mode, cmd.stroke_setpoint_m, cmd.velocity_m_s, cmd.enable
+            )
+            self._last_cmd_us = self.sim_us
+        elif name == "ExciterCommand":
+            ex = ExciterCommand.from_signals(signals)
+            self.plant.set_exciter(
+                ex.enable,
+                ex.amplitude_m,
+                frequency_hz=ex.frequency_hz,
+                wT1=ex.omega_t1,
+                target=ex.target,
+            )
+        elif name == "SimControl":
+            self._sim_control(SimControl.from_signals(signals))
+        elif name == "CtrlHeartbeat":
+            Heartbeat.from_signals(signals)
+        else:
+            raise ProtocolError(f"{name} is not a message the rig receives", "wrong_direction")
+
+    def _sim_control(self, sc: SimControl) -> None:
+        if sc.command == SimCommand.ADVANCE:
+            if self.clock != "lockstep":
+                raise ProtocolError("advance outside lockstep", "not_lockstep")
+            self.advance_us(sc.advance_us)
+            self._step_ack = sc.counter
+            self._send("SimStatus", self._sim_status())
+        elif sc.command == SimCommand.INJECT_FAULT:
+            self.inject(sc.fault, sc.channel, sc.duration_ms)
+        elif sc.command == SimCommand.CLEAR_FAULTS:
+            self.clear_faults()
+        elif sc.command == SimCommand.ENTER_LOCKSTEP:
+            self.clock = "lockstep"
+        elif sc.command == SimCommand.LEAVE_LOCKSTEP:
+            self.clock = "realtime"
+            self._t0 = time.monotonic() - self.sim_us * 1e-6
+
+    # -- faults ---------------------------------------------------------------------------
+    def inject(self, fault: FaultCode | str, channel: int = 0, duration_ms: int = 0) -> None:
+        """Start a fault for ``duration_ms`` of sim time (0: until cleared)."""
+        code = FaultCode(fault)
+        if code == FaultCode.NONE:
+            return
+        self.stats.faults_injected[str(code)] += 1
+        log.info("fault injected: %s channel %d for %d ms", code, channel, duration_ms)
+        until = self.sim_us + duration_ms * 1000 if duration_ms > 0 else None
+        if code == FaultCode.RIG_RESTART:
+            self._restart()
+            return
+        if code in PLANT_FAULTS:
+            self.plant.inject(PLANT_FAULTS[code], channel=channel or 3)
+        if code == FaultCode.LINK_DROP:
+            disconnect = getattr(self.bus, "disconnect_clients", None)
+            if disconnect is not None:
+                disconnect()
+        self.faults.append(_ActiveFault(code, channel, until))
+
+    def clear_faults(self) -> None:
+        """End every active fault."""
+        for f in list(self.faults):
+            self._end_fault(f)
+
+    def _end_fault(self, f: _ActiveFault) -> None:
+        if f.code in PLANT_FAULTS:
+            self.plant.inject(PLANT_FAULTS[f.code], channel=f.channel or 3, active=False)
+        with contextlib.suppress(ValueError):
+            self.faults.remove(f)
+        log.info("fault cleared: %s", f.code)
+
+    def _restart(self) -> None:
+        self.plant.reset()
+        for f in list(self.faults):
+            self._end_fault(f)
+        sim_us = self.sim_us
+        self._reset_protocol_state()
+        self.sim_us = sim_us  # the sim clock keeps running; the plant's starts over
+        self._silent_until_us = sim_us + int(RESTART_S * 1e6)
+        self.state = NodeState.INIT
+
+    def _active(self, code: FaultCode) -> list[_ActiveFault]:
+        return [f for f in self.faults if f.code == code]
+
+    def _link_down(self) -> bool:
+        return bool(self._active(FaultCode.LINK_DROP)) or self.sim_us < self._silent_until_us
+
+    def _expire_faults(self) -> None:
+        for f in list(self.faults):
+            if f.until_us is not None and self.sim_us >= f.until_us:
+                self._end_fault(f)
+        if self.state == NodeState.INIT and self.sim_us >= self._silent_until_us:
+            self.state = NodeState.READY
+
+    # -- outbound -------------------------------------------------------------------------
+    def _send(self, name: str, signals: dict[str, Any]) -> None:
+        if self._link_down():
+            return
+        signals = dict(signals)
+        if "Counter" in signals:
+            signals["Counter"] = next(self._counters[name])
+        try:
+            frame_id, data = self.codec.encode(name, signals)
+        except ProtocolError as exc:
+            self.stats.rejected[f"tx_{exc.reason}"] += 1
+            log.warning("could not encode %s: %s", name, exc)
+            return
+        msg = can.Message(
+            arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=time.time()
+        )
+        if self._active(FaultCode.CORRUPT_FRAMES) and self._rng.random() < 0.3:
+            msg = self._corrupt(msg)
+            self.stats.corrupted_sent += 1
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:
+            self.stats.rejected["tx_error"] += 1
+            log.debug("send failed: %s", exc)
+            return
+        self.stats.tx_frames += 1
+
+    def _corrupt(self, msg: can.Message) -> can.Message:
+        """A frame a faulty rig might emit: wrong length, unknown ID or garbage payload."""
+        kind = self._rng.choice(("dlc", "id", "payload"))
+        data = bytearray(msg.data)
+        if kind == "dlc":
+            data = data[: max(0, len(data) - 1)] if data else bytearray(b"\x00")
+        elif kind == "id":
+            return can.Message(arbitration_id=0x7EE, data=bytes(data), is_extended_id=False)
+        else:
+            data = bytearray(self._rng.getrandbits(8) for _ in data)
+        return can.Message(
+            arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False
+        )
+
+    def _sim_status(self) -> dict[str, Any]:
+        active = self.faults[0].code if self.faults else FaultCode.NONE
+        return {
+            "SimTimeUs": self.sim_us % (1 << 40),
+            "StepAck": self._step_ack,
+            "Mode": str(SimMode.LOCKSTEP if self.clock == "lockstep" else SimMode.FREE_RUN),
+            "ActiveFault": str(active),
+            "Counter": 0,
+        }
+
+    def publish_cycle(self) -> None:
+        """Send the frames due at the current sim time (1 ms / 10 ms / 100 ms)."""
+        out = self.plant.outputs()
+        silenced = {f.channel for f in self._active(FaultCode.SENSOR_SILENCE)}
+        for idx, name in enumerate(EDGE_SENSOR_MESSAGES, start=1):
+            if idx in silenced or 0 in silenced:
+                continue
+            r = out.sensors[idx - 1]
+            self._send(name, EdgeReading(r.position, r.status).to_signals())
+        self._send("SliderFeedback", SliderFeedback(out.stroke, out.slider_status).to_signals())
+        ms = self.sim_us // 1000
+        if ms % 10 == 0:
+            self._send("WebState", WebStateReading(out.speed, out.tension).to_signals())
+            if self.clock == "realtime":
+                self._send("SimStatus", self._sim_status())
+        if ms % 100 == 0:
+            state = NodeState.RUNNING if self._last_cmd_us is not None else self.state
+            self._send("RigHeartbeat", Heartbeat(state, uptime_s=self.sim_us * 1e-6).to_signals())
+
+    # -- time -----------------------------------------------------------------------------
+    def advance_us(self, advance_us: int) -> None:
+        """Advance the plant by ``advance_us`` microseconds, publishing every 1 ms cycle."""
+        remaining = int(advance_us)
+        while remaining > 0:
+            step = min(CYCLE_US - self.sim_us % CYCLE_US, remaining)
+            self._watchdog()
+            self.plant.advance(step * 1e-6)
+            self.sim_us += step
+            remaining -= step
+            self._expire_faults()
+            if self.sim_us % CYCLE_US == 0:
+                self.publish_cycle()
+        self.stats.steps += 1
+
+    def _watchdog(self) -> None:
+        if self._last_cmd_us is None:
+            return
+        if self.sim_us - self._last_cmd_us > COMMAND_WATCHDOG_S * 1e6 and self.plant.enable:
+            log.info("actuator command timed out: holding the slider")
+            self.plant.command_actuator("off", self.plant.stroke, 0.0, False)
+
+    def _drain(self, timeout: float) -> None:
+        msg = self.bus.recv(timeout=timeout)
+        while msg is not None:
+            self.handle(msg)
+            msg = self.bus.recv(timeout=0)
+
+    def run(self) -> None:
+        """Serve until :meth:`stop`."""
+        self._t0 = time.monotonic()
+        self.state = NodeState.RUNNING
+        while not self._stop.is_set():
+            if self.clock == "lockstep":
+                self._drain(0.05)
+                continue
+            # realtime: absolute 1 ms deadlines on the monotonic clock
+            next_us = (self.sim_us // CYCLE_US + 1) * CYCLE_US
+            deadline = self._t0 + next_us * 1e-6
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0 or self._stop.is_set() or self.clock != "realtime":
+                    break
+                self._drain(min(left, 0.002))
+            if self.clock != "realtime" or self._stop.is_set():
+                continue
+            lag_us = int((time.monotonic() - self._t0) * 1e6) - self.sim_us
+            if lag_us > 200_000:  # fell far behind (e.g. suspended): resynchronise
+                self._t0 = time.monotonic() - self.sim_us * 1e-6
+            self.advance_us(next_us - self.sim_us)
+
+    def stop(self) -> None:
+        """Ask :meth:`run` to return."""
+        self._stop.set()

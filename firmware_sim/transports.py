@@ -1,0 +1,615 @@
+"""The rig side of each link, as python-can buses (``can.BusABC``).
+
+Each class is the server-side mirror of a client interface that guidectl uses
+unchanged:
+
+* :class:`SocketcandServerBus` -- a loopback TCP server speaking the socketcand
+  raw-mode protocol (``< hi >``, ``< open ch >``, ``< rawmode >``, ``< frame ... >``,
+  ``< send ... >``), so that python-can's own ``socketcand`` client connects. Any
+  number of clients share the bus: every frame (the rig's and each client's) reaches
+  every other client, as on a real bus.
+* :class:`SlcanAdapterBus` -- a Lawicel/CANable slcan adapter emulated on a
+  pseudo-terminal, so that python-can's ``slcan`` interface with
+  ``channel=/dev/pts/N`` works unchanged.
+* :class:`SerialFramedBus` -- the guidectl serial framing (COBS + CRC-16 + sequence
+  number, :mod:`guidectl.protocol.framing`) on a pseudo-terminal, as a
+  microcontroller rig would speak it.
+
+The rig node (:mod:`firmware_sim.node`) talks to any ``can.BusABC`` -- these, or
+python-can's ``virtual`` bus in-process, or a real CAN interface.
+
+Malformed input on every link is counted by reason in ``rejected`` and refused;
+the server keeps running. Only loopback addresses are bound unless
+``allow_remote=True`` is given explicitly.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import ipaddress
+import logging
+import os
+import queue
+import select
+import socket
+import threading
+import time
+import tty
+from collections import Counter
+from typing import Any
+
+import can
+
+from guidectl.errors import ConfigError, ProtocolError
+from guidectl.protocol.framing import FrameDecoder, encode_frame
+
+__all__ = ["SerialFramedBus", "SlcanAdapterBus", "SocketcandServerBus", "check_bind_address"]
+
+log = logging.getLogger(__name__)
+
+_HANDSHAKE_SETTLE = 0.05
+"""Seconds between the rawmode ``< ok >`` and the first frame: python-can's client
+reads each handshake reply with one ``recv`` and compares it exactly, so a frame
+must not share that TCP segment."""
+
+
+def check_bind_address(host: str, allow_remote: bool = False) -> str:
+    """Refuse non-loopback bind addresses unless explicitly allowed.
+
+    Parameters
+    ----------
+    host : str
+        Address to bind.
+    allow_remote : bool
+        The explicit opt-in for a non-loopback address.
+
+    Returns
+    -------
+    str
+        ``host``.
+
+    Raises
+    ------
+    ConfigError
+        For a non-loopback (or unparsable) address without ``allow_remote``.
+    """
+    try:
+        addr = ipaddress.ip_address(host)
+    except ValueError:
+        if host == "localhost":
+            return "127.0.0.1"
+        raise ConfigError(f"bind address must be a numeric IP address (got {host!r})") from None
+    if not addr.is_loopback and not allow_remote:
+        raise ConfigError(
+            f"refusing to bind {host}: not a loopback address (pass --allow-remote to override)"
+        )
+    return host
+
+
+class _QueueBus(can.BusABC):
+    """Common part: an inbox queue filled by reader threads and rejection counters."""
+
+    def __init__(self, channel: str, **kwargs: Any) -> None:
+        self._inbox: queue.Queue[can.Message] = queue.Queue(maxsize=100_000)
+        self.rejected: Counter[str] = Counter()
+        self.received = 0
+        self.sent = 0
+        self._closed = threading.Event()
+        super().__init__(channel=channel, **kwargs)
+
+    def _put(self, msg: can.Message) -> None:
+        self.received += 1
+        try:
+            self._inbox.put_nowait(msg)
+        except queue.Full:
+            self.rejected["inbox_overflow"] += 1
+
+    def _reject(self, reason: str, detail: object = "") -> None:
+        self.rejected[reason] += 1
+        log.debug("rejected input (%s): %r", reason, detail)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        try:
+            return self._inbox.get(
+                timeout=timeout
+            ) if timeout != 0 else self._inbox.get_nowait(), False
+        except queue.Empty:
+            return None, False
+
+
+# -- socketcand ---------------------------------------------------------------------------
+
+
+class _SocketcandClient:
+    """One TCP client of the socketcand server."""
+
+    def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
+        self.sock = sock
+        self.addr = addr
+        self.raw = False
+        self.ready_at = float("inf")
+        self.lock = threading.Lock()
+        self.alive = True
+
+    def send_text(self, text: str) -> None:
+        with self.lock:
+            try:
+                self.sock.sendall(text.encode("ascii"))
+            except OSError:
+                self.alive = False
+
+
+class SocketcandServerBus(_QueueBus):
+    """A socketcand server (raw mode) on a loopback TCP port, as a python-can bus.
+
+    Parameters
+    ----------
+    channel : str
+        The bus name clients ``< open >`` (python-can's ``channel=``).
+    host : str
+        Bind address; loopback only unless ``allow_remote``.
+    port : int
+        TCP port; 0 picks a free one (see :attr:`port`).
+    allow_remote : bool
+        Explicit opt-in to bind a non-loopback address.
+    """
+
+    def __init__(
+        self,
+        channel: str = "rig",
+        host: str = "127.0.0.1",
+        port: int = 0,
+        allow_remote: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        self.host = check_bind_address(host, allow_remote)
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        self._server = socket.socket(family, socket.SOCK_STREAM)
+        self._server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._server.bind((self.host, port))
+        self._server.listen(8)
+        self.port: int = self._server.getsockname()[1]
+        self._clients: list[_SocketcandClient] = []
+        self._clients_lock = threading.Lock()
+        self.channel_name = channel
+        super().__init__(channel=channel, **kwargs)
+        self.channel_info = f"socketcand server {self.host}:{self.port} channel {channel}"
+        self._accept_thread = threading.Thread(
+            target=self._accept_loop, name="socketcand-accept", daemon=True
+        )
+        self._accept_thread.start()
+
+    @property
+    def clients(self) -> int:
+        """Number of connected raw-mode clients."""
+        with self._clients_lock:
+            return sum(1 for c in self._clients if c.raw and c.alive)
+
+    def _accept_loop(self) -> None:
+        while not self._closed.is_set():
+            try:
+                r, _, _ = select.select([self._server], [], [], 0.1)
+                if not r:
+                    continue
+                sock, addr = self._server.accept()
+            except OSError:
+                return
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            client = _SocketcandClient(sock, addr)
+            with self._clients_lock:
+                self._clients.append(client)
+            threading.Thread(
+                target=self._client_loop, args=(client,), name=f"socketcand-{addr[1]}", daemon=True
+            ).start()
+
+    def _client_loop(self, client: _SocketcandClient) -> None:
+        log.info("socketcand client %s connected", client.addr)
+        client.send_text("< hi >")
+        buf = ""
+        try:
+            while not self._closed.is_set() and client.alive:
+                r, _, _ = select.select([client.sock], [], [], 0.1)
+                if not r:
+                    continue
+                chunk = client.sock.recv(4096)
+                if not chunk:
+                    break
+                try:
+                    buf += chunk.decode("ascii")
+                except UnicodeDecodeError:
+                    self._reject("bad_encoding", chunk)
+                    buf = ""
+                    continue
+                buf = self._consume(client, buf)
+        except OSError:
+            pass
+        finally:
+            client.alive = False
+            with contextlib.suppress(OSError):
+                client.sock.close()
+            with self._clients_lock:
+                if client in self._clients:
+                    self._clients.remove(client)
+            log.info("socketcand client %s disconnected", client.addr)
+
+    def _consume(self, client: _SocketcandClient, buf: str) -> str:
+        while True:
+            start = buf.find("<")
+            if start == -1:
+                if buf.strip():
+                    self._reject("garbage", buf)
+                return ""
+            if start > 0 and buf[:start].strip():
+                self._reject("garbage", buf[:start])
+            end = buf.find(">", start)
+            if end == -1:
+                if len(buf) - start > 400:
+                    self._reject("too_long", buf[start:])
+                    return ""
+                return buf[start:]
+            self._command(client, buf[start + 1 : end].strip())
+            buf = buf[end + 1 :]
+
+    def _command(self, client: _SocketcandClient, body: str) -> None:
+        parts = body.split()
+        if not parts:
+            self._reject("empty_command")
+            client.send_text("< error empty command >")
+            return
+        cmd = parts[0]
+        if cmd == "open":
+            if len(parts) == 2 and parts[1] == self.channel_name:
+                client.send_text("< ok >")
+            else:
+                self._reject("bad_channel", body)
+                client.send_text("< error could not open bus >")
+        elif cmd == "rawmode":
+            client.send_text("< ok >")
+            client.raw = True
+            client.ready_at = time.monotonic() + _HANDSHAKE_SETTLE
+        elif cmd == "echo":
+            client.send_text("< echo >")
+        elif cmd == "send":
+            if not client.raw:
+                self._reject("send_before_rawmode", body)
+                client.send_text("< error not in rawmode >")
+                return
+            try:
+                msg = self._parse_send(parts)
+            except ProtocolError as exc:
+                self._reject(exc.reason, body)
+                client.send_text("< error bad frame >")
+                return
+            self._put(msg)
+            self._broadcast(msg, exclude=client)
+        else:
+            self._reject("unknown_command", body)
+            client.send_text("< error unknown command >")
+
+    @staticmethod
+    def _parse_send(parts: list[str]) -> can.Message:
+        # < send ID LEN b0 b1 ... >
+        if len(parts) < 3:
+            raise ProtocolError("send needs an id and a length", "bad_syntax")
+        ident, length = parts[1], parts[2]
+        try:
+            can_id = int(ident, 16)
+            dlc = int(length, 16)
+            data = bytes(int(b, 16) for b in parts[3:])
+        except ValueError:
+            raise ProtocolError("non-hex field in send", "bad_hex") from None
+        if dlc != len(data) or dlc > 8 or any(b > 0xFF for b in data):
+            raise ProtocolError("length does not match data", "bad_length")
+        extended = len(ident) > 3
+        if (not extended and can_id > 0x7FF) or can_id > 0x1FFFFFFF:
+            raise ProtocolError("identifier out of range", "bad_id")
+        return can.Message(
+            timestamp=time.time(), arbitration_id=can_id, is_extended_id=extended, data=data
+        )
+
+    @staticmethod
+    def _frame_text(msg: can.Message) -> str:
+        ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+        ts = msg.timestamp or time.time()
+        return f"< frame {ident} {ts:.6f} {bytes(msg.data).hex().upper()} >"
+
+    def _broadcast(self, msg: can.Message, exclude: _SocketcandClient | None = None) -> None:
+        text = self._frame_text(msg)
+        now = time.monotonic()
+        with self._clients_lock:
+            targets = [c for c in self._clients if c.raw and c.alive and c is not exclude]
+        for c in targets:
+            if now >= c.ready_at:
+                c.send_text(text)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Put a rig frame on the bus (to every connected client)."""
+        self.sent += 1
+        self._broadcast(msg)
+
+    def disconnect_clients(self) -> None:
+        """Drop every client connection (a link-drop fault); clients may reconnect."""
+        with self._clients_lock:
+            clients = list(self._clients)
+        for c in clients:
+            c.alive = False
+            with contextlib.suppress(OSError):
+                c.sock.shutdown(socket.SHUT_RDWR)
+
+    def shutdown(self) -> None:
+        """Close the server and every client (idempotent)."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self.disconnect_clients()
+        with contextlib.suppress(OSError):
+            self._server.close()
+        super().shutdown()
+
+
+# -- pseudo-terminal helpers -----------------------------------------------------------------
+
+
+class _Pty:
+    """A pseudo-terminal pair in raw mode; the rig keeps the slave open so that a client
+    closing its end never makes the master read fail."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        tty.setraw(self.master)
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)
+        self.dropped = 0
+
+    def write(self, data: bytes) -> bool:
+        """Write without blocking; a full buffer (no reader) drops the data."""
+        try:
+            n = os.write(self.master, data)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EIO):
+                self.dropped += 1
+                return False
+            raise
+        if n < len(data):
+            self.dropped += 1
+            return False
+        return True
+
+    def read(self, timeout: float) -> bytes:
+        r, _, _ = select.select([self.master], [], [], timeout)
+        if not r:
+            return b""
+        try:
+            return os.read(self.master, 4096)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EIO):
+                return b""
+            raise
+
+    def close(self) -> None:
+        for fd in (self.master, self.slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+class SlcanAdapterBus(_QueueBus):
+    """A Lawicel / CANable slcan USB-CAN adapter on a pseudo-terminal.
+
+    The path of the terminal to give python-can (``interface="slcan",
+    channel=<path>``) is :attr:`tty`. The adapter answers the Lawicel commands
+    (``O``, ``L``, ``C``, ``S0``-``S8``, ``sxxyy``, ``V``, ``v``, ``N``, ``F``, ``Z``,
+    ``t``/``T``/``r``/``R`` frames) with ``CR`` or ``BEL``, and forwards bus frames to the
+    host only while the channel is open, as a real adapter does.
+    """
+
+    VERSION = "V1013"
+    SERIAL = "NA123"
+
+    def __init__(self, channel: str = "slcan", **kwargs: Any) -> None:
+        self._pty = _Pty()
+        self.tty: str = self._pty.path
+        self.is_open = False
+        self.bitrate_code = "S6"
+        super().__init__(channel=channel, **kwargs)
+        self.channel_info = f"slcan adapter on {self.tty}"
+        self._thread = threading.Thread(target=self._reader, name="slcan-adapter", daemon=True)
+        self._thread.start()
+
+    @property
+    def dropped(self) -> int:
+        """Frames dropped because nobody was reading the terminal."""
+        return self._pty.dropped
+
+    def _reader(self) -> None:
+        buf = b""
+        while not self._closed.is_set():
+            try:
+                chunk = self._pty.read(0.05)
+            except OSError:
+                return
+            if not chunk:
+                continue
+            buf += chunk
+            while True:
+                idx = buf.find(b"\r")
+                if idx == -1:
+                    if len(buf) > 64:
+                        self._reject("too_long", buf)
+                        buf = b""
+                    break
+                line, buf = buf[:idx], buf[idx + 1 :]
+                line = line.lstrip(b"\n")
+                self._pty.write(self._handle(line))
+
+    def _handle(self, line: bytes) -> bytes:
+        ok, err = b"\r", b"\a"
+        if not line:
+            return ok
+        try:
+            text = line.decode("ascii")
+        except UnicodeDecodeError:
+            self._reject("bad_encoding", line)
+            return err
+        c = text[0]
+        if c in "OL" and len(text) == 1:
+            self.is_open = True
+            return ok
+        if c == "C" and len(text) == 1:
+            self.is_open = False
+            return ok
+        if c == "S" and len(text) == 2 and text[1] in "012345678":
+            if self.is_open:
+                self._reject("bitrate_while_open", text)
+                return err
+            self.bitrate_code = text
+            return ok
+        if c == "s" and len(text) == 5:
+            return ok if not self.is_open else err
+        if text in ("V", "v"):
+            return (self.VERSION + "\r").encode()
+        if text == "N":
+            return (self.SERIAL + "\r").encode()
+        if text == "F":
+            return b"F00\r"
+        if c == "Z" and len(text) == 2:
+            return ok
+        if c in "tTrR":
+            try:
+                msg = self._parse_frame(text)
+            except ProtocolError as exc:
+                self._reject(exc.reason, text)
+                return err
+            if not self.is_open:
+                self._reject("channel_closed", text)
+                return err
+            self._put(msg)
+            return b"z\r" if c in "tr" else b"Z\r"
+        self._reject("unknown_command", text)
+        return err
+
+    @staticmethod
+    def _parse_frame(text: str) -> can.Message:
+        c = text[0]
+        ext = c in "TR"
+        n_id = 8 if ext else 3
+        if len(text) < 1 + n_id + 1:
+            raise ProtocolError("frame line too short", "truncated")
+        try:
+            can_id = int(text[1 : 1 + n_id], 16)
+            dlc = int(text[1 + n_id])
+        except ValueError:
+            raise ProtocolError("bad identifier or length", "bad_hex") from None
+        if dlc > 8:
+            raise ProtocolError("length above 8", "bad_length")
+        if (not ext and can_id > 0x7FF) or can_id > 0x1FFFFFFF:
+            raise ProtocolError("identifier out of range", "bad_id")
+        payload = text[2 + n_id :]
+        remote = c in "rR"
+        if remote:
+            if payload:
+                raise ProtocolError("data on a remote frame", "bad_length")
+            data = b""
+        else:
+            if len(payload) != 2 * dlc:
+                raise ProtocolError("data length does not match", "bad_length")
+            try:
+                data = bytes.fromhex(payload)
+            except ValueError:
+                raise ProtocolError("non-hex data", "bad_hex") from None
+        return can.Message(
+            timestamp=time.time(),
+            arbitration_id=can_id,
+            is_extended_id=ext,
+            is_remote_frame=remote,
+            dlc=dlc,
+            data=data,
+        )
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Forward a bus frame to the host (only while the channel is open)."""
+        if not self.is_open:
+            return
+        if msg.is_extended_id:
+            line = f"T{msg.arbitration_id:08X}{msg.dlc:d}"
+        else:
+            line = f"t{msg.arbitration_id:03X}{msg.dlc:d}"
+        line += bytes(msg.data).hex().upper() + "\r"
+        if self._pty.write(line.encode("ascii")):
+            self.sent += 1
+
+    def shutdown(self) -> None:
+        """Close the terminal (idempotent)."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self._thread.join(timeout=1.0)
+        self._pty.close()
+        super().shutdown()
+
+
+class SerialFramedBus(_QueueBus):
+    """The guidectl serial framing on a pseudo-terminal (the microcontroller rig).
+
+    Frames are ``COBS(seq | can_id | dlc | payload | crc16) 0x00``
+    (:mod:`guidectl.protocol.framing`); the host opens :attr:`tty` with pyserial.
+    Rejected input is counted by the decoder's reasons in :attr:`rejected`.
+    """
+
+    def __init__(self, channel: str = "serial", **kwargs: Any) -> None:
+        self._pty = _Pty()
+        self.tty: str = self._pty.path
+        self._decoder = FrameDecoder()
+        self._seq = 0
+        self.last_rx_seq: int | None = None
+        self.seq_gaps = 0
+        super().__init__(channel=channel, **kwargs)
+        self.channel_info = f"serial framing on {self.tty}"
+        self._thread = threading.Thread(target=self._reader, name="serial-rig", daemon=True)
+        self._thread.start()
+
+    def _reader(self) -> None:
+        while not self._closed.is_set():
+            try:
+                chunk = self._pty.read(0.05)
+            except OSError:
+                return
+            if not chunk:
+                continue
+            for frame in self._decoder.feed(chunk):
+                if self.last_rx_seq is not None and frame.seq != (self.last_rx_seq + 1) % 256:
+                    self.seq_gaps += 1
+                self.last_rx_seq = frame.seq
+                self._put(
+                    can.Message(
+                        timestamp=time.time(),
+                        arbitration_id=frame.can_id,
+                        is_extended_id=False,
+                        data=frame.data,
+                    )
+                )
+            for reason, count in self._decoder.rejected.items():
+                if count > self.rejected[reason]:
+                    self.rejected[reason] = count
+
+    @property
+    def dropped(self) -> int:
+        """Frames dropped because nobody was reading the terminal."""
+        return self._pty.dropped
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send one frame to the host."""
+        data = encode_frame(self._seq, msg.arbitration_id, bytes(msg.data))
+        self._seq = (self._seq + 1) % 256
+        if self._pty.write(data):
+            self.sent += 1
+
+    def shutdown(self) -> None:
+        """Close the terminal (idempotent)."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self._thread.join(timeout=1.0)
+        self._pty.close()
+        super().shutdown()
