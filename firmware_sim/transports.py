@@ -131,6 +131,13 @@ class _SocketcandClient:
         self.ready_at = float("inf")
         self.lock = threading.Lock()
         self.alive = True
+        self.pending: list[str] = []  # frames queued during the handshake settle time
+
+    def flush_pending(self) -> None:
+        with self.lock:
+            text, self.pending = "".join(self.pending), []
+        if text:
+            self.send_text(text)
 
     def send_text(self, text: str) -> None:
         with self.lock:
@@ -209,7 +216,9 @@ class SocketcandServerBus(_QueueBus):
         buf = ""
         try:
             while not self._closed.is_set() and client.alive:
-                r, _, _ = select.select([client.sock], [], [], 0.1)
+                if client.pending and time.monotonic() >= client.ready_at:
+                    client.flush_pending()
+                r, _, _ = select.select([client.sock], [], [], 0.01 if client.pending else 0.1)
                 if not r:
                     continue
                 chunk = client.sock.recv(4096)
@@ -320,8 +329,11 @@ class SocketcandServerBus(_QueueBus):
         with self._clients_lock:
             targets = [c for c in self._clients if c.raw and c.alive and c is not exclude]
         for c in targets:
-            if now >= c.ready_at:
+            if now >= c.ready_at and not c.pending:
                 c.send_text(text)
+            else:
+                with c.lock:
+                    c.pending.append(text)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Put a rig frame on the bus (to every connected client)."""

@@ -143,6 +143,8 @@ class VirtualRig:
                 "host": i["host"],
                 "port": i["port"],
                 "channel": i["channel"],
+                # TCP_NODELAY: without it Nagle + delayed ACK add ~40 ms per round trip
+                "tcp_tune": True,
             }
         elif self.link == "slcan":
             cfg = {

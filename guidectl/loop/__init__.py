@@ -1,0 +1,1 @@
+"""The real-time guide loop: clocks, modes, limits, faults and logging."""

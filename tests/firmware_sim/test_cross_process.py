@@ -1,0 +1,206 @@
+"""firmware-sim in another process, reached through python-can's own clients."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import time
+
+import numpy as np
+import pytest
+import serial
+
+from guidectl.link import open_link
+from guidectl.link.base import RigLink
+from guidectl.loop.clock import LockstepClock
+from guidectl.protocol.messages import ActuatorCommand, ActuatorMode, ExciterCommand, ExciterTarget
+from guidectl.rig import load_profile
+from guidectl.rig.virtual import VirtualRig
+from guidectl.units import INCH
+from guidectl.web import dynamics, static
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+PROFILE = load_profile()
+GUIDE = PROFILE.guide()
+
+
+def _um(link: RigLink, name: str, signal: str) -> float:
+    latest = link.latest(name)
+    assert latest is not None, name
+    return float(latest.signals[signal]) * 1e-6
+
+
+def test_steady_state_web_shift_matches_static_theory(lockstep_rig) -> None:
+    """Command a stroke over the link; the web at the guide roller settles at
+    K_c L theta_r(d) -- the static steering factor times the roller shift."""
+    _rig, link = lockstep_rig
+    clock = LockstepClock(link)
+    d = 0.5 * INCH
+    link.send("ActuatorCommand", ActuatorCommand(d, enable=True, mode=ActuatorMode.POSITION))
+    for _ in range(60):  # 6 s in 100 ms steps, re-sending the command (watchdog)
+        link.send("ActuatorCommand", ActuatorCommand(d, enable=True, mode=ActuatorMode.POSITION))
+        clock.step(100_000)
+    stroke = _um(link, "SliderFeedback", "Stroke")
+    assert stroke == pytest.approx(d, abs=1.5e-6)
+    span = PROFILE.entering_span()
+    expected = static.curvature_factor(span.KL) * span.length * GUIDE.roller_angle(d)
+    assert _um(link, "EdgeSensor2", "Position") == pytest.approx(expected, abs=1.5e-6)
+    assert clock.sim_time == pytest.approx(6.0)
+
+
+def test_open_loop_plant_matches_second_order_theory(lockstep_rig) -> None:
+    """Oscillate the test guide (ExciterCommand, omega T1 locked to speed), record the
+    slider and the web at the roller over the link, compare Y_L/Z with Eq. 4.4.4: 1 %."""
+    _rig, link = lockstep_rig
+    clock = LockstepClock(link)
+    wT1, amp = 1.0, 0.05 * INCH
+    link.send("ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION))
+    link.send(
+        "ExciterCommand",
+        ExciterCommand(amp, omega_t1=wT1, enable=True, target=ExciterTarget.STEERING_GUIDE),
+    )
+    span = PROFILE.entering_span()
+    w = wT1 / span.T1
+    step_us = 2000
+    for _ in range(1500):  # settle 3 s
+        link.send("ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION))
+        clock.step(step_us)
+    n = round(2 * (2 * math.pi / w) / (step_us * 1e-6))
+    t, z, y = [], [], []
+    for _ in range(n):
+        link.send("ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION))
+        t.append(clock.step(step_us) * 1e-6)
+        z.append(GUIDE.lateral_displacement(_um(link, "SliderFeedback", "Stroke")))
+        y.append(_um(link, "EdgeSensor2", "Position"))
+    t_arr = np.array(t)
+    basis = np.exp(-1j * w * t_arr)
+    ratio = np.sum(np.array(y) * basis) / np.sum(np.array(z) * basis)
+    ref = complex(dynamics.steering_guide(span.KL, span.T1, span.length / GUIDE.L1)(1j * w))
+    assert abs(ratio) == pytest.approx(abs(ref), rel=0.01)
+    assert math.degrees(np.angle(ratio / ref)) == pytest.approx(0.0, abs=1.5)
+
+
+def test_two_socketcand_clients_both_receive_every_frame(realtime_socketcand) -> None:
+    cfg = realtime_socketcand.link_config()
+    kind = cfg.pop("kind")
+    with open_link(kind, **cfg) as a, open_link(kind, **cfg) as b:
+        time.sleep(0.3)
+        seen_a: list[tuple[str, int]] = []
+        seen_b: list[tuple[str, int]] = []
+        end = time.monotonic() + 0.5
+        while time.monotonic() < end:
+            for link, seen in ((a, seen_a), (b, seen_b)):
+                while (m := link.recv(timeout=0)) is not None:
+                    if m.name == "EdgeSensor1":
+                        seen.append((m.name, int(m.signals["Counter"])))
+            time.sleep(0.005)
+        assert len(seen_a) > 300
+        # same sequence of rolling counters, no frame missing on either client
+        k = min(len(seen_a), len(seen_b)) - 20
+        sa, sb = [c for _, c in seen_a], [c for _, c in seen_b]
+        offset = next(
+            i for i in range(20) if sa[i : i + 30] == sb[:30] or sb[i : i + 30] == sa[:30]
+        )
+        assert offset >= 0
+        diffs_a = [(y - x) % 16 for x, y in zip(sa, sa[1:], strict=False)]
+        diffs_b = [(y - x) % 16 for x, y in zip(sb, sb[1:], strict=False)]
+        assert set(diffs_a[:k]) == {1} and set(diffs_b[:k]) == {1}
+        # and a client's command reaches the other client (bus semantics)
+        a.send("ActuatorCommand", ActuatorCommand(1e-4, enable=False))
+        assert b.wait_for("ActuatorCommand", 2.0) is not None
+
+
+def _final_stats(rig: VirtualRig) -> dict:
+    rig.stop()
+    lines = [ln for ln in rig.stderr_text().splitlines() if ln.startswith("{")]
+    return json.loads(lines[-1])
+
+
+def test_malformed_socketcand_input_is_counted_and_refused() -> None:
+    rig = VirtualRig("socketcand", clock="realtime", extra_args=["--no-noise"])
+    rig.start()
+    try:
+        host, port = rig.info["host"], rig.info["port"]
+        with socket.create_connection((host, port), timeout=2) as s:
+            assert s.recv(64) == b"< hi >"
+            s.sendall(b"< open nosuchbus >")
+            assert b"error" in s.recv(64)
+            s.sendall(b"< open rig >")
+            assert s.recv(64) == b"< ok >"
+            s.sendall(b"< send 100 2 01 >")  # before rawmode
+            s.recv(64)
+            s.sendall(b"< rawmode >")
+            time.sleep(0.1)
+            for bad in (
+                b"< send 12G 1 00 >",
+                b"< send 100 3 01 02 >",
+                b"< bogus >",
+                b"garbage-without-brackets",
+                b"< send 7EE 1 00 >",
+                b"< send 080 1 00 >",
+            ):
+                s.sendall(bad)
+                time.sleep(0.02)
+        cfg = rig.link_config()
+        with open_link(cfg.pop("kind"), **cfg) as link:  # the sim is still serving
+            assert link.wait_for("EdgeSensor3", 2.0)
+        stats = _final_stats(rig)
+    finally:
+        rig.stop()
+    transport = stats["transport_rejected"]
+    for reason in (
+        "bad_channel",
+        "send_before_rawmode",
+        "bad_hex",
+        "bad_length",
+        "unknown_command",
+        "garbage",
+    ):
+        assert transport.get(reason, 0) >= 1, (reason, transport)
+    node = stats["stats"]["rejected"]
+    assert node.get("unknown_id", 0) >= 1  # 0x7EE is not in rig.dbc
+    assert node.get("bad_dlc", 0) >= 1  # SimControl with 1 byte
+
+
+def test_malformed_slcan_and_serial_input_is_counted_and_refused() -> None:
+    for link_kind, payloads in [
+        (
+            "slcan",
+            [
+                b"O\r",
+                b"t12\r",
+                b"tXYZ1AA\r",
+                b"t1009" + b"00" * 9 + b"\r",
+                b"Q\r",
+                b"t7EE100\r",
+                b"t0801AA\r",
+            ],
+        ),
+        ("serial", [b"\x05\x01\x02\x03\x00", b"\xff" * 40 + b"\x00", os.urandom(200) + b"\x00"]),
+    ]:
+        rig = VirtualRig(link_kind, clock="realtime", extra_args=["--no-noise"])
+        rig.start()
+        try:
+            with serial.serial_for_url(rig.info["tty"], timeout=0.1) as port:
+                for p in payloads:
+                    port.write(p)
+                    time.sleep(0.02)
+                port.read(4096)
+            cfg = rig.link_config()
+            with open_link(cfg.pop("kind"), **cfg) as link:
+                assert link.wait_for("EdgeSensor1", 2.0)
+            stats = _final_stats(rig)
+        finally:
+            rig.stop()
+        total = sum(stats["transport_rejected"].values()) + sum(stats["stats"]["rejected"].values())
+        assert total >= len(payloads) - 1, (link_kind, stats)
+
+
+def test_non_loopback_bind_is_refused() -> None:
+    rig = VirtualRig("socketcand", extra_args=["--host", "0.0.0.0"])
+    with pytest.raises(Exception, match="loopback"):
+        rig.start()
+    rig.stop()
