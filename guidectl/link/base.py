@@ -1,0 +1,486 @@
+"""The base class of every rig link, modelled on python-can's ``can/bus.py``.
+
+A :class:`RigLink` is "the rig" as the controller sees it. Its transport (a python-can
+bus, a serial port) runs a receive thread that hands every frame to
+:meth:`RigLink._on_frame`; that one method decodes it with the codec, counts it, keeps
+the latest value of each message (with its ``time.monotonic()`` receive time) and queues
+it for :meth:`RigLink.recv`. So decoding, filtering and book-keeping happen once, in
+the base class, whatever the transport.
+
+Sending never blocks the caller: :meth:`RigLink.send` encodes (strictly, raising
+:class:`~guidectl.errors.ProtocolError` on a bad value at once) and puts the frame on a
+bounded transmit queue that a transmit thread drains through the transport's
+``_send_internal``. If the queue is full (the link is not draining) the frame is
+refused, counted in :attr:`LinkStats.tx_dropped` and ``send`` returns ``False``.
+
+:meth:`RigLink.recv` follows python-can: it returns ``None`` when ``timeout`` expires.
+:meth:`RigLink.wait_for` is the raising variant (:class:`~guidectl.errors.LinkTimeoutError`).
+Both raise :class:`~guidectl.errors.LinkError` once the link is shut down or its receive
+side has failed.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+import math
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType, TracebackType
+from typing import Any, ClassVar, NamedTuple, Self
+
+from guidectl.errors import ConfigError, LinkError, LinkTimeoutError, ProtocolError
+from guidectl.protocol.codec import COUNTER_SIGNAL, Codec, SignalValue, get_codec
+from guidectl.protocol.counters import CounterCheck
+
+log = logging.getLogger(__name__)
+
+BUS_REJECT_REASONS = ("error_frame", "remote_frame", "fd_frame")
+"""Frames refused before decoding (CAN links); decoding adds the codec's reasons."""
+
+
+class Latest(NamedTuple):
+    """The latest value of one message: unpacks as ``signals, t_rx``."""
+
+    signals: Mapping[str, SignalValue]
+    t_rx: float
+    """``time.monotonic()`` when the frame was received."""
+
+    def age(self, now: float | None = None) -> float:
+        """Seconds since reception."""
+        return (time.monotonic() if now is None else now) - self.t_rx
+
+
+class Received(NamedTuple):
+    """One decoded message as :meth:`RigLink.recv` returns it."""
+
+    name: str
+    signals: Mapping[str, SignalValue]
+    t_rx: float
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """A snapshot of a link's counters (see :attr:`RigLink.stats`)."""
+
+    rx_frames: int = 0
+    """Frames handed up by the transport (accepted or not)."""
+    rx_messages: int = 0
+    """Frames decoded and accepted."""
+    rx_rejected: Mapping[str, int] = field(default_factory=dict)
+    """Frames refused by reason: :data:`BUS_REJECT_REASONS` and the codec's
+    :data:`~guidectl.protocol.codec.DECODE_REASONS`."""
+    framing_rejected: Mapping[str, int] = field(default_factory=dict)
+    """Serial links: inputs refused by the frame decoder, by reason
+    (:data:`~guidectl.protocol.framing.REJECT_REASONS`)."""
+    seq_lost: int = 0
+    """Serial links: frames lost according to the framing's ``seq``."""
+    rx_overflow: int = 0
+    """Messages dropped (oldest first) from the :meth:`RigLink.recv` buffer because it
+    was full; :meth:`RigLink.latest` is not affected."""
+    counter_lost: Mapping[str, int] = field(default_factory=dict)
+    """Per message: frames lost according to its rolling counter (a lower bound)."""
+    counter_repeats: Mapping[str, int] = field(default_factory=dict)
+    """Per message: frames whose counter repeated the previous one."""
+    rx_errors: int = 0
+    """Errors raised by the transport while receiving."""
+    tx_messages: int = 0
+    """Frames the transport accepted."""
+    tx_dropped: int = 0
+    """Frames refused by :meth:`RigLink.send` because the transmit queue was full."""
+    tx_errors: int = 0
+    """Frames the transport failed to send."""
+    link_error: str | None = None
+    """Why the receive side stopped, if it did."""
+
+    @property
+    def rx_rejected_total(self) -> int:
+        return sum(self.rx_rejected.values()) + sum(self.framing_rejected.values())
+
+
+def _check_positive_int(name: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name} must be a positive int, got {value!r}")
+    return value
+
+
+def _check_timeout(name: str, value: Any, allow_none: bool = False) -> float | None:
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+        raise ConfigError(f"{name} must be a number >= 0, got {value!r}")
+    if not math.isfinite(value):
+        raise ConfigError(f"{name} must be finite, got {value!r}")
+    return float(value)
+
+
+class RigLink(abc.ABC):
+    """Base class of the links to a rig (CAN, serial, virtual).
+
+    Parameters (keyword-only, common to every kind)
+    ----------------------------------------------
+    codec:
+        The :class:`~guidectl.protocol.codec.Codec`; the packaged rig.dbc by default.
+    rx_buffer_size:
+        Decoded messages kept for :meth:`recv` (oldest dropped first when full).
+    tx_queue_size:
+        Frames waiting for the transport before :meth:`send` refuses more.
+    max_rx_errors:
+        Consecutive transport errors (no good frame in between) after which the receive
+        side is declared failed.
+    drain_timeout:
+        Seconds :meth:`shutdown` waits for queued frames to go out.
+    """
+
+    kind: ClassVar[str] = "abstract"
+
+    def __init__(
+        self,
+        *,
+        codec: Codec | None = None,
+        rx_buffer_size: int = 4096,
+        tx_queue_size: int = 256,
+        max_rx_errors: int = 5,
+        drain_timeout: float = 0.5,
+    ) -> None:
+        self.codec = codec if codec is not None else get_codec()
+        self._rx_buffer_size = _check_positive_int("rx_buffer_size", rx_buffer_size)
+        self._tx_queue_size = _check_positive_int("tx_queue_size", tx_queue_size)
+        self._max_rx_errors = _check_positive_int("max_rx_errors", max_rx_errors)
+        self._drain_timeout = _check_timeout("drain_timeout", drain_timeout)
+
+        self._cond = threading.Condition(threading.Lock())
+        self._rxq: deque[Received] = deque()
+        self._latest: dict[str, Latest] = {}
+        self._counters = {
+            info.name: CounterCheck(info.counter_modulo)
+            for info in self.codec.messages
+            if info.counter_modulo
+        }
+        self._rx_frames = 0
+        self._rx_messages = 0
+        self._rx_rejected: Counter[str] = Counter()
+        self._rx_overflow = 0
+        self._rx_errors = 0
+        self._rx_errors_in_row = 0
+        self._link_error: BaseException | None = None
+
+        self._txq: deque[tuple[int, bytes]] = deque()
+        self._tx_cond = threading.Condition(threading.Lock())
+        self._tx_busy = False
+        self._tx_failing = False
+        self._tx_stop = False
+        self._tx_messages = 0
+        self._tx_dropped = 0
+        self._tx_errors = 0
+        self._tx_thread: threading.Thread | None = None
+
+        self._closed = False
+        self._shutdown_lock = threading.Lock()
+
+    # -- for subclasses ------------------------------------------------------------
+    def _start(self) -> None:
+        """Start the transmit thread; subclasses call it once their transport is open."""
+        self._tx_thread = threading.Thread(
+            target=self._tx_loop, name=f"guidectl-{self.kind}-tx", daemon=True
+        )
+        self._tx_thread.start()
+
+    @abc.abstractmethod
+    def _send_internal(self, arbitration_id: int, data: bytes) -> None:
+        """Put one frame on the transport (transmit thread only; may block, bounded)."""
+
+    @abc.abstractmethod
+    def _shutdown_internal(self) -> None:
+        """Stop the receive side and close the transport (called once)."""
+
+    def _extra_stats(self) -> dict[str, Any]:
+        """Transport-specific fields of :class:`LinkStats`."""
+        return {}
+
+    def _on_frame(
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        t_rx: float,
+        *,
+        is_extended_id: bool = False,
+        is_remote_frame: bool = False,
+        is_error_frame: bool = False,
+        is_fd: bool = False,
+    ) -> None:
+        """Hand up one received frame (receive thread). Never raises on bad frames."""
+        reason: str | None = None
+        name = ""
+        signals: dict[str, SignalValue] = {}
+        if is_error_frame:
+            reason = "error_frame"
+        elif is_remote_frame:
+            reason = "remote_frame"
+        elif is_fd:
+            reason = "fd_frame"
+        else:
+            try:
+                name, signals = self.codec.decode(
+                    arbitration_id, data, is_extended_id=is_extended_id
+                )
+            except ProtocolError as exc:
+                reason = exc.reason
+        with self._cond:
+            self._rx_frames += 1
+            self._rx_errors_in_row = 0
+            if reason is not None:
+                self._rx_rejected[reason] += 1
+                return
+            self._rx_messages += 1
+            check = self._counters.get(name)
+            if check is not None:
+                check.check(int(signals[COUNTER_SIGNAL]))
+            frozen = MappingProxyType(signals)  # shared by latest() and recv(): read-only
+            self._latest[name] = Latest(frozen, t_rx)
+            if len(self._rxq) >= self._rx_buffer_size:
+                self._rxq.popleft()
+                self._rx_overflow += 1
+            self._rxq.append(Received(name, frozen, t_rx))
+            self._cond.notify_all()
+
+    def _on_rx_error(self, exc: BaseException) -> bool:
+        """Record a transport error (receive thread); ``True`` once the link has failed."""
+        with self._cond:
+            self._rx_errors += 1
+            self._rx_errors_in_row += 1
+            if self._link_error is None and self._rx_errors_in_row >= self._max_rx_errors:
+                self._link_error = exc
+                log.error("%s: receive side failed: %s", self, exc)
+                self._cond.notify_all()
+            return self._link_error is not None
+
+    def _fail(self, exc: BaseException) -> None:
+        """Declare the receive side failed at once (e.g. the port went away)."""
+        with self._cond:
+            self._rx_errors += 1
+            if self._link_error is None:
+                self._link_error = exc
+                log.error("%s: receive side failed: %s", self, exc)
+            self._cond.notify_all()
+
+    # -- receiving -----------------------------------------------------------------
+    def _raise_if_unusable(self) -> None:
+        # caller holds self._cond
+        if self._closed:
+            raise LinkError(f"{self} is shut down")
+        if self._link_error is not None:
+            raise LinkError(f"{self} failed: {self._link_error}") from self._link_error
+
+    def recv(self, timeout: float | None = None) -> Received | None:
+        """The next decoded message, oldest first; ``None`` if ``timeout`` s pass first.
+
+        ``timeout=None`` waits indefinitely. Raises :class:`LinkError` when the link is
+        shut down, or has failed and nothing is left in the buffer.
+        """
+        timeout = _check_timeout("timeout", timeout, allow_none=True)
+        return self._recv_internal(timeout)
+
+    def _recv_internal(self, timeout: float | None) -> Received | None:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while True:
+                if self._closed:
+                    self._raise_if_unusable()
+                if self._rxq:
+                    return self._rxq.popleft()
+                self._raise_if_unusable()
+                if deadline is None:
+                    self._cond.wait()
+                    continue
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return None
+                self._cond.wait(remaining)
+
+    def latest(self, name: str) -> Latest | None:
+        """``(signals, t_rx)`` of the last ``name`` received, or ``None`` if none yet."""
+        self.codec.info(name)  # unknown names raise ProtocolError("unknown_message")
+        with self._cond:
+            return self._latest.get(name)
+
+    def age(self, name: str, now: float | None = None) -> float | None:
+        """Seconds since the last ``name`` arrived, or ``None`` if none yet."""
+        latest = self.latest(name)
+        return None if latest is None else latest.age(now)
+
+    def wait_for(
+        self,
+        name: str,
+        timeout: float,
+        predicate: Callable[[Mapping[str, SignalValue]], bool] | None = None,
+        *,
+        since: float | None = None,
+    ) -> Latest:
+        """Wait for a ``name`` received at or after ``since`` (default: now) that
+        satisfies ``predicate``; raise :class:`LinkTimeoutError` after ``timeout`` s.
+
+        Only the latest value is looked at each time a frame arrives, so with frames
+        arriving faster than the waiter wakes an intermediate value can be skipped;
+        use :meth:`recv` to see every message. Does not consume the :meth:`recv` buffer.
+        """
+        self.codec.info(name)
+        wait = _check_timeout("timeout", timeout) or 0.0
+        now = time.monotonic()
+        since = now if since is None else since
+        deadline = now + wait
+        with self._cond:
+            while True:
+                if self._closed:
+                    self._raise_if_unusable()
+                latest = self._latest.get(name)
+                if (
+                    latest is not None
+                    and latest.t_rx >= since
+                    and (predicate is None or predicate(latest.signals))
+                ):
+                    return latest
+                self._raise_if_unusable()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise LinkTimeoutError(f"{self}: no matching {name} within {timeout} s")
+                self._cond.wait(remaining)
+
+    # -- sending -------------------------------------------------------------------
+    def send(self, name: str, signals: Mapping[str, Any] | Any) -> bool:
+        """Encode and queue one message; ``False`` if the transmit queue is full.
+
+        ``signals`` is a mapping in DBC units or a typed message from
+        :mod:`guidectl.protocol.messages` (anything with ``to_signals()``). Raises
+        :class:`ProtocolError` for a bad value (nothing is sent) and :class:`LinkError`
+        if the link is shut down or has failed. Never blocks on the transport.
+        """
+        if hasattr(signals, "to_signals"):
+            signals = signals.to_signals()
+        arbitration_id, data = self.codec.encode(name, signals)
+        with self._cond:
+            self._raise_if_unusable()
+        with self._tx_cond:
+            if self._tx_stop:
+                raise LinkError(f"{self} is shut down")
+            if len(self._txq) >= self._tx_queue_size:
+                self._tx_dropped += 1
+                return False
+            self._txq.append((arbitration_id, data))
+            self._tx_cond.notify_all()
+        return True
+
+    def flush(self, timeout: float = 1.0) -> bool:
+        """Wait until every queued frame has been handed to the transport."""
+        deadline = time.monotonic() + (_check_timeout("timeout", timeout) or 0.0)
+        with self._tx_cond:
+            while self._txq or self._tx_busy:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0 or self._tx_thread is None or not self._tx_thread.is_alive():
+                    return False
+                self._tx_cond.wait(remaining)
+        return True
+
+    def _tx_loop(self) -> None:
+        while True:
+            with self._tx_cond:
+                while not self._txq and not self._tx_stop:
+                    self._tx_cond.wait()
+                if not self._txq:  # stopping and drained
+                    self._tx_cond.notify_all()
+                    return
+                arbitration_id, data = self._txq.popleft()
+                self._tx_busy = True
+            try:
+                self._send_internal(arbitration_id, data)
+            except Exception as exc:  # the transport's own error types vary
+                ok = False
+                # the first failure of a run at WARNING, the rest at DEBUG (no flood)
+                level = logging.DEBUG if self._tx_failing else logging.WARNING
+                log.log(level, "%s: send of 0x%X failed: %s", self, arbitration_id, exc)
+            else:
+                ok = True
+            with self._tx_cond:
+                self._tx_busy = False
+                self._tx_failing = not ok
+                if ok:
+                    self._tx_messages += 1
+                else:
+                    self._tx_errors += 1
+                self._tx_cond.notify_all()
+
+    # -- state ---------------------------------------------------------------------
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def stats(self) -> LinkStats:
+        """A consistent snapshot of the counters."""
+        with self._cond:
+            rx: dict[str, Any] = {
+                "rx_frames": self._rx_frames,
+                "rx_messages": self._rx_messages,
+                "rx_rejected": dict(self._rx_rejected),
+                "rx_overflow": self._rx_overflow,
+                "counter_lost": {n: c.lost for n, c in self._counters.items() if c.lost},
+                "counter_repeats": {n: c.repeats for n, c in self._counters.items() if c.repeats},
+                "rx_errors": self._rx_errors,
+                "link_error": None if self._link_error is None else repr(self._link_error),
+            }
+        with self._tx_cond:
+            tx: dict[str, Any] = {
+                "tx_messages": self._tx_messages,
+                "tx_dropped": self._tx_dropped,
+                "tx_errors": self._tx_errors,
+            }
+        return LinkStats(**rx, **tx, **self._extra_stats())
+
+    def shutdown(self) -> None:
+        """Send what is queued (up to ``drain_timeout``), stop the threads, close the
+        transport. Safe to call more than once, and from any thread."""
+        with self._shutdown_lock:
+            if self._closed:
+                return
+            with self._tx_cond:
+                self._tx_stop = True
+                self._tx_cond.notify_all()
+            if self._tx_thread is not None:
+                self._tx_thread.join(self._drain_timeout)
+                if self._tx_thread.is_alive():
+                    with self._tx_cond:
+                        self._tx_dropped += len(self._txq)
+                        self._txq.clear()
+                    log.warning(
+                        "%s: transmit thread still busy after %s s", self, self._drain_timeout
+                    )
+            try:
+                self._shutdown_internal()
+            finally:
+                with self._cond:
+                    self._closed = True
+                    self._cond.notify_all()
+                if self._tx_thread is not None:
+                    self._tx_thread.join(1.0)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.shutdown()
+
+    def __repr__(self) -> str:
+        state = "closed" if self._closed else "open"
+        return f"<{type(self).__name__} {self.describe()} ({state})>"
+
+    def describe(self) -> str:
+        """A short human-readable description of the transport."""
+        return self.kind

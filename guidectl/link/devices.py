@@ -1,0 +1,74 @@
+"""The device contracts implemented on top of a :class:`~guidectl.link.base.RigLink`."""
+
+from __future__ import annotations
+
+from guidectl.errors import ConfigError
+from guidectl.link.base import RigLink
+from guidectl.link.contracts import Timed
+from guidectl.protocol.counters import CounterGen
+from guidectl.protocol.messages import (
+    EDGE_SENSOR_MESSAGES,
+    ActuatorCommand,
+    ActuatorMode,
+    EdgeReading,
+    SliderFeedback,
+    WebStateReading,
+)
+
+
+class LinkEdgeSensor:
+    """:class:`~guidectl.link.contracts.EdgeSensor` for head ``index`` (1: y0, 2: yL, 3: y2)."""
+
+    def __init__(self, link: RigLink, index: int) -> None:
+        if index not in (1, 2, 3):
+            raise ConfigError(f"edge sensor index must be 1, 2 or 3, got {index!r}")
+        self.link = link
+        self.message = EDGE_SENSOR_MESSAGES[index - 1]
+
+    def read(self) -> Timed[EdgeReading] | None:
+        latest = self.link.latest(self.message)
+        if latest is None:
+            return None
+        return Timed(EdgeReading.from_signals(latest.signals), latest.t_rx)
+
+
+class LinkActuator:
+    """:class:`~guidectl.link.contracts.Actuator` over ActuatorCommand / SliderFeedback;
+    keeps the command's rolling counter."""
+
+    def __init__(self, link: RigLink) -> None:
+        self.link = link
+        modulo = link.codec.info("ActuatorCommand").counter_modulo or 16
+        self._counter = CounterGen(modulo)
+
+    def command(
+        self,
+        stroke_m: float,
+        velocity_m_s: float = 0.0,
+        *,
+        mode: ActuatorMode = ActuatorMode.POSITION,
+        enable: bool = True,
+    ) -> bool:
+        cmd = ActuatorCommand(
+            stroke_m, velocity_m_s, enable, ActuatorMode(mode), next(self._counter)
+        )
+        return self.link.send("ActuatorCommand", cmd)
+
+    def feedback(self) -> Timed[SliderFeedback] | None:
+        latest = self.link.latest("SliderFeedback")
+        if latest is None:
+            return None
+        return Timed(SliderFeedback.from_signals(latest.signals), latest.t_rx)
+
+
+class LinkWebState:
+    """:class:`~guidectl.link.contracts.WebState` over the WebState message."""
+
+    def __init__(self, link: RigLink) -> None:
+        self.link = link
+
+    def read(self) -> Timed[WebStateReading] | None:
+        latest = self.link.latest("WebState")
+        if latest is None:
+            return None
+        return Timed(WebStateReading.from_signals(latest.signals), latest.t_rx)

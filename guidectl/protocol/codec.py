@@ -1,0 +1,333 @@
+"""Encode and decode the rig's messages, through cantools and ``rig.dbc`` only.
+
+The DBC next to this module is the single definition of every message; this module
+adds nothing to it but checks. It is direction-agnostic: the controller encodes
+commands and decodes sensor frames, the virtual rig (``firmware_sim``) does the
+opposite with the very same :class:`Codec`.
+
+Encoding always goes through cantools with ``strict=True`` (every signal of the message
+given, none unknown, each within its DBC range). Decoding goes through cantools too and
+then checks what cantools does not (``cantools`` decodes out-of-range raw values and
+accepts longer payloads silently). Every failure raises
+:class:`~guidectl.errors.ProtocolError` whose ``reason`` is one of :data:`ENCODE_REASONS`
+or :data:`DECODE_REASONS`.
+
+Decoded values are in the DBC's units (µm, µm/s, mm/s, N, ms, µs); value-table signals
+come back as the plain ``str`` of their choice name. :mod:`guidectl.protocol.messages`
+turns them into typed, SI-unit dataclasses.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from typing import Any
+
+import cantools
+from cantools.database import Database, Message
+from cantools.database.errors import DecodeError, EncodeError
+from cantools.database.namedsignalvalue import NamedSignalValue
+
+from guidectl.errors import ConfigError, ProtocolError
+
+SignalValue = int | float | str
+"""A signal value as given to :meth:`Codec.encode` or returned by :meth:`Codec.decode`."""
+
+DECODE_REASONS = ("unknown_id", "bad_dlc", "undecodable", "bad_enum", "out_of_range")
+"""``ProtocolError.reason`` tags raised by :meth:`Codec.decode`."""
+
+ENCODE_REASONS = (
+    "unknown_message",
+    "unknown_signal",
+    "missing_signal",
+    "bad_type",
+    "bad_enum",
+    "out_of_range",
+)
+"""``ProtocolError.reason`` tags raised by :meth:`Codec.encode`."""
+
+COUNTER_SIGNAL = "Counter"
+"""Name of the rolling-counter signal; every message in rig.dbc has one."""
+
+MAX_STANDARD_ID = 0x7FF
+
+
+def default_dbc_path() -> str:
+    """Path of the packaged ``rig.dbc``."""
+    return str(resources.files("guidectl.protocol").joinpath("rig.dbc"))
+
+
+@dataclass(frozen=True)
+class SignalInfo:
+    """One signal of a message, as rig.dbc defines it."""
+
+    name: str
+    unit: str
+    minimum: float | None
+    maximum: float | None
+    scale: float
+    offset: float
+    length: int
+    is_signed: bool
+    choices: Mapping[int, str] | None
+    is_multiplexer: bool
+    multiplexer_ids: tuple[int, ...] | None
+    comment: str | None
+
+
+@dataclass(frozen=True)
+class MessageInfo:
+    """One message of rig.dbc: identity, timing, direction and signals."""
+
+    name: str
+    frame_id: int
+    length: int
+    cycle_time_s: float | None
+    """``GenMsgCycleTime`` in seconds, ``None`` for a pure event message."""
+    send_type: str | None
+    senders: tuple[str, ...]
+    receivers: tuple[str, ...]
+    signals: tuple[SignalInfo, ...]
+    counter_modulo: int | None
+    """``2**bits`` of the ``Counter`` signal, or ``None`` if the message has none."""
+    comment: str | None
+
+    def signal(self, name: str) -> SignalInfo:
+        for sig in self.signals:
+            if sig.name == name:
+                return sig
+        raise KeyError(name)
+
+
+def _message_info(msg: Message) -> MessageInfo:
+    signals = tuple(
+        SignalInfo(
+            name=s.name,
+            unit=s.unit or "",
+            minimum=s.minimum,
+            maximum=s.maximum,
+            scale=s.scale,
+            offset=s.offset,
+            length=s.length,
+            is_signed=s.is_signed,
+            choices={int(k): str(v) for k, v in s.choices.items()} if s.choices else None,
+            is_multiplexer=s.is_multiplexer,
+            multiplexer_ids=tuple(s.multiplexer_ids) if s.multiplexer_ids else None,
+            comment=s.comment,
+        )
+        for s in msg.signals
+    )
+    counter = next((s for s in signals if s.name == COUNTER_SIGNAL), None)
+    receivers = sorted({r for s in msg.signals for r in s.receivers})
+    return MessageInfo(
+        name=msg.name,
+        frame_id=msg.frame_id,
+        length=msg.length,
+        cycle_time_s=msg.cycle_time / 1000.0 if msg.cycle_time else None,
+        send_type=msg.send_type,
+        senders=tuple(msg.senders),
+        receivers=tuple(receivers),
+        signals=signals,
+        counter_modulo=2**counter.length if counter is not None else None,
+        comment=msg.comment,
+    )
+
+
+class _Entry:
+    """Per-message data prepared once at load (the hot paths use only this)."""
+
+    __slots__ = ("message", "info", "signals", "choice_names", "limits")
+
+    def __init__(self, message: Message) -> None:
+        self.message = message
+        self.info = _message_info(message)
+        self.signals = {s.name: s for s in message.signals}
+        self.choice_names = {
+            s.name: frozenset(str(v) for v in s.choices.values())
+            for s in message.signals
+            if s.choices
+        }
+        # Range check on decode: tolerance as cantools' own encode check.
+        self.limits = {
+            s.name: (
+                -math.inf if s.minimum is None else s.minimum - abs(s.scale) * 1e-6,
+                math.inf if s.maximum is None else s.maximum + abs(s.scale) * 1e-6,
+            )
+            for s in message.signals
+        }
+
+
+class Codec:
+    """The rig protocol: ``rig.dbc`` loaded once, encode/decode with checks.
+
+    Parameters
+    ----------
+    dbc:
+        Path of a DBC file; the packaged ``rig.dbc`` if omitted.
+    """
+
+    def __init__(self, dbc: str | os.PathLike[str] | None = None) -> None:
+        path = os.fspath(dbc) if dbc is not None else default_dbc_path()
+        try:
+            db = cantools.database.load_file(path, strict=True)
+        except (OSError, cantools.database.UnsupportedDatabaseFormatError) as exc:
+            raise ConfigError(f"cannot load DBC {path!r}: {exc}") from exc
+        if not isinstance(db, Database):
+            raise ConfigError(f"{path!r} is not a CAN database")
+        self._db = db
+        self.path = path
+        self._by_name: dict[str, _Entry] = {}
+        self._by_id: dict[int, _Entry] = {}
+        for msg in self._db.messages:
+            if msg.is_extended_frame or msg.frame_id > MAX_STANDARD_ID:
+                raise ConfigError(f"{path}: message {msg.name} does not have a standard 11-bit ID")
+            entry = _Entry(msg)
+            self._by_name[msg.name] = entry
+            self._by_id[msg.frame_id] = entry
+
+    # -- introspection -------------------------------------------------------------
+    @property
+    def database(self) -> Database:
+        """The underlying cantools database (read-only use, please)."""
+        return self._db
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Message names in frame-ID order."""
+        return tuple(e.info.name for _, e in sorted(self._by_id.items()))
+
+    @property
+    def messages(self) -> tuple[MessageInfo, ...]:
+        """Every message, in frame-ID order."""
+        return tuple(e.info for _, e in sorted(self._by_id.items()))
+
+    def info(self, name_or_id: str | int) -> MessageInfo:
+        """The :class:`MessageInfo` of a message given by name or frame ID."""
+        table: Mapping[Any, _Entry] = self._by_id if isinstance(name_or_id, int) else self._by_name
+        try:
+            return table[name_or_id].info
+        except KeyError:
+            raise ProtocolError(
+                f"no message {name_or_id!r} in {self.path}", "unknown_message"
+            ) from None
+
+    def frame_id(self, name: str) -> int:
+        return self.info(name).frame_id
+
+    def name_of(self, frame_id: int) -> str:
+        return self.info(frame_id).name
+
+    # -- encode --------------------------------------------------------------------
+    def encode(self, name: str, signals: Mapping[str, Any]) -> tuple[int, bytes]:
+        """Encode ``signals`` (DBC units) as message ``name``.
+
+        Returns ``(arbitration_id, payload)``. Raises :class:`ProtocolError` with reason
+        ``unknown_message``, ``unknown_signal``, ``missing_signal``, ``bad_type``,
+        ``bad_enum`` or ``out_of_range``; nothing is encoded unless cantools' strict
+        check passes.
+        """
+        entry = self._by_name.get(name)
+        if entry is None:
+            raise ProtocolError(f"no message named {name!r}", "unknown_message")
+        values = dict(signals)
+        for key, value in values.items():
+            if key not in entry.signals:
+                raise ProtocolError(f"{name}: no signal named {key!r}", "unknown_signal")
+            if isinstance(value, NamedSignalValue):
+                continue
+            if isinstance(value, str):
+                if value not in entry.choice_names.get(key, ()):
+                    raise ProtocolError(f"{name}.{key}: {value!r} is not a choice", "bad_enum")
+            elif isinstance(value, int | float):
+                if not math.isfinite(value):
+                    raise ProtocolError(f"{name}.{key}: {value!r} is not finite", "out_of_range")
+            else:
+                raise ProtocolError(
+                    f"{name}.{key}: cannot encode a {type(value).__name__}", "bad_type"
+                )
+        try:
+            data = entry.message.encode(values, scaling=True, padding=False, strict=True)
+        except (EncodeError, ValueError, OverflowError, KeyError) as exc:
+            raise ProtocolError(f"{name}: {exc}", self._encode_reason(entry, values)) from exc
+        return entry.info.frame_id, data
+
+    @staticmethod
+    def _encode_reason(entry: _Entry, values: dict[str, Any]) -> str:
+        """Classify a cantools encode failure (error path only)."""
+        try:
+            used = entry.message.gather_signals(values)
+        except EncodeError:
+            return "missing_signal"
+        except (KeyError, ValueError):
+            return "bad_enum"
+        if set(values) - set(used):
+            return "unknown_signal"
+        return "out_of_range"
+
+    # -- decode --------------------------------------------------------------------
+    def decode(
+        self, arbitration_id: int, data: bytes | bytearray, *, is_extended_id: bool = False
+    ) -> tuple[str, dict[str, SignalValue]]:
+        """Decode one frame; returns ``(name, signals)`` in DBC units.
+
+        Raises :class:`ProtocolError` with reason ``unknown_id`` (not in rig.dbc, or an
+        extended ID), ``bad_dlc`` (payload length differs from the DBC's), ``undecodable``
+        (cantools cannot decode it, e.g. an undefined multiplexer value), ``bad_enum``
+        (raw value not in the signal's value table) or ``out_of_range`` (outside the
+        DBC's [min, max]).
+        """
+        entry = None if is_extended_id else self._by_id.get(arbitration_id)
+        if entry is None:
+            kind = "extended" if is_extended_id else "standard"
+            raise ProtocolError(
+                f"unknown {kind} frame ID 0x{arbitration_id:X}", "unknown_id"
+            )
+        info = entry.info
+        if len(data) != info.length:
+            raise ProtocolError(
+                f"{info.name}: {len(data)} data bytes, DBC says {info.length}", "bad_dlc"
+            )
+        try:
+            decoded = entry.message.decode(
+                bytes(data), decode_choices=True, scaling=True, allow_truncated=False
+            )
+        except (DecodeError, ValueError) as exc:
+            raise ProtocolError(f"{info.name}: {exc}", "undecodable") from exc
+        out: dict[str, SignalValue] = {}
+        for key, value in decoded.items():  # type: ignore[union-attr]
+            if key in entry.choice_names:
+                if not isinstance(value, NamedSignalValue):
+                    raise ProtocolError(
+                        f"{info.name}.{key}: raw {value!r} is not in the value table", "bad_enum"
+                    )
+                out[key] = value.name
+                continue
+            low, high = entry.limits[key]
+            if not low <= value <= high:  # type: ignore[operator]
+                raise ProtocolError(
+                    f"{info.name}.{key}: {value!r} outside "
+                    f"[{entry.signals[key].minimum}, {entry.signals[key].maximum}]",
+                    "out_of_range",
+                )
+            out[key] = value  # type: ignore[assignment]
+        return info.name, out
+
+
+@cache
+def get_codec() -> Codec:
+    """The process-wide codec of the packaged ``rig.dbc`` (loaded on first use)."""
+    return Codec()
+
+
+def encode(name: str, signals: Mapping[str, Any]) -> tuple[int, bytes]:
+    """:meth:`Codec.encode` with the packaged ``rig.dbc``."""
+    return get_codec().encode(name, signals)
+
+
+def decode(arbitration_id: int, data: bytes | bytearray) -> tuple[str, dict[str, SignalValue]]:
+    """:meth:`Codec.decode` with the packaged ``rig.dbc``."""
+    return get_codec().decode(arbitration_id, data)
