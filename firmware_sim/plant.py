@@ -15,8 +15,8 @@ What is simulated, in the order the web meets it:
   (Ch. III first order, Ch. IV second order with shear, or the numeric beam model);
 * **exiting span** -- from the guide roller to the next roller, sensed at ``x_2``
   (Eq. 3.4.4 / 4.6.10, or the numeric beam model);
-* **sensing heads** at the input span (``y0``), at the guide roller (``y_L``) and in
-  the exiting span (``y_2``): a proportional band (saturating), noise.
+* **sensing heads** at the input span (``y0``), at the guide roller (``y_L``) and on
+  both edges of the exiting span (``y_2``): a proportional band (saturating), noise.
 
 Physics comes from :mod:`guidectl.web` (transfer functions, numeric beam) and
 :mod:`guidectl.kinematics`; this module only connects the blocks and integrates
@@ -63,7 +63,7 @@ class PlantOutputs:
     """Everything the rig reports (and the true values, for tests and sweeps)."""
 
     time: float
-    sensors: tuple[SensorReading, SensorReading, SensorReading]
+    sensors: tuple[SensorReading, SensorReading, SensorReading, SensorReading]
     stroke: float
     slider_status: SliderStatus
     speed: float
@@ -307,7 +307,7 @@ class Plant:
 
     def inject(self, fault: str, channel: int = 0, active: bool = True) -> None:
         """Start (or clear) a plant-level fault: ``slider_stall``, ``actuator_saturation``,
-        ``sensor_stuck`` (channel 1-3), ``sensor_fault`` (channel 1-3)."""
+        ``sensor_stuck`` (channel 1-4), ``sensor_fault`` (channel 1-4)."""
         f = self.faults
         if fault == "slider_stall":
             f.slider_stall = active
@@ -421,8 +421,9 @@ class Plant:
         self.time = t
 
     # -- outputs ----------------------------------------------------------------------------
-    def _true_positions(self) -> tuple[float, float, float]:
-        return (self.y0, self.yL, self.y2)
+    def _true_positions(self) -> tuple[float, float, float, float]:
+        # heads: input span, guide roller, exiting span edge 1, exiting span edge 2
+        return (self.y0, self.yL, self.y2, self.y2)
 
     def outputs(self) -> PlantOutputs:
         """Sensor readings (noisy, saturating) plus the true values."""
@@ -455,7 +456,7 @@ class Plant:
             sstat = SliderStatus.OK
         return PlantOutputs(
             time=self.time,
-            sensors=(readings[0], readings[1], readings[2]),
+            sensors=(readings[0], readings[1], readings[2], readings[3]),
             stroke=self.stroke,
             slider_status=sstat,
             speed=self.speed,

@@ -42,6 +42,10 @@ BUS_REJECT_REASONS = ("error_frame", "remote_frame", "fd_frame")
 """Frames refused before decoding (CAN links); decoding adds the codec's reasons."""
 
 
+FrameTap = Callable[[int, bytes, float, bool], None]
+"""``tap(arbitration_id, data, timestamp, is_rx)``, see :meth:`RigLink.add_frame_tap`."""
+
+
 class Latest(NamedTuple):
     """The latest value of one message: unpacks as ``signals, t_rx``."""
 
@@ -180,6 +184,24 @@ class RigLink(abc.ABC):
 
         self._closed = False
         self._shutdown_lock = threading.Lock()
+        self._taps: tuple[FrameTap, ...] = ()
+
+    # -- frame taps (logging) ------------------------------------------------------
+    def add_frame_tap(self, tap: FrameTap) -> None:
+        """Call ``tap(arbitration_id, data, timestamp, is_rx)`` for every frame received
+        (before decoding, so rejected frames too) and every frame sent; ``timestamp`` is
+        ``time.time()``. For CAN logs; a tap must be quick and must not raise."""
+        self._taps = (*self._taps, tap)
+
+    def _tap(self, arbitration_id: int, data: bytes | bytearray, is_rx: bool) -> None:
+        if not self._taps:
+            return
+        now = time.time()
+        for tap in self._taps:
+            try:
+                tap(arbitration_id, bytes(data), now, is_rx)
+            except Exception:  # a logging tap must never take the link down
+                log.exception("frame tap failed")
 
     # -- for subclasses ------------------------------------------------------------
     def _start(self) -> None:
@@ -213,6 +235,7 @@ class RigLink(abc.ABC):
         is_fd: bool = False,
     ) -> None:
         """Hand up one received frame (receive thread). Never raises on bad frames."""
+        self._tap(arbitration_id, data, True)
         reason: str | None = None
         name = ""
         signals: dict[str, SignalValue] = {}
@@ -396,6 +419,7 @@ class RigLink(abc.ABC):
                 self._tx_busy = True
             try:
                 self._send_internal(arbitration_id, data)
+                self._tap(arbitration_id, data, False)
             except Exception as exc:  # the transport's own error types vary
                 ok = False
                 # the first failure of a run at WARNING, the rest at DEBUG (no flood)

@@ -25,8 +25,9 @@ UM = 1e-6
 MM = 1e-3
 """One millimetre in metres."""
 
-EDGE_SENSOR_MESSAGES = ("EdgeSensor1", "EdgeSensor2", "EdgeSensor3")
-"""Edge sensing heads: input span y0, guide roller yL, exiting span y2."""
+EDGE_SENSOR_MESSAGES = ("EdgeSensor1", "EdgeSensor2", "EdgeSensor3", "EdgeSensor4")
+"""Edge sensing heads: input span y0, guide roller yL, exiting span y2 (edge 1), exiting
+span y2 (edge 2, the opposite edge)."""
 
 
 class EdgeStatus(StrEnum):
@@ -366,6 +367,7 @@ MESSAGE_TYPES: dict[str, type[TypedMessage]] = {
     "EdgeSensor1": EdgeReading,
     "EdgeSensor2": EdgeReading,
     "EdgeSensor3": EdgeReading,
+    "EdgeSensor4": EdgeReading,
     "SliderFeedback": SliderFeedback,
     "WebState": WebStateReading,
     "ActuatorCommand": ActuatorCommand,

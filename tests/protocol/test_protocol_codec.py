@@ -24,6 +24,7 @@ SPEC = {
     "EdgeSensor1": (0x100, "RIG", 1),
     "EdgeSensor2": (0x101, "RIG", 1),
     "EdgeSensor3": (0x102, "RIG", 1),
+    "EdgeSensor4": (0x103, "RIG", 1),
     "SliderFeedback": (0x110, "RIG", 1),
     "WebState": (0x120, "RIG", 10),
     "CtrlHeartbeat": (0x700, "CTRL", 100),
