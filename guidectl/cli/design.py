@@ -1,0 +1,148 @@
+"""``guidectl design``: design the guide loop for a rig and compare it with Ziegler-Nichols."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from typing import Any
+
+from guidectl.cli.common import emit_json
+from guidectl.errors import ConfigError
+from guidectl.rig.profile import DEFAULT_PROFILE, load_profile
+from guidectl.units import parse_quantity
+
+__all__ = ["add_parser", "parse_speed"]
+
+
+def parse_speed(text: str) -> float:
+    """``"7.62"`` (m/s) or a quantity with a unit (``"1500 ft/min"``) -> m/s.
+
+    Raises
+    ------
+    ConfigError
+        ``speed: ...`` if it cannot be read.
+    """
+    t = str(text).strip()
+    try:
+        return float(t)
+    except ValueError:
+        pass
+    return parse_quantity(t, "speed", "speed")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``guidectl design``."""
+    p = sub.add_parser(
+        "design",
+        help="design the guide loop (PI-lead, gain-scheduled) and compare with ZN PID",
+        description="Linearise the rig's guide loop (servo, double slider, web at the guide "
+        "roller, exiting span to the sensing head, link delay), design a PI-with-lead "
+        "compensator for PM >= 45 deg and GM >= 6 dB on the discrete loop, schedule it on "
+        "web speed, and compare with the Ziegler-Nichols ultimate-gain PID.",
+    )
+    p.add_argument(
+        "--rig", default=None, help=f"rig profile name or TOML (default {DEFAULT_PROFILE})"
+    )
+    p.add_argument(
+        "--speed",
+        default=None,
+        help="web speed in m/s or with a unit, e.g. '1500 ft/min' (default machine.speed)",
+    )
+    p.add_argument(
+        "--loop-rate", type=float, default=None, help="loop rate, Hz (default loop.rate)"
+    )
+    p.add_argument(
+        "--delay-cycles", type=int, default=1, help="link delay in loop cycles (default 1)"
+    )
+    p.add_argument("--json", action="store_true", help="print the design as one JSON line")
+    p.add_argument("--plot", default=None, help="write loop Bode + Nyquist to this PNG")
+    p.set_defaults(func=_design)
+
+
+def _fmt(x: Any, spec: str = ".4g") -> str:
+    width = "".join(ch for ch in spec.split(".")[0] if ch.isdigit())
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return format("-" if x is None else str(x), f">{width}" if width else "")
+    return format(x, spec)
+
+
+def _um(x: float | None) -> float | None:
+    return None if x is None else x * 1e6
+
+
+def _design(args: argparse.Namespace) -> int:
+    from guidectl.design.result import design_for_profile
+
+    profile = load_profile(args.rig)
+    speed = None if args.speed is None else parse_speed(args.speed)
+    if args.delay_cycles < 0:
+        raise ConfigError(f"delay_cycles: must be an integer >= 0 (got {args.delay_cycles!r})")
+    design = design_for_profile(
+        profile, speed, loop_rate=args.loop_rate, delay_cycles=args.delay_cycles
+    )
+    if args.plot:
+        design.plot(args.plot)
+    d = design.to_dict()
+    if args.plot:
+        d["plot"] = str(args.plot)
+    if args.json:
+        emit_json(d)
+        return 0
+    _print_text(d)
+    if args.plot:
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _print_text(d: dict[str, Any]) -> None:
+    c = d["compensator"]
+    rule = d["rule"]
+    print(
+        f"{d['profile']}: V = {d['speed_m_per_s']:.4g} m/s, T1 = {d['T1']:.4g} s, "
+        f"KL = {d['KL']:.4g}, L/L1 = {d['L_over_L1']:.4g}, plant DC gain {d['dc_gain']:.4g}, "
+        f"{d['loop_rate_hz']:g} Hz loop, {d['delay_cycles']} cycle delay"
+    )
+    print(
+        f"rule: crossover <= {rule['crossover_cap_hz']:.3g} Hz ({rule['cap_reason']}), "
+        f"limited by {rule['crossover_limited_by']}; PM >= {rule['pm_target_deg']:g} deg, "
+        f"GM >= {rule['gm_target_db']:g} dB"
+    )
+    print(
+        f"design  PI-lead: Kp = {c['Kp']:.4g}, Ti = {c['Ti']:.4g} s (Ki = {c['Ki']:.4g}/s), "
+        f"lead {c['lead_phase_deg']:.0f} deg at {c['lead_frequency'] / (2 * math.pi):.3g} Hz, "
+        f"Tustin prewarp {c['prewarp_hz']:.3g} Hz"
+    )
+    zc = d["zn_pid"]["compensator"]
+    print(
+        f"baseline ZN PID: Ku = {d['zn_pid']['Ku']:.4g}, Pu = {d['zn_pid']['Pu_s'] * 1e3:.4g} ms "
+        f"-> Kp = {zc['Kp']:.4g}, Ti = {zc['Ti'] * 1e3:.4g} ms, Td = {zc['Td'] * 1e3:.4g} ms, "
+        f"N = {zc['N']:g}"
+    )
+    print(
+        f"{'':10s}{'PM deg':>9s}{'GM dB':>9s}{'fc Hz':>9s}{'Ms':>7s}"
+        f"{'OS %':>8s}{'ts s':>8s}{'dist pk um':>12s}{'dist IAE um.s':>15s}{'ts s':>8s}"
+    )
+    for label, r in (("design", d), ("zn-pid", d["zn_pid"])):
+        st, di = r["step"], r["disturbance"]
+        print(
+            f"{label:10s}{_fmt(r['phase_margin_deg'], '9.1f')}{_fmt(r['gain_margin_db'], '9.1f')}"
+            f"{_fmt(r['crossover_hz'], '9.3g')}{_fmt(r['peak_sensitivity'], '7.2f')}"
+            f"{_fmt(st['overshoot_pct'], '8.1f')}{_fmt(st['settling_time'], '8.3f')}"
+            f"{_fmt(_um(di['peak']), '12.2f')}{_fmt(_um(di['iae']), '15.3f')}"
+            f"{_fmt(di['settling_time'], '8.3f')}"
+            + ("" if r["stable"] else "  UNSTABLE closed loop")
+        )
+    s = d["schedule"]
+    rc = d["rate_check"]
+    print(
+        f"schedule: {len(s['speeds_m_per_s'])} speeds {s['speeds_m_per_s'][0]:.3g}.."
+        f"{s['speeds_m_per_s'][-1]:.3g} m/s, worst PM {s['worst_phase_margin_deg']:.1f} deg, "
+        f"worst GM {s['worst_gain_margin_db']:.1f} dB over {s['speeds_checked']} speeds "
+        f"({'pass' if s['passed'] else 'FAIL'})"
+    )
+    print(
+        f"rate check: 1 mm upstream step asks {rc['peak_stroke_rate_m_per_s'] * 1e3:.3g} mm/s "
+        f"of the servo's {rc['servo_max_rate_m_per_s'] * 1e3:.3g} mm/s "
+        f"({'ok' if rc['ok'] else 'OVER'}); a 1 mm guide-point step asks "
+        f"{rc['reference_step_peak_rate_m_per_s'] * 1e3:.3g} mm/s"
+    )

@@ -1,0 +1,226 @@
+"""``guidectl run``: the main job -- automatic guiding on a real or the virtual rig."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import datetime as dt
+import signal
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from guidectl.cli.common import emit_json
+from guidectl.design import design_for_profile
+from guidectl.errors import ConfigError
+from guidectl.link import open_link
+from guidectl.link.base import RigLink
+from guidectl.loop.clock import LockstepClock
+from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, GuideSource, LoopConfig, Mode
+from guidectl.loop.recorder import CycleLog, FrameRecorder
+from guidectl.loop.timing import RealtimeClock
+from guidectl.rig import DEFAULT_PROFILE, RigProfile, load_profile
+from guidectl.rig.virtual import VirtualRig
+
+__all__ = ["add_parser"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``guidectl run``."""
+    p = sub.add_parser(
+        "run",
+        help="run the guide loop (default: on the virtual rig, started as a subprocess)",
+        description="Automatic web guiding. With no --link the virtual rig (firmware-sim, "
+        "socketcand link, real time) is started as a subprocess with the profile's default "
+        "disturbance; with --link the loop drives a real rig.",
+    )
+    p.add_argument("--rig", default=DEFAULT_PROFILE, help="rig profile (name or TOML path)")
+    p.add_argument(
+        "--link",
+        choices=["can", "serial"],
+        help="a real rig: 'can' (python-can; give --interface/--channel/... or use can.rc) "
+        "or 'serial' (give --url)",
+    )
+    p.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
+    p.add_argument("--channel", help="python-can channel")
+    p.add_argument("--bitrate", type=int, help="CAN bitrate")
+    p.add_argument("--host", help="socketcand host (loopback for the virtual rig)")
+    p.add_argument("--port", type=int, help="socketcand port")
+    p.add_argument("--url", help="pyserial URL for --link serial (/dev/ttyUSB0, socket://...)")
+    p.add_argument(
+        "--virtual-link",
+        choices=["socketcand", "slcan", "serial"],
+        default="socketcand",
+        help="link to the virtual rig (default socketcand)",
+    )
+    p.add_argument("--lockstep", action="store_true", help="virtual rig in lockstep (fast)")
+    p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
+    p.add_argument("--controller", choices=["pi-lead", "zn-pid"], default="pi-lead")
+    p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
+    p.add_argument("--mode", choices=[m.value for m in Mode], default="auto")
+    p.add_argument("--source", choices=[s.value for s in GuideSource], default="edge1")
+    p.add_argument("--guide-point", type=float, default=0.0, help="guide point, um")
+    p.add_argument("--deadband", type=float, default=0.0, help="dead band, um")
+    p.add_argument("--jog-speed", type=float, default=0.0, help="manual jog speed, mm/s")
+    p.add_argument("--stale-action", choices=["hold", "centre"], default="hold")
+    p.add_argument("--rate", type=float, help="loop rate, Hz (default: the profile's)")
+    p.add_argument("--log-dir", default="guidectl-logs", help="where run logs go")
+    p.add_argument(
+        "--can-log", choices=["asc", "blf", "none"], default="asc", help="CAN traffic log format"
+    )
+    p.add_argument("--sched-fifo", type=int, help="try SCHED_FIFO at this priority")
+    p.add_argument("--cpu", type=int, help="pin the loop to this CPU")
+    p.add_argument("--json", action="store_true", help="end with one JSON summary line")
+    p.set_defaults(func=run_command)
+
+
+def _real_link_factory(args: argparse.Namespace) -> Callable[[], RigLink]:
+    if args.link == "serial":
+        if not args.url:
+            raise ConfigError("--link serial needs --url")
+        cfg: dict[str, Any] = {"url": args.url}
+    else:
+        cfg = {
+            k: v
+            for k in ("interface", "channel", "bitrate", "host", "port")
+            if (v := getattr(args, k)) is not None
+        }
+        if cfg.get("interface") == "slcan":
+            cfg.setdefault("sleep_after_open", 0)
+    kind = args.link
+
+    def factory() -> RigLink:
+        return open_link(kind, **cfg)
+
+    return factory
+
+
+@contextlib.contextmanager
+def _rig_links(
+    args: argparse.Namespace, profile: RigProfile
+) -> Iterator[tuple[Callable[[], RigLink], dict[str, Any]]]:
+    if args.link is not None:
+        yield _real_link_factory(args), {"rig": "real", "link": args.link}
+        return
+    rig = VirtualRig(
+        args.virtual_link,
+        rig=args.rig,
+        clock="lockstep" if args.lockstep else "realtime",
+        fidelity=args.fidelity,
+    )
+    with rig:
+        cfg = rig.link_config()
+        kind = cfg.pop("kind")
+
+        def factory() -> RigLink:
+            return open_link(kind, **cfg)
+
+        yield factory, {"rig": "virtual", "link": args.virtual_link, **rig.info}
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run the guide loop and print the summary."""
+    profile = load_profile(args.rig)
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration must be > 0 s (got {args.duration!r})")
+    if args.lockstep and args.link is not None:
+        raise ConfigError("--lockstep is for the virtual rig only (no --link)")
+    rate = args.rate or profile.loop_rate
+    design = design_for_profile(profile, loop_rate=rate)
+    controller = design.controller("design" if args.controller == "pi-lead" else "zn-pid")
+    config = LoopConfig(
+        rate_hz=rate,
+        mode=Mode(args.mode),
+        source=GuideSource(args.source),
+        guide_point=args.guide_point * 1e-6,
+        deadband=args.deadband * 1e-6,
+        jog_speed=args.jog_speed * 1e-3,
+        stale_action=args.stale_action,
+        sensor_timeout=profile.sensors_timeout,
+    )
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    out = Path(args.log_dir) / f"run-{stamp}"
+    out.mkdir(parents=True, exist_ok=True)
+    duration = args.duration if args.duration is not None else float("inf")
+    with _rig_links(args, profile) as (factory, rig_info):
+        link = factory()
+        span = profile.entering_span()
+        header = {
+            "kind": "guidectl run",
+            "rig": profile.rig_name,
+            "rig_source": profile.source,
+            "link": rig_info,
+            "controller": controller.name,
+            "speed_m_s": profile.machine_speed,
+            "tension_N": profile.machine_tension,
+            "web": {
+                "modulus_Pa": profile.web_modulus,
+                "thickness_m": profile.web_thickness,
+                "width_m": profile.web_width,
+            },
+            "KL": span.KL,
+            "T1_s": span.T1,
+            "loop_rate_hz": rate,
+            "mode": args.mode,
+            "source": args.source,
+            "guide_point_m": config.guide_point,
+            "design": design.design.to_dict(),
+        }
+        cycle_log = CycleLog(out / "cycles.csv", LOG_COLUMNS, header)
+        frame_log = None if args.can_log == "none" else FrameRecorder(out / f"can.{args.can_log}")
+        clock: RealtimeClock | LockstepClock = (
+            LockstepClock(link, cycle_us=round(1e6 / rate))
+            if args.lockstep
+            else RealtimeClock(rate, sched_fifo=args.sched_fifo, cpu=args.cpu)
+        )
+        loop = GuideLoop(
+            link,
+            profile,
+            controller,
+            config,
+            clock=clock,
+            cycle_log=cycle_log,
+            frame_log=frame_log,
+            link_factory=None if args.lockstep else factory,
+        )
+
+        def _stop(_signum: int, _frame: object) -> None:
+            loop.stop()
+
+        old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            loop.run(duration, status=None if args.json else _status_line)
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+            loop.link.shutdown()
+        if not args.json:
+            print(file=sys.stderr)
+        summary = loop.summary(out / "cycles.csv")
+        summary["can_log"] = None if frame_log is None else str(frame_log.path)
+        summary["rig"] = rig_info
+    if args.json:
+        emit_json(summary)
+    else:
+        e = summary["error_mm"]
+        print(
+            f"{summary['controller']}: {summary['duration_s']:.1f} s, error rms "
+            f"{e['rms']:.4f} mm, p99 {e['p99']:.4f} mm, max {e['max']:.4f} mm; "
+            f"loop p99 lateness {summary['loop']['p99_us']:.0f} us, overruns "
+            f"{summary['loop']['overruns']}; faults {len(summary['faults'])}; log {out}"
+        )
+    return 0
+
+
+def _status_line(status: dict[str, Any]) -> None:
+    y = status.get("y_mm")
+    ys = "  --   " if y is None else f"{y:+7.3f}"
+    print(
+        f"\rt={status['t']:7.2f} s  mode={status['mode']:<12} web={ys} mm  "
+        f"error={status['error_mm']:+7.3f} mm  stroke cmd={status['command_mm']:+7.3f} mm  "
+        f"{status['flags']:<20}",
+        end="",
+        file=sys.stderr,
+        flush=True,
+    )
