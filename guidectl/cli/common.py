@@ -48,6 +48,9 @@ def run_main(
     logging.basicConfig(
         level=getattr(logging, level), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    if level != "DEBUG":
+        # python-can's socketcand client warns whenever a TCP read splits a frame: noise
+        logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     try:
         rc = dispatch(args)
     except KeyboardInterrupt:
