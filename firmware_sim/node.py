@@ -99,6 +99,7 @@ class _ActiveFault:
     code: FaultCode
     channel: int
     until_us: int | None  # sim time; None = until cleared
+    until_wall: float | None = None  # monotonic; for silences in lockstep (see _link_down)
 
 
 class RigNode:
@@ -139,6 +140,7 @@ class RigNode:
         self._t0 = time.monotonic()
         self.faults: list[_ActiveFault] = []
         self._silent_until_us = -1
+        self._silent_until_wall = -1.0
 
     def _reset_protocol_state(self) -> None:
         self.sim_us = 0
@@ -216,6 +218,10 @@ class RigNode:
         self.stats.faults_injected[str(code)] += 1
         log.info("fault injected: %s channel %d for %d ms", code, channel, duration_ms)
         until = self.sim_us + duration_ms * 1000 if duration_ms > 0 else None
+        until_wall = None
+        if self.clock == "lockstep" and code == FaultCode.LINK_DROP and duration_ms > 0:
+            # A silent rig cannot be advanced, so in lockstep a link drop lasts wall time.
+            until_wall, until = time.monotonic() + duration_ms / 1000.0, None
         if code == FaultCode.RIG_RESTART:
             self._restart()
             return
@@ -225,7 +231,7 @@ class RigNode:
             disconnect = getattr(self.bus, "disconnect_clients", None)
             if disconnect is not None:
                 disconnect()
-        self.faults.append(_ActiveFault(code, channel, until))
+        self.faults.append(_ActiveFault(code, channel, until, until_wall))
 
     def clear_faults(self) -> None:
         """End every active fault."""
@@ -247,13 +253,28 @@ class RigNode:
         self._reset_protocol_state()
         self.sim_us = sim_us  # the sim clock keeps running; the plant's starts over
         self._silent_until_us = sim_us + int(RESTART_S * 1e6)
+        if self.clock == "lockstep":  # cannot advance while silent: reboot in wall time
+            self._silent_until_us = -1
+            self._silent_until_wall = time.monotonic() + RESTART_S
         self.state = NodeState.INIT
 
     def _active(self, code: FaultCode) -> list[_ActiveFault]:
         return [f for f in self.faults if f.code == code]
 
     def _link_down(self) -> bool:
-        return bool(self._active(FaultCode.LINK_DROP)) or self.sim_us < self._silent_until_us
+        now = time.monotonic()
+        for f in self._active(FaultCode.LINK_DROP):
+            if f.until_wall is not None and now >= f.until_wall:
+                self._end_fault(f)
+        if self.state == NodeState.INIT and now >= self._silent_until_wall and (
+            self.sim_us >= self._silent_until_us
+        ):
+            self.state = NodeState.READY
+        return (
+            bool(self._active(FaultCode.LINK_DROP))
+            or self.sim_us < self._silent_until_us
+            or now < self._silent_until_wall
+        )
 
     def _expire_faults(self) -> None:
         for f in list(self.faults):

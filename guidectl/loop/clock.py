@@ -31,12 +31,17 @@ class LockstepClock:
         Default advance per :meth:`step`, microseconds.
     timeout : float
         Seconds to wait for each acknowledgement.
+    first_timeout : float
+        Seconds to wait for the first acknowledgement (connection set-up).
     """
 
-    def __init__(self, link: RigLink, cycle_us: int = 1000, timeout: float = 2.0) -> None:
+    def __init__(
+        self, link: RigLink, cycle_us: int = 1000, timeout: float = 0.5, first_timeout: float = 3.0
+    ) -> None:
         self.link = link
         self.cycle_us = int(cycle_us)
         self.timeout = float(timeout)
+        self.first_timeout = float(first_timeout)
         self._counter = 0
         self.sim_time_us = 0
         self.steps = 0
@@ -57,7 +62,7 @@ class LockstepClock:
         try:
             latest = self.link.wait_for(
                 "SimStatus",
-                self.timeout,
+                self.timeout if self.steps else max(self.timeout, self.first_timeout),
                 lambda s: int(s["StepAck"]) == counter,
                 since=since,
             )

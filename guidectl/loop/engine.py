@@ -109,12 +109,19 @@ class LoopConfig:
         No frame at all for this long is ``link_lost``, s.
     reconnect_backoff : (float, float)
         First and maximum reconnect delay, s (doubling).
+    reconnect_after : float
+        A link that is open but silent is re-opened after this long (wall time), s; a
+        failed link at once.
     angle_limit : bool
         Apply the slack-edge critical-angle limit (Eq. 2.4.20).
     angle_margin : float
         Fraction of the critical angle allowed (default 0.9).
     startup_timeout : float
         Time allowed for the first guiding sample before ``web_lost``, s.
+    stuck_time, stuck_command_change : float
+        A guiding reading that stays bit-identical for ``stuck_time`` s while the command
+        moves by more than ``stuck_command_change`` m is ``sensor_stuck`` (the web must
+        respond to the guide; a frozen head does not).
     """
 
     rate_hz: float = 1000.0
@@ -132,9 +139,12 @@ class LoopConfig:
     actuator_retry: float = 2.0
     link_timeout: float = 0.1
     reconnect_backoff: tuple[float, float] = (0.1, 2.0)
+    reconnect_after: float = 1.0
     angle_limit: bool = True
     angle_margin: float = 0.9
     startup_timeout: float = 1.0
+    stuck_time: float = 0.3
+    stuck_command_change: float = 0.2e-3
 
     def __post_init__(self) -> None:
         self.mode = Mode(self.mode)
@@ -219,6 +229,11 @@ class _State:
     stale: dict[str, int] = field(default_factory=dict)
     link_last_fresh: float = 0.0
     seen_web: bool = False
+    fault_stuck: bool = False
+    stuck_value: float | None = None
+    stuck_since: float = 0.0
+    stuck_command: float = 0.0
+    at_limit: bool = False
 
 
 LOG_COLUMNS = (
@@ -295,6 +310,7 @@ class GuideLoop:
         self._new_link: RigLink | None = None
         self._backoff = self.config.reconnect_backoff[0]
         self._next_reconnect = 0.0
+        self._lost_wall = 0.0
         self._stop = threading.Event()
         self._shutdown_done = False
         self.link = link
@@ -305,6 +321,8 @@ class GuideLoop:
     # -- plumbing -------------------------------------------------------------------------
     def _attach(self, link: RigLink) -> None:
         self.link = link
+        if isinstance(self.clock, LockstepClock):
+            self.clock.link = link
         if self.frame_log is not None:
             link.add_frame_tap(self.frame_log.record)
         self._st.last_rx.clear()
@@ -424,6 +442,10 @@ class GuideLoop:
                 self.event("web_recovered")
                 if self.mode == Mode.AUTO:
                     self.controller.automatic(command=st.command, error=cfg.guide_point - y)
+        # -- stuck sensor: the reading does not move although the guide does
+        self._check_stuck(t, y)
+        if st.fault_stuck:
+            y, status = None, "stuck"
         # -- saturated sensor
         sat = y is not None and status == "saturated"
         if sat != st.fault_saturated:
@@ -445,7 +467,7 @@ class GuideLoop:
         elif self.mode == Mode.SERVO_CENTRE or (st.fault_web_lost and cfg.stale_action == "centre"):
             cmd = 0.0
             self.controller.manual(cmd)
-        elif st.fault_web_lost:  # hold
+        elif st.fault_web_lost or st.fault_stuck:  # hold
             cmd = st.command
             self.controller.manual(cmd)
         elif self.mode == Mode.MANUAL:
@@ -459,8 +481,9 @@ class GuideLoop:
         rate = self.profile.servo_max_rate * (cfg.saturated_rate_fraction if sat else 1.0)
         step = rate * dt
         cmd = min(max(cmd, st.command - step), st.command + step)
-        if self.mode == Mode.AUTO and enable and not st.fault_web_lost:
-            self.controller.track(cmd)  # anti-windup on every limit
+        if self.mode == Mode.AUTO and enable and not (st.fault_web_lost or st.fault_stuck):
+            # anti-windup on every limit (travel, angle, rate, and the slider's end stop)
+            self.controller.track(stroke if st.at_limit and abs(cmd - stroke) > 1e-4 else cmd)
         st.command = cmd
         # expected servo response (for the actuator-fault detector)
         if enable:
@@ -487,8 +510,47 @@ class GuideLoop:
         )
         self._log_row(t, y, error, stroke, lateness_us, flags, stale)
 
+    def _check_stuck(self, t: float, y: float | None) -> None:
+        cfg, st = self.config, self._st
+        if y is None:
+            st.stuck_value = None
+            return
+        if st.stuck_value is None or y != st.stuck_value:
+            if st.fault_stuck:
+                st.fault_stuck = False
+                self.event("sensor_unstuck", "guiding reading moves again")
+                if self.mode == Mode.AUTO:
+                    self.controller.automatic(command=st.command, error=cfg.guide_point - y)
+            st.stuck_value, st.stuck_since, st.stuck_command = y, t, st.command
+            return
+        if (
+            not st.fault_stuck
+            and t - st.stuck_since >= cfg.stuck_time
+            and abs(st.command - st.stuck_command) > cfg.stuck_command_change
+        ):
+            st.fault_stuck = True
+            self.event(
+                "sensor_stuck",
+                f"reading frozen at {y * 1e3:.3f} mm for {t - st.stuck_since:.2f} s while the "
+                f"command moved {abs(st.command - st.stuck_command) * 1e3:.2f} mm",
+            )
+            self.controller.manual(st.command)
+
     def _check_actuator(self, t: float, stroke: float, slider: _Sample) -> None:
         cfg, st = self.config, self._st
+        at_limit = slider.status in (SliderStatus.LEFT_LIMIT, SliderStatus.RIGHT_LIMIT)
+        if at_limit != st.at_limit:
+            st.at_limit = at_limit
+            self.event(
+                "actuator_limit" if at_limit else "actuator_off_limit",
+                f"slider {slider.status} at {stroke * 1e3:.3f} mm",
+            )
+        if at_limit and not st.fault_actuator:
+            # an end stop is not a fault: hold the expectation at the slider, and let the
+            # controller's anti-windup see the stroke actually reached
+            st.expected_stroke = stroke
+            st.actuator_fault_since = None
+            return
         if st.fault_actuator:
             if (
                 st.actuator_stopped_at is not None
@@ -542,10 +604,11 @@ class GuideLoop:
             or (not st.link_last_fresh and t > max(1.0, cfg.link_timeout))
         )
         if not st.fault_link and lost:
+            self._lost_wall = time.monotonic()
             st.fault_link = True
             st.recover_count = 0
             self._backoff = cfg.reconnect_backoff[0]
-            self._next_reconnect = t
+            self._next_reconnect = time.monotonic()
             self.event("link_lost", "link failed" if failed else "no frames")
             self.controller.manual(st.command)
         elif st.fault_link:
@@ -559,20 +622,42 @@ class GuideLoop:
                     self.event("link_recovered", "fresh data")
                     if self.mode == Mode.AUTO:
                         self.controller.automatic(command=stroke)
-            elif (failed or t - st.link_last_fresh > 5 * cfg.link_timeout) and (
+            elif (failed or time.monotonic() - self._lost_wall > cfg.reconnect_after) and (
                 self.link_factory is not None
-                and t >= self._next_reconnect
+                and time.monotonic() >= self._next_reconnect
                 and (self._reconnect is None or not self._reconnect.is_alive())
             ):
-                self._next_reconnect = t + self._backoff
+                # back-off in wall time: a silent rig in lockstep advances no loop time
+                self._next_reconnect = time.monotonic() + self._backoff
                 self._backoff = min(2 * self._backoff, cfg.reconnect_backoff[1])
+                old = self.link
                 self._reconnect = threading.Thread(
-                    target=self._reconnect_worker, name="guidectl-reconnect", daemon=True
+                    target=self._reconnect_worker,
+                    args=(old,),
+                    name="guidectl-reconnect",
+                    daemon=True,
                 )
                 self._reconnect.start()
 
-    def _reconnect_worker(self) -> None:
+    def _step_failed(self, t: float, exc: BaseException) -> None:
+        """Lockstep: the rig did not acknowledge a step -- the link is lost."""
+        st = self._st
+        if not st.fault_link:
+            self._lost_wall = time.monotonic()
+            st.fault_link = True
+            st.recover_count = 0
+            self._backoff = self.config.reconnect_backoff[0]
+            self._next_reconnect = time.monotonic()
+            self.event("link_lost", f"lockstep step not acknowledged ({type(exc).__name__})")
+            self.controller.manual(st.command)
+        time.sleep(min(0.01, self.dt * 10))
+
+    def _reconnect_worker(self, old: RigLink) -> None:
         assert self.link_factory is not None
+        # release the device first: a pty/serial adapter has one owner (an slcan adapter
+        # would be closed by the old link's shutdown after the new one opened it)
+        with contextlib.suppress(GuidectlError):
+            old.shutdown()
         try:
             link = self.link_factory()
         except (GuidectlError, OSError) as exc:
@@ -666,11 +751,8 @@ class GuideLoop:
                         next_status = t + status_period
                     try:
                         self.clock.step(cycle_us)
-                    except LinkError:
-                        if self._st.fault_link:
-                            time.sleep(self.dt)  # the rig is away; keep cycling
-                        else:
-                            self._st.link_last_fresh = -1e9
+                    except LinkError as exc:
+                        self._step_failed(t, exc)
         finally:
             self.shutdown()
 
