@@ -153,8 +153,8 @@ def main() -> None:
             f"{name:12s} cycles {r['cycles']}/{r['expected_cycles']}  lateness p50 "
             f"{r['lateness']['p50_us']:.0f} us p99 {r['lateness']['p99_us']:.0f} us max "
             f"{r['lateness']['max_us']:.0f} us  overruns {r['overruns']}  sensor->command "
-            "p50 "
-            f"{r['sensor_to_command']['p50_us']:.0f} us p99 {r['sensor_to_command']['p99_us']:.0f} us"
+            f"p50 {r['sensor_to_command']['p50_us']:.0f} us "
+            f"p99 {r['sensor_to_command']['p99_us']:.0f} us"
         )
     print(f"wrote {args.out}")
 
