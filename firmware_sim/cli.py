@@ -92,6 +92,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-disturbance", action="store_true", help="no disturbance program")
     parser.add_argument("--no-noise", action="store_true", help="no sensor noise")
     parser.add_argument("--dt", type=float, default=5e-4, help="plant step, s (default 0.5 ms)")
+    parser.add_argument(
+        "--exit-with-stdin",
+        action="store_true",
+        help="stop when stdin reaches end of file (the parent that started the sim died)",
+    )
     parser.add_argument("--debug", action="store_true", help="debug logging, tracebacks")
     return parser
 
@@ -146,6 +151,15 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
+    if args.exit_with_stdin:
+
+        def _watch_stdin() -> None:
+            while sys.stdin.buffer.read(4096):
+                pass
+            log.info("stdin closed: the parent is gone, stopping")
+            node.stop()
+
+        threading.Thread(target=_watch_stdin, name="stdin-watch", daemon=True).start()
     ready = {
         "link": args.link,
         **info,

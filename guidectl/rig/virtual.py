@@ -78,6 +78,8 @@ class VirtualRig:
             f"--{clock}",
             "--fidelity",
             fidelity,
+            # the sim stops when our end of its stdin closes, even if we are killed -9
+            "--exit-with-stdin",
         ]
         if rig is not None:
             self.args += ["--rig", str(rig)]
@@ -99,6 +101,7 @@ class VirtualRig:
         log.info("starting virtual rig: %s", " ".join(self.args))
         self.proc = subprocess.Popen(
             self.args,
+            stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=self._stderr,
             text=True,
@@ -178,8 +181,10 @@ class VirtualRig:
                         os.killpg(proc.pid, signal.SIGKILL)
                     proc.wait(timeout=timeout)
             rc = proc.returncode
-            if proc.stdout is not None:
-                proc.stdout.close()
+            for pipe in (proc.stdout, proc.stdin):
+                if pipe is not None:
+                    with contextlib.suppress(OSError):
+                        pipe.close()
         if not self._stderr.closed:
             self._stderr.close()
         return rc
