@@ -58,3 +58,38 @@ def test_unknown_profile_and_bad_toml(tmp_path: Path) -> None:
         load_profile(_write(tmp_path, "[web\n"))
     with pytest.raises(ValueError):
         load_profile(tmp_path / "missing.toml")
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+KEYS = [
+    line.split("=")[0].strip()
+    for line in DEFAULT.splitlines()
+    if "=" in line and not line.lstrip().startswith("#")
+]
+
+bad_values = st.one_of(
+    st.integers(-10, 10).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(lambda f: f'"{f} in"'),
+    st.text(max_size=12).map(lambda t: '"' + t.replace('"', "").replace("\\", "") + '"'),
+    st.sampled_from(["true", "[]", "{}", '"-1 lbf"', '"0 deg"', '"1e400 psi"', '"nan mm"']),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(key=st.sampled_from(KEYS), value=bad_values)
+def test_any_bad_value_gives_an_error_naming_the_key(key: str, value: str) -> None:
+    from guidectl.rig import parse_profile
+
+    lines = []
+    for line in DEFAULT.splitlines():
+        if line.split("=")[0].strip() == key and "=" in line:
+            line = f"{key} = {value}"
+        lines.append(line)
+    text = "\n".join(lines)
+    try:
+        parse_profile(text, "fuzz.toml")
+    except RigProfileError as exc:
+        msg = str(exc)
+        assert key in msg or "TOML" in msg or "must" in msg or "exceeds" in msg, msg

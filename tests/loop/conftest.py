@@ -45,8 +45,13 @@ class Bench:
             cycle_log = CycleLog(logdir / "cycles.csv", LOG_COLUMNS, {"test": True})
             frame_log = FrameRecorder(logdir / "can.asc")
         return GuideLoop(
-            link, PROFILE, DESIGN.controller(which), config or LoopConfig(),
-            clock=LockstepClock(link, timeout=0.25), cycle_log=cycle_log, frame_log=frame_log,
+            link,
+            PROFILE,
+            DESIGN.controller(which),
+            config or LoopConfig(),
+            clock=LockstepClock(link, timeout=0.25),
+            cycle_log=cycle_log,
+            frame_log=frame_log,
             link_factory=self.open,
         )
 

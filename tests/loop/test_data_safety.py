@@ -35,9 +35,19 @@ def _children(pid: int) -> list[int]:
 
 def test_kill_9_leaves_readable_logs_and_no_orphan_rig(tmp_path: Path) -> None:
     proc = subprocess.Popen(
-        [sys.executable, "-m", "guidectl.cli.main", "run", "--lockstep", "--duration", "600",
-         "--log-dir", str(tmp_path)],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "guidectl.cli.main",
+            "run",
+            "--lockstep",
+            "--duration",
+            "600",
+            "--log-dir",
+            str(tmp_path),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         deadline = time.monotonic() + 60
@@ -67,6 +77,10 @@ def test_kill_9_leaves_readable_logs_and_no_orphan_rig(tmp_path: Path) -> None:
     deadline = time.monotonic() + 10
     while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() for p in sims):
         time.sleep(0.1)
-    alive = [p for p in sims if Path(f"/proc/{p}").exists()
-             and "Z" not in Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1][:3]]
+    alive = [
+        p
+        for p in sims
+        if Path(f"/proc/{p}").exists()
+        and "Z" not in Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1][:3]
+    ]
     assert not alive, f"virtual rig left running: {alive}"

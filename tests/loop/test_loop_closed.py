@@ -44,7 +44,9 @@ def first(loop: GuideLoop, name: str) -> float:
     return next(e.t for e in loop.events if e.name == name)
 
 
-def test_guide_point_step_settles_within_the_designed_time(quiet_bench: Bench, tmp_path: Path) -> None:
+def test_guide_point_step_settles_within_the_designed_time(
+    quiet_bench: Bench, tmp_path: Path
+) -> None:
     loop = quiet_bench.loop(logdir=tmp_path)
 
     def step(lp: GuideLoop) -> None:
@@ -113,8 +115,7 @@ def test_link_drop_and_rig_restart_recover(quiet_bench: Bench) -> None:
     loop = quiet_bench.loop()
     loop.run(
         3.0,
-        on_cycle=at({0.5: inject(FaultCode.LINK_DROP, 0, 300),
-                     1.8: inject(FaultCode.RIG_RESTART)}),
+        on_cycle=at({0.5: inject(FaultCode.LINK_DROP, 0, 300), 1.8: inject(FaultCode.RIG_RESTART)}),
     )
     ev = names(loop)
     assert ev.count("link_lost") >= 2, ev

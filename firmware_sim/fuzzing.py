@@ -1,0 +1,145 @@
+"""Drive every decoder of both sides of the link with arbitrary input (fuzz targets).
+
+Each target takes raw bytes, feeds them to one decoder the way its transport would,
+and returns the reason the input was refused (or ``"accepted"``). A target must never
+raise: any exception is a bug. Used by the hypothesis tests and by
+``benchmarks/fuzz_campaign.py``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections import Counter
+from collections.abc import Callable
+
+import can
+
+from firmware_sim.node import RigNode
+from firmware_sim.plant import Plant
+from firmware_sim.transports import SlcanAdapterBus, SocketcandServerBus
+from guidectl.errors import ProtocolError
+from guidectl.link.can_link import VirtualLink
+from guidectl.protocol.codec import get_codec
+from guidectl.protocol.framing import FrameDecoder
+from guidectl.rig import load_profile
+
+__all__ = ["FuzzTargets"]
+
+
+class _RecordingClient:
+    """Stands in for a TCP client of the socketcand server: records the replies."""
+
+    def __init__(self) -> None:
+        self.raw = True
+        self.alive = True
+        self.ready_at = 0.0
+        self.pending: list[str] = []
+        self.replies: list[str] = []
+
+    def send_text(self, text: str) -> None:
+        self.replies.append(text)
+
+
+class FuzzTargets:
+    """The decoders under test, each wrapped as ``target(data: bytes) -> reason``."""
+
+    def __init__(self) -> None:
+        self.codec = get_codec()
+        self.decoder = FrameDecoder()
+        self.slcan = SlcanAdapterBus()
+        self.slcan.is_open = True
+        self.socketcand = SocketcandServerBus()
+        self._client = _RecordingClient()
+        self.node_bus = can.Bus(interface="virtual", channel="fuzz-rig", receive_own_messages=False)
+        # realtime clock: a fuzzed "advance" is refused instead of running the plant for
+        # up to 16 s of sim time per input
+        self.node = RigNode(self.node_bus, Plant(load_profile(), noise=False), clock="realtime")
+        self.link = VirtualLink(channel="fuzz-link")
+        self.targets: dict[str, Callable[[bytes], str]] = {
+            "dbc_decode": self.dbc_decode,
+            "serial_framing": self.serial_framing,
+            "slcan_line": self.slcan_line,
+            "socketcand_text": self.socketcand_text,
+            "rig_node_frame": self.rig_node_frame,
+            "link_frame": self.link_frame,
+        }
+
+    def close(self) -> None:
+        """Release sockets, ptys and buses."""
+        for closer in (
+            self.slcan.shutdown,
+            self.socketcand.shutdown,
+            self.node_bus.shutdown,
+            self.link.shutdown,
+        ):
+            with contextlib.suppress(Exception):
+                closer()
+
+    # -- targets --------------------------------------------------------------------------
+    def dbc_decode(self, data: bytes) -> str:
+        """First two bytes: 11-bit ID; the rest (up to 8): payload."""
+        if len(data) < 2:
+            return "short_input"
+        can_id = int.from_bytes(data[:2], "little") & 0x7FF
+        try:
+            self.codec.decode(can_id, data[2:10])
+        except ProtocolError as exc:
+            return exc.reason
+        return "accepted"
+
+    def serial_framing(self, data: bytes) -> str:
+        before = dict(self.decoder.rejected)
+        frames = self.decoder.feed(data + b"\x00")
+        if frames:
+            return "accepted"
+        for reason, count in self.decoder.rejected.items():
+            if count > before.get(reason, 0):
+                return reason
+        return "empty"
+
+    def slcan_line(self, data: bytes) -> str:
+        line = data.replace(b"\r", b"")[:80]
+        before = Counter(self.slcan.rejected)
+        reply = self.slcan._handle(line)
+        self.slcan.is_open = True  # an accepted "C" would close it: keep fuzzing frames
+        while self.slcan.recv(timeout=0) is not None:
+            pass
+        grew = self.slcan.rejected - before
+        if grew:
+            return next(iter(grew))
+        return "accepted" if reply != b"\a" else "refused"
+
+    def socketcand_text(self, data: bytes) -> str:
+        text = data.decode("latin-1")
+        before = Counter(self.socketcand.rejected)
+        rest = self.socketcand._consume(self._client, text)  # type: ignore[arg-type]
+        self._client.replies.clear()
+        while self.socketcand.recv(timeout=0) is not None:
+            pass
+        grew = self.socketcand.rejected - before
+        if grew:
+            return next(iter(grew))
+        return "incomplete" if rest else "accepted"
+
+    def rig_node_frame(self, data: bytes) -> str:
+        if len(data) < 2:
+            return "short_input"
+        can_id = int.from_bytes(data[:2], "little") & 0x7FF
+        before = Counter(self.node.stats.rejected)
+        self.node.handle(can.Message(arbitration_id=can_id, data=data[2:10], is_extended_id=False))
+        # undo what an accepted SimControl may have switched on, to keep fuzzing decoders
+        self.node.clock = "realtime"
+        self.node.clear_faults()
+        self.node._silent_until_wall = -1.0
+        self.node._silent_until_us = -1
+        grew = self.node.stats.rejected - before
+        return next(iter(grew)) if grew else "accepted"
+
+    def link_frame(self, data: bytes) -> str:
+        if len(data) < 2:
+            return "short_input"
+        can_id = int.from_bytes(data[:2], "little") & 0x7FF
+        before = Counter(self.link.stats.rx_rejected)
+        self.link._on_frame(can_id, data[2:10], 0.0)
+        grew = Counter(self.link.stats.rx_rejected) - before
+        return next(iter(grew)) if grew else "accepted"
