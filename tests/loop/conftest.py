@@ -11,9 +11,8 @@ from guidectl.design import design_for_profile
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
 from guidectl.loop.clock import LockstepClock
-from guidectl.loop.engine import GuideLoop, LoopConfig
+from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.recorder import CycleLog, FrameRecorder
-from guidectl.loop.engine import LOG_COLUMNS
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 
