@@ -35,7 +35,7 @@ from typing import Any, Literal
 import can
 
 from firmware_sim.plant import Plant
-from guidectl.errors import ProtocolError
+from guidectl.errors import GuidectlError, ProtocolError
 from guidectl.protocol.codec import Codec, get_codec
 from guidectl.protocol.counters import CounterGen
 from guidectl.protocol.messages import (
@@ -49,6 +49,7 @@ from guidectl.protocol.messages import (
     SimCommand,
     SimControl,
     SimMode,
+    SimWeb,
     SliderFeedback,
     WebStateReading,
 )
@@ -187,6 +188,14 @@ class RigNode:
             )
         elif name == "SimControl":
             self._sim_control(SimControl.from_signals(signals))
+        elif name == "SimWeb":
+            web = SimWeb.from_signals(signals)
+            try:
+                self.plant.set_speed(web.speed_m_s)
+                self.plant.set_tension(web.tension_n)
+            except GuidectlError as exc:
+                raise ProtocolError(f"SimWeb: {exc}", "bad_value") from exc
+            self.plant.extra_offset = web.upstream_offset_m
         elif name == "CtrlHeartbeat":
             Heartbeat.from_signals(signals)
         else:
@@ -266,8 +275,10 @@ class RigNode:
         for f in self._active(FaultCode.LINK_DROP):
             if f.until_wall is not None and now >= f.until_wall:
                 self._end_fault(f)
-        if self.state == NodeState.INIT and now >= self._silent_until_wall and (
-            self.sim_us >= self._silent_until_us
+        if (
+            self.state == NodeState.INIT
+            and now >= self._silent_until_wall
+            and (self.sim_us >= self._silent_until_us)
         ):
             self.state = NodeState.READY
         return (

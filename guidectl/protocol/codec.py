@@ -283,9 +283,7 @@ class Codec:
         entry = None if is_extended_id else self._by_id.get(arbitration_id)
         if entry is None:
             kind = "extended" if is_extended_id else "standard"
-            raise ProtocolError(
-                f"unknown {kind} frame ID 0x{arbitration_id:X}", "unknown_id"
-            )
+            raise ProtocolError(f"unknown {kind} frame ID 0x{arbitration_id:X}", "unknown_id")
         info = entry.info
         if len(data) != info.length:
             raise ProtocolError(

@@ -319,6 +319,30 @@ class SimControl:
 
 
 @dataclass(frozen=True)
+class SimWeb:
+    """SimWeb: scenario input for the virtual rig (speed, tension, upstream offset)."""
+
+    speed_m_s: float
+    tension_n: float
+    upstream_offset_m: float = 0.0
+    counter: int = 0
+
+    @classmethod
+    def from_signals(cls, s: Mapping[str, Any]) -> SimWeb:
+        return cls(
+            s["Speed"] * MM, float(s["Tension"]), s["UpstreamOffset"] * UM, int(s["Counter"])
+        )
+
+    def to_signals(self) -> dict[str, Any]:
+        return {
+            "Speed": round(self.speed_m_s / MM),
+            "Tension": round(self.tension_n, 1),
+            "UpstreamOffset": round(_um(self.upstream_offset_m)),
+            "Counter": self.counter,
+        }
+
+
+@dataclass(frozen=True)
 class SimStatus:
     """SimStatus: the virtual rig's clock and lockstep acknowledgement."""
 
@@ -360,6 +384,7 @@ TypedMessage = (
     | ExciterCommand
     | Heartbeat
     | SimControl
+    | SimWeb
     | SimStatus
 )
 
@@ -372,6 +397,7 @@ MESSAGE_TYPES: dict[str, type[TypedMessage]] = {
     "WebState": WebStateReading,
     "ActuatorCommand": ActuatorCommand,
     "ExciterCommand": ExciterCommand,
+    "SimWeb": SimWeb,
     "CtrlHeartbeat": Heartbeat,
     "RigHeartbeat": Heartbeat,
     "SimControl": SimControl,

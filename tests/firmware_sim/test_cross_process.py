@@ -204,3 +204,17 @@ def test_non_loopback_bind_is_refused() -> None:
     with pytest.raises(Exception, match="loopback"):
         rig.start()
     rig.stop()
+
+
+def test_simweb_scripts_speed_tension_and_upstream_error(lockstep_rig) -> None:
+    from guidectl.protocol.messages import SimWeb
+
+    _rig, link = lockstep_rig
+    clock = LockstepClock(link)
+    link.send("SimWeb", SimWeb(5.0, 150.0, 2e-3))
+    for _ in range(40):
+        clock.step(50_000)
+    web = link.latest("WebState").signals
+    assert float(web["Speed"]) == pytest.approx(5000)
+    assert float(web["Tension"]) == pytest.approx(150.0)
+    assert _um(link, "EdgeSensor1", "Position") == pytest.approx(2e-3, abs=2e-6)
