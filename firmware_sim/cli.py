@@ -14,7 +14,7 @@ from typing import Any
 import can
 
 from firmware_sim.node import RigNode
-from firmware_sim.plant import FIDELITIES, Plant
+from firmware_sim.plant import DISTURBANCES, FIDELITIES, Plant
 from firmware_sim.transports import SerialFramedBus, SlcanAdapterBus, SocketcandServerBus
 from guidectl.errors import GuidectlError
 from guidectl.rig import DEFAULT_PROFILE, list_profiles, load_profile
@@ -90,6 +90,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--seed", type=int, default=0, help="noise and fault seed")
     parser.add_argument("--no-disturbance", action="store_true", help="no disturbance program")
+    parser.add_argument(
+        "--disturbances",
+        help="only these parts of the disturbance program, comma-separated: "
+        + ",".join(DISTURBANCES),
+    )
     parser.add_argument("--no-noise", action="store_true", help="no sensor noise")
     parser.add_argument("--dt", type=float, default=5e-4, help="plant step, s (default 0.5 ms)")
     parser.add_argument(
@@ -133,7 +138,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             fidelity=args.fidelity,
             dt=args.dt,
             seed=args.seed,
-            disturbances=not args.no_disturbance,
+            disturbances=(
+                False
+                if args.no_disturbance
+                else (args.disturbances.split(",") if args.disturbances else True)
+            ),
             noise=not args.no_noise,
         )
         bus, info = open_server_bus(args)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -48,6 +49,7 @@ log = logging.getLogger(__name__)
 
 Fidelity = Literal["first", "second", "numeric"]
 FIDELITIES: tuple[str, ...] = ("first", "second", "numeric")
+DISTURBANCES: tuple[str, ...] = ("steps", "sine", "splice", "camber")
 
 
 @dataclass(frozen=True)
@@ -157,8 +159,9 @@ class Plant:
         Plant integration step in s (default 0.5 ms).
     seed : int
         Seed of the sensor-noise generator (deterministic runs).
-    disturbances : bool
-        Apply the profile's disturbance program (steps, sine, splice, camber).
+    disturbances : bool or iterable of str
+        Apply the profile's disturbance program: True (all), False (none), or a subset of
+        ``{"steps", "sine", "splice", "camber"}``.
     noise : bool
         Add the profile's sensor noise.
     """
@@ -169,7 +172,7 @@ class Plant:
         fidelity: str = "second",
         dt: float = 5e-4,
         seed: int = 0,
-        disturbances: bool = True,
+        disturbances: bool | Iterable[str] = True,
         noise: bool = True,
     ) -> None:
         if fidelity not in FIDELITIES:
@@ -179,7 +182,18 @@ class Plant:
         self.profile = profile
         self.fidelity = fidelity
         self.dt = float(dt)
-        self.disturbances = disturbances
+        if disturbances is True:
+            chosen = set(DISTURBANCES)
+        elif disturbances is False:
+            chosen = set()
+        else:
+            chosen = set(disturbances)
+            unknown = chosen - set(DISTURBANCES)
+            if unknown:
+                raise ConfigError(
+                    f"unknown disturbance(s) {sorted(unknown)}; choose from {DISTURBANCES}"
+                )
+        self.disturbances = frozenset(chosen)
         self.noise = noise
         self._rng = np.random.default_rng(seed)
         self.guide = profile.guide()
@@ -212,6 +226,7 @@ class Plant:
         self.exciter_wT1: float | None = None
         self.exciter_phase = 0.0
         self.extra_offset = 0.0  # scenario-driven upstream error
+        self._belt_pos = 0.0
         self._theta, self._z, _, _ = self.guide.pose(0.0)
         self._num_ent: NumericSpan | None = None
         self._f_e0: _Filter2 | None = None
@@ -339,21 +354,23 @@ class Plant:
         """The error-input guide's position command (disturbance + exciter), m."""
         p = self.profile
         e = self.extra_offset
-        if self.disturbances:
-            if p.disturbance_upstream_step > 0:
-                e += p.disturbance_upstream_step * (int(t // p.disturbance_step_period) % 2)
+        d = self.disturbances
+        if "steps" in d and p.disturbance_upstream_step > 0:
+            e += p.disturbance_upstream_step * (int(t // p.disturbance_step_period) % 2)
+        if "sine" in d:
             e += p.disturbance_sine_amplitude * math.sin(
                 2 * math.pi * p.disturbance_sine_frequency * t
             )
+        if "camber" in d:
             e += p.disturbance_camber_drift * math.sin(
                 2 * math.pi * t / p.disturbance_camber_period
             )
-            rev = p.web_belt_length / self.speed
-            tau = t % rev
-            if tau < p.disturbance_splice_duration:
-                e += p.disturbance_splice_bump * math.sin(
-                    math.pi * tau / p.disturbance_splice_duration
-                )
+        if "splice" in d:
+            # the splice travels with the belt: once per revolution of the belt length
+            splice_len = p.disturbance_splice_duration * p.machine_speed
+            pos = self._belt_pos % p.web_belt_length
+            if pos < splice_len:
+                e += p.disturbance_splice_bump * math.sin(math.pi * pos / splice_len)
         if self.exciter_on and self.exciter_target == ExciterTarget.ERROR_INPUT_GUIDE:
             e += self.exciter_amplitude * math.sin(self.exciter_phase)
         return e
@@ -392,6 +409,7 @@ class Plant:
             self._build_web()
         self.exciter_phase = (self.exciter_phase + self.exciter_omega() * dt) % (2 * math.pi)
         t = self.time + dt
+        self._belt_pos += self.speed * dt
         # error-input guide (first-order hydraulic servo)
         cmd = self._upstream_command(t)
         a = math.exp(-dt / self._error_guide_tau)
