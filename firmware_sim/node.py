@@ -310,7 +310,13 @@ class RigNode:
         msg = can.Message(
             arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=time.time()
         )
-        if self._active(FaultCode.CORRUPT_FRAMES) and self._rng.random() < 0.3:
+        # corrupt the rig's data, never the lockstep acknowledgement (the sim's own
+        # control channel: a lost ack would only stall the clock, not test the controller)
+        if (
+            name != "SimStatus"
+            and self._active(FaultCode.CORRUPT_FRAMES)
+            and self._rng.random() < 0.3
+        ):
             msg = self._corrupt(msg)
             self.stats.corrupted_sent += 1
         try:

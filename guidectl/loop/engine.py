@@ -317,6 +317,7 @@ class GuideLoop:
         self._attach(link)
         self._update_limits()
         self.status: dict[str, Any] = {}
+        self.implausible_web_state = 0
 
     # -- plumbing -------------------------------------------------------------------------
     def _attach(self, link: RigLink) -> None:
@@ -359,10 +360,11 @@ class GuideLoop:
             w_over_l = self.profile.web_width / self.profile.spans_entering
             theta_cr = float(static.critical_angle(span.KeL, w_over_l, span.shear_parameter))
             theta = self.config.angle_margin * theta_cr
-            theta = min(theta, 0.999 * self.guide.ramp_angle)
-            s_hi = float(self.guide.stroke(theta))
-            s_lo = float(self.guide.stroke(-theta))
-            lo, hi = max(lo, s_lo), min(hi, s_hi)
+            # the mechanism's own reach bounds the angle too (asymmetric double slider)
+            th_hi = min(theta, float(self.guide.roller_angle(self._travel)))
+            th_lo = min(theta, -float(self.guide.roller_angle(-self._travel)))
+            lo = max(lo, float(self.guide.stroke(-th_lo)))
+            hi = min(hi, float(self.guide.stroke(th_hi)))
         self._limits = (lo, hi)
         self._limit_tension = self._tension
         self.controller.limit(lo, hi)
@@ -415,11 +417,20 @@ class GuideLoop:
             self._log_row(t, None, 0.0, None, lateness_us, "link_lost")
             return
         web = self.link.latest("WebState")
-        if web is not None:
-            self._speed = float(web.signals["Speed"]) * 1e-3 or self._speed
-            self._tension = float(web.signals["Tension"]) or self._tension
-            if abs(self._tension - self._limit_tension) > 0.01 * self._limit_tension:
-                self._update_limits()
+        if web is not None and web.t_rx != st.last_rx.get("WebState"):
+            st.last_rx["WebState"] = web.t_rx
+            speed = float(web.signals["Speed"]) * 1e-3
+            tension = float(web.signals["Tension"])
+            p = self.profile
+            # plausibility: a frame can be in the DBC's range and still be nonsense
+            if 0 < speed <= 1.25 * p.machine_max_speed and (
+                0.1 * p.machine_tension <= tension <= 10 * p.machine_tension
+            ):
+                self._speed, self._tension = speed, tension
+                if abs(self._tension - self._limit_tension) > 0.01 * self._limit_tension:
+                    self._update_limits()
+            else:
+                self.implausible_web_state += 1
         slider = self._sample("SliderFeedback", "Stroke")
         stroke = slider.value if slider.value is not None else st.command
         y, status, stale = self._guiding_position()
