@@ -1,12 +1,360 @@
-"""The ``hil`` command: experiments against a real or virtual rig."""
+"""The ``hil`` command: experiments against a real or virtual rig.
+
+``hil sweep``   stepped-sine sweeps (thesis §4.7: fixed roller, steering guide; and the
+                closed guide loop), results point by point, ``--resume``, Bode PNG;
+``hil fit``     KL, T1 (L/L1) from a measured sweep, with confidence intervals;
+``hil reproduce`` the §4.7 verification on the virtual rig, figures and summary;
+``hil bench``   bench-test scenarios (not yet).
+
+Units at this edge: amplitudes in mm, frequencies as omega T1 or Hz; SI inside.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
+import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
-__all__ = ["main"]
+from guidectl.cli.common import add_common_options, emit_json, run_main
+from guidectl.errors import ConfigError
+from guidectl.rig import list_profiles
+from hil.experiments import DEFAULT_PROFILES, sweep
+from hil.fit import fit_sweep
+from hil.plans import SweepSettings
+from hil.progress import ProgressBar
+from hil.reproduce import ITEMS, reproduce
+from hil.results import SweepResult
+from hil.theory import EXPERIMENTS
+
+__all__ = ["build_parser", "main"]
+
+MM = 1e-3
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}"
+        ) from None
+    if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+        raise argparse.ArgumentTypeError(f"expected positive numbers, got {text!r}")
+    return vals
+
+
+def _add_sweep(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sweep",
+        help="stepped-sine sweep (fixed-roller, steering-guide, closed-loop)",
+        description="Measure a frequency response like a frequency-response analyser: per "
+        "point settle, integrate over whole cycles (single-bin DFT), check distortion, noise "
+        "and coherence; save every point as it finishes (sweep.json, points.csv) and draw "
+        "bode.png. With no --link the virtual rig (firmware-sim) is started in lockstep.",
+        epilog="defaults with no --rig: "
+        + ", ".join(f"{k} on {v}" for k, v in DEFAULT_PROFILES.items())
+        + f". Shipped profiles: {', '.join(list_profiles())}.",
+    )
+    add_common_options(p)
+    p.add_argument("--experiment", required=True, choices=EXPERIMENTS)
+    p.add_argument("--rig", help="rig profile: shipped name or TOML path")
+    fq = p.add_mutually_exclusive_group()
+    fq.add_argument(
+        "--points", type=_floats, help="omega T1 points, e.g. 0.25,0.5,1,2,4,8 (the default)"
+    )
+    fq.add_argument("--freqs", type=_floats, help="frequencies in Hz instead, e.g. 0.1,0.5,2")
+    p.add_argument("--out", required=True, type=Path, help="result directory")
+    p.add_argument("--json", action="store_true", help="end with one JSON line on stdout")
+    p.add_argument("--resume", action="store_true", help="continue the sweep stored in --out")
+    p.add_argument("--realtime", action="store_true", help="virtual rig in real time")
+    p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
+    p.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the virtual rig's sensor noise (default on)",
+    )
+    p.add_argument(
+        "--disturbance", action="store_true", help="keep the virtual rig's disturbance program"
+    )
+    p.add_argument("--seed", type=int, default=0, help="the virtual rig's noise seed")
+    p.add_argument(
+        "--virtual-link", choices=["socketcand", "slcan", "serial"], default="socketcand"
+    )
+    d = SweepSettings()
+    m = p.add_argument_group("measurement")
+    m.add_argument("--cycles", type=int, help=f"integration cycles per point (default {d.cycles})")
+    m.add_argument(
+        "--min-time", type=float, help=f"shortest integration window, s (default {d.min_time:g})"
+    )
+    m.add_argument(
+        "--settle", type=float, help=f"settling periods per point (default {d.settle_cycles:g})"
+    )
+    m.add_argument(
+        "--settle-t1", type=float, help=f"... but at least this many T1 (default {d.settle_T1:g})"
+    )
+    m.add_argument(
+        "--level", type=float, help=f"auto-level output target, mm (default {d.level / MM:g})"
+    )
+    m.add_argument("--amplitude", type=float, help="fixed excitation amplitude, mm (no auto-level)")
+    m.add_argument("--min-amplitude", type=float, help=f"mm (default {d.min_amplitude / MM:g})")
+    m.add_argument("--max-amplitude", type=float, help=f"mm (default {d.max_amplitude / MM:g})")
+    m.add_argument(
+        "--linearity",
+        type=float,
+        help="repeat each point at this fraction of its amplitude (e.g. 0.5)",
+    )
+    m.add_argument(
+        "--lock",
+        choices=["host", "rig"],
+        help="who locks omega T1 to the measured speed (default host)",
+    )
+    m.add_argument("--retries", type=int, help=f"re-measurements per point (default {d.retries})")
+    r = p.add_argument_group("a real rig (instead of the virtual one)")
+    r.add_argument("--link", choices=["can", "serial"], help="python-can or serial link")
+    r.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
+    r.add_argument("--channel", help="python-can channel")
+    r.add_argument("--bitrate", type=int, help="CAN bitrate")
+    r.add_argument("--host", help="socketcand host")
+    r.add_argument("--port", type=int, help="socketcand port")
+    r.add_argument("--url", help="pyserial URL for --link serial")
+    p.add_argument("--no-plot", action="store_true", help="do not draw bode.png")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=sweep_command)
+
+
+def _settings(args: argparse.Namespace) -> SweepSettings | None:
+    given: dict[str, Any] = {}
+    pairs = {
+        "cycles": ("cycles", 1.0),
+        "min_time": ("min_time", 1.0),
+        "settle": ("settle_cycles", 1.0),
+        "settle_t1": ("settle_T1", 1.0),
+        "level": ("level", MM),
+        "amplitude": ("amplitude", MM),
+        "min_amplitude": ("min_amplitude", MM),
+        "max_amplitude": ("max_amplitude", MM),
+        "linearity": ("linearity", 1.0),
+        "lock": ("lock", None),
+        "retries": ("retries", 1.0),
+    }
+    for arg, (name, scale) in pairs.items():
+        v = getattr(args, arg)
+        if v is not None:
+            given[name] = v if scale is None or scale == 1.0 else v * scale
+    if not given:
+        return None
+    return SweepSettings(**given)
+
+
+def _link_config(args: argparse.Namespace) -> dict[str, Any] | None:
+    if args.link is None:
+        for opt in ("interface", "channel", "bitrate", "host", "port", "url"):
+            if getattr(args, opt) is not None:
+                raise ConfigError(f"--{opt} is for a real rig: give --link too")
+        return None
+    if args.realtime:
+        raise ConfigError("--realtime is for the virtual rig (a real rig always is)")
+    if args.link == "serial":
+        if not args.url:
+            raise ConfigError("--link serial needs --url")
+        return {"kind": "serial", "url": args.url}
+    cfg: dict[str, Any] = {"kind": "can"}
+    for k in ("interface", "channel", "bitrate", "host", "port"):
+        if (v := getattr(args, k)) is not None:
+            cfg[k] = v
+    if cfg.get("interface") == "slcan":
+        cfg.setdefault("sleep_after_open", 0)
+    return cfg
+
+
+def _on_sigterm(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def sweep_command(args: argparse.Namespace) -> int:
+    """``hil sweep``."""
+    settings = _settings(args)
+    link = _link_config(args)
+    bar = None if args.no_progress else ProgressBar()
+    old = signal.signal(signal.SIGTERM, _on_sigterm)  # a kill also shuts the rig down
+    try:
+        result = sweep(
+            args.experiment,
+            args.out,
+            rig=args.rig,
+            points=args.points,
+            freqs=args.freqs,
+            settings=settings,
+            link=link,
+            clock="realtime" if args.realtime else "lockstep",
+            fidelity=args.fidelity,
+            noise=args.noise,
+            disturbance=args.disturbance,
+            seed=args.seed,
+            virtual_link=args.virtual_link,
+            resume=args.resume,
+            progress=bar,
+            plot=not args.no_plot,
+        )
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        if bar is not None:
+            bar.close()
+    if args.json:
+        emit_json(result.summary())
+    else:
+        _print_sweep(result)
+    return 0
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def _print_sweep(result: SweepResult) -> None:
+    cl = result.experiment == "closed-loop"
+    what = (
+        "loop gain L" if cl else ("Y_L/Z" if result.experiment == "steering-guide" else "Y_L/Y_0")
+    )
+    print(f"{result.experiment}: {what}, {len(result)} points, {result.status}; {result.out}")
+    print(
+        f"{'wT1':>7} {'f Hz':>8} {'|H| dB':>8} {'deg':>8} {'theory dB':>9} {'deg':>8} "
+        f"{'err dB':>7} {'err deg':>7} {'THD %':>6} {'coh':>8} {'A mm':>6} {'cyc':>4}"
+    )
+    for p in result.points:
+        mag = p.get("mag")
+        th = p.get("theory_mag")
+        print(
+            f"{_fmt(p.get('wT1'), '7.3f')} {_fmt(p.get('freq_hz'), '8.4f')} "
+            f"{_fmt(None if not mag else 20 * math.log10(mag), '8.3f')} "
+            f"{_fmt(p.get('phase_deg'), '8.2f')} "
+            f"{_fmt(None if not th else 20 * math.log10(th), '9.3f')} "
+            f"{_fmt(p.get('theory_phase_deg'), '8.2f')} {_fmt(p.get('err_db'), '7.3f')} "
+            f"{_fmt(p.get('err_deg'), '7.2f')} "
+            f"{_fmt(None if p.get('thd') is None else 100 * p['thd'], '6.2f')} "
+            f"{_fmt(p.get('coherence'), '8.6f')} "
+            f"{_fmt(None if p.get('amplitude_m') is None else p['amplitude_m'] / MM, '6.3f')} "
+            f"{_fmt(p.get('cycles'), '4d')}"
+        )
+    rig = result.header.get("rig", {})
+    if rig:
+        print(
+            f"rig {rig.get('name')}: KL {_fmt(rig.get('KL'), '.4g')}, T1 "
+            f"{_fmt(rig.get('T1_s'), '.4g')} s, L/L1 {_fmt(rig.get('L_over_L1'), '.4g')}, "
+            f"V {_fmt(rig.get('speed_m_s'), '.4g')} m/s, T {_fmt(rig.get('tension_N'), '.4g')} N"
+            f" ({rig.get('values', '')})"
+        )
+
+
+def _add_fit(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "fit",
+        help="fit KL, T1 (L/L1) to a measured sweep",
+        description="Least-squares fit of the second-order theory (Eq. 4.2.7 / 4.4.4) to a "
+        "sweep's complex response, with confidence intervals from the Jacobian, and what the "
+        "fit implies: E*I from KL and the tension, the web speed from T1 and the span.",
+    )
+    add_common_options(p)
+    p.add_argument("dir", type=Path, help="a sweep's result directory")
+    p.add_argument("--shear", action="store_true", help="also fit nT/AG")
+    p.add_argument(
+        "--skew",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="fit a channel timing skew (nuisance parameter; default on)",
+    )
+    p.add_argument("--order", type=int, choices=[1, 2], default=2, help="theory order")
+    p.add_argument("--confidence", type=float, default=0.95, help="confidence level")
+    p.add_argument("--json", action="store_true", help="one JSON line on stdout")
+    p.set_defaults(func=fit_command)
+
+
+def fit_command(args: argparse.Namespace) -> int:
+    """``hil fit``."""
+    fit = fit_sweep(
+        args.dir, shear=args.shear, skew=args.skew, order=args.order, confidence=args.confidence
+    )
+    if args.json:
+        emit_json(fit.to_dict())
+        return 0
+    pct = round(100 * fit.confidence)
+    print(
+        f"{fit.experiment}: order-{fit.order} fit to {fit.points} points (dof {fit.dof}); rms "
+        f"misfit {fit.rms_db:.4f} dB, {fit.rms_deg:.3f} deg; {fit.message}"
+    )
+    print(
+        f"{'parameter':<10} {'value':>12} {'std':>10} {f'{pct}% interval':>25} "
+        f"{'truth':>10} {'error':>8}"
+    )
+    for p in fit.parameters.values():
+        err = p.rel_error
+        print(
+            f"{p.name:<10} {p.value:12.6g} {p.std:10.3g} "
+            f"{f'[{p.ci[0]:.6g}, {p.ci[1]:.6g}]':>25} {_fmt(p.truth, '10.6g')} "
+            f"{'-' if err is None else f'{100 * err:+.2f} %':>8}"
+        )
+    for name, q in fit.implied.items():
+        exp = q.get("expected")
+        extra = "" if exp is None else f"  (rig: {exp:.6g})"
+        std = q.get("std")
+        sd = "" if std is None or not math.isfinite(std) else f" +- {std:.3g}"
+        print(f"implied {name}: {q['value']:.6g}{sd}{extra}")
+    return 0
+
+
+def _add_reproduce(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="the thesis' §4.7 verification on the virtual rig, from one command",
+        description="Fixed roller at KL = 9.6 and 2 (Fig. 4.7.4), oversteering and "
+        "understeering guide (Figs. 4.7.7, 4.7.8), the numeric web model against the "
+        "second-order theory, the closed guide loop against its design; fits; figures and "
+        "summary.md in --out.",
+    )
+    add_common_options(p)
+    p.add_argument("--out", required=True, type=Path, help="output directory")
+    p.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the rigs' sensor noise (default on)",
+    )
+    p.add_argument("--points", type=_floats, help="omega T1 points (default 0.25 ... 8)")
+    p.add_argument("--items", help="comma-separated subset of: " + ", ".join(i.key for i in ITEMS))
+    p.add_argument("--json", action="store_true", help="end with the summary as one JSON line")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=reproduce_command)
+
+
+def reproduce_command(args: argparse.Namespace) -> int:
+    """``hil reproduce``."""
+    bar = None if args.no_progress else ProgressBar()
+    items = None if args.items is None else [k for k in args.items.split(",") if k]
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        summary = reproduce(
+            args.out, noise=args.noise, points=args.points, items=items, progress=bar
+        )
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        if bar is not None:
+            bar.close()
+    if args.json:
+        emit_json(summary)
+    else:
+        print((args.out / "summary.md").read_text(encoding="utf-8"))
+    return 0
+
+
+def bench_command(args: argparse.Namespace) -> int:
+    """``hil bench`` (scenarios to come)."""
+    print("hil bench: not yet", file=sys.stderr)
+    return 2
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,20 +365,18 @@ def build_parser() -> argparse.ArgumentParser:
         "scenarios against a real rig or the virtual rig (firmware-sim).",
     )
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("sweep", help="stepped-sine sweep (fixed-roller, steering-guide, closed-loop)")
-    sub.add_parser("fit", help="fit KL, T1, L/L1 to a measured sweep")
-    sub.add_parser("bench", help="run bench-test scenarios")
+    _add_sweep(sub)
+    _add_fit(sub)
+    _add_reproduce(sub)
+    b = sub.add_parser("bench", help="run bench-test scenarios (not yet)")
+    add_common_options(b)
+    b.set_defaults(func=bench_command)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``hil``."""
-    args = build_parser().parse_args(argv)
-    print(
-        f"hil {args.command}: not yet available in this release (see issues 5 and 6)",
-        file=sys.stderr,
-    )
-    return 2
+    return run_main(build_parser(), argv, lambda args: args.func(args))
 
 
 if __name__ == "__main__":

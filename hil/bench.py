@@ -1,0 +1,571 @@
+"""Bench testing on the virtual rig: scripted scenarios with expectations and a verdict.
+
+A scenario is a TOML file (the shipped library is ``hil/scenarios/``)::
+
+    name = "sensor-silence"
+    description = "The exiting-span head goes silent for 300 ms ..."
+    duration = "3 s"
+
+    [rig]                      # how the virtual rig runs (all optional)
+    profile = "shelton1968"    # or a path
+    noise = true               # sensor noise of the profile
+    disturbance = false        # the profile's disturbance program
+    fidelity = "second"
+
+    [loop]                     # LoopConfig overrides (optional)
+    source = "edge1"
+    actuator_retry = "0.5 s"
+
+    [[events]]                 # what happens, when (rig time from the start)
+    at = "1 s"
+    action = "fault"           # fault | clear_faults | guide_point | upstream | speed |
+    fault = "sensor_silence"   # speed_ramp | tension | mode
+    channel = 3
+    duration = "300 ms"
+
+    [[expect]]                 # what must be true
+    check = "event_within"     # event_within | no_event | max_abs_error | settles |
+    event = "web_lost"         # no_lost_log_records | rejected_frames | within_limits
+    after = "1 s"
+    within = "25 ms"
+
+Scenarios are plans (:mod:`hil.plans` vocabulary) executed by the one
+:class:`~hil.runner.Runner`, so startup / execute / shutdown (actuator stopped,
+results closed) always run. :func:`run_bench` starts a fresh virtual rig for each
+scenario, runs it (lockstep by default), writes ``report.json`` and one PNG trace
+per scenario (web error, guide position, events), and returns the verdicts.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import tomllib
+from collections.abc import Callable, Generator, Iterable, Mapping
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from guidectl.design import design_for_profile  # noqa: E402
+from guidectl.errors import ConfigError, GuidectlError  # noqa: E402
+from guidectl.link import open_link  # noqa: E402
+from guidectl.loop.engine import GuideLoop, GuideSource, LoopConfig, Mode  # noqa: E402
+from guidectl.protocol.messages import FaultCode, SimControl, SimWeb  # noqa: E402
+from guidectl.rig import load_profile  # noqa: E402
+from guidectl.rig.virtual import VirtualRig  # noqa: E402
+from guidectl.units import parse_quantity  # noqa: E402
+from hil.messages import Msg, close_run, open_run, run_loop, save  # noqa: E402
+from hil.runner import LoopRecord, LoopRun, Runner  # noqa: E402
+
+__all__ = [
+    "CheckResult",
+    "Scenario",
+    "ScenarioResult",
+    "load_scenario",
+    "run_bench",
+    "scenario_plan",
+    "shipped_scenarios",
+]
+
+log = logging.getLogger(__name__)
+
+ACTIONS = (
+    "fault",
+    "clear_faults",
+    "guide_point",
+    "upstream",
+    "speed",
+    "speed_ramp",
+    "tension",
+    "mode",
+)
+CHECKS = (
+    "event_within",
+    "no_event",
+    "max_abs_error",
+    "settles",
+    "no_lost_log_records",
+    "rejected_frames",
+    "within_limits",
+)
+_LOOP_KEYS = {
+    "source": ("text", lambda v: GuideSource(v)),
+    "mode": ("text", lambda v: Mode(v)),
+    "guide_point": ("length", float),
+    "deadband": ("length", float),
+    "jog_speed": ("speed", float),
+    "sensor_timeout": ("time", float),
+    "stale_action": ("text", str),
+    "actuator_retry": ("time", float),
+    "actuator_fault_time": ("time", float),
+    "link_timeout": ("time", float),
+}
+
+
+# -- the scenario file -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A parsed scenario (SI units). See the module docstring for the file format."""
+
+    name: str
+    description: str
+    duration: float
+    profile: str
+    noise: bool
+    disturbance: bool | list[str]
+    fidelity: str
+    loop: dict[str, Any]
+    events: list[dict[str, Any]]
+    expect: list[dict[str, Any]]
+    source: str = ""
+
+
+def _q(table: Mapping[str, Any], key: str, dim: str, where: str, default: Any = None) -> Any:
+    if key not in table:
+        if default is None:
+            raise ConfigError(f"{where}: missing key {key!r}")
+        return default
+    return parse_quantity(table[key], dim, f"{where}.{key}")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Parse a scenario file; errors name the file and the key.
+
+    Raises
+    ------
+    ConfigError
+        For bad TOML, unknown actions or checks, missing keys, bad units.
+    """
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    where = p.name
+    for key in data:
+        if key not in ("name", "description", "duration", "rig", "loop", "events", "expect"):
+            raise ConfigError(f"{where}: unknown key {key!r}")
+    name = data.get("name")
+    if not isinstance(name, str) or not name:
+        raise ConfigError(f"{where}: 'name' must be a non-empty string")
+    duration = _q(data, "duration", "time", where)
+    if not 0 < duration <= 600:
+        raise ConfigError(f"{where}.duration must lie in (0, 600] s")
+    rig = data.get("rig", {})
+    loop: dict[str, Any] = {}
+    for key, raw in data.get("loop", {}).items():
+        if key not in _LOOP_KEYS:
+            raise ConfigError(f"{where}.loop: unknown key {key!r}; known: {', '.join(_LOOP_KEYS)}")
+        dim, conv = _LOOP_KEYS[key]
+        try:
+            loop[key] = (
+                conv(raw)
+                if dim == "text"
+                else conv(parse_quantity(raw, dim, f"{where}.loop.{key}"))
+            )
+        except ValueError as exc:
+            raise ConfigError(f"{where}.loop.{key}: {exc}") from None
+    events = []
+    for i, ev in enumerate(data.get("events", [])):
+        w = f"{where}.events[{i}]"
+        action = ev.get("action")
+        if action not in ACTIONS:
+            raise ConfigError(f"{w}.action must be one of {', '.join(ACTIONS)} (got {action!r})")
+        e: dict[str, Any] = {"action": action, "at": _q(ev, "at", "time", w)}
+        if action == "fault":
+            try:
+                e["fault"] = FaultCode(ev.get("fault"))
+            except ValueError:
+                raise ConfigError(f"{w}.fault: unknown fault {ev.get('fault')!r}") from None
+            e["channel"] = int(ev.get("channel", 0))
+            e["duration"] = _q(ev, "duration", "time", w, 0.0)
+        elif action in ("guide_point", "upstream"):
+            e["value"] = _q(ev, "value", "length", w)
+            e["sine_amplitude"] = _q(ev, "sine_amplitude", "length", w, 0.0)
+            e["sine_frequency"] = _q(ev, "sine_frequency", "frequency", w, 0.0)
+        elif action == "speed":
+            e["value"] = _q(ev, "value", "speed", w)
+        elif action == "speed_ramp":
+            e["value"] = _q(ev, "value", "speed", w)
+            e["ramp"] = _q(ev, "ramp", "time", w)
+        elif action == "tension":
+            e["value"] = _q(ev, "value", "force", w)
+        elif action == "mode":
+            try:
+                e["value"] = Mode(ev.get("value"))
+            except ValueError:
+                raise ConfigError(f"{w}.value: unknown mode {ev.get('value')!r}") from None
+        events.append(e)
+    expect = []
+    for i, ex in enumerate(data.get("expect", [])):
+        w = f"{where}.expect[{i}]"
+        check = ex.get("check")
+        if check not in CHECKS:
+            raise ConfigError(f"{w}.check must be one of {', '.join(CHECKS)} (got {check!r})")
+        c: dict[str, Any] = {"check": check}
+        if check in ("event_within", "no_event"):
+            if not isinstance(ex.get("event"), str):
+                raise ConfigError(f"{w}: 'event' must name a loop event")
+            c["event"] = ex["event"]
+            c["after"] = _q(ex, "after", "time", w, 0.0)
+            if check == "event_within":
+                c["within"] = _q(ex, "within", "time", w)
+        elif check == "max_abs_error":
+            c["limit"] = _q(ex, "limit", "length", w)
+            c["from"] = _q(ex, "from", "time", w, 0.0)
+            c["to"] = _q(ex, "to", "time", w, duration)
+        elif check == "settles":
+            c["after"] = _q(ex, "after", "time", w)
+            c["within"] = _q(ex, "within", "time", w)
+            c["tolerance"] = _q(ex, "tolerance", "length", w)
+            c["to"] = _q(ex, "to", "time", w, duration)
+        elif check == "rejected_frames":
+            c["min"] = int(ex.get("min", 1))
+        expect.append(c)
+    if not expect:
+        raise ConfigError(f"{where}: a scenario needs at least one [[expect]]")
+    return Scenario(
+        name=name,
+        description=str(data.get("description", "")),
+        duration=duration,
+        profile=str(rig.get("profile", "shelton1968")),
+        noise=bool(rig.get("noise", True)),
+        disturbance=_disturbance(rig.get("disturbance", False), where),
+        fidelity=str(rig.get("fidelity", "second")),
+        loop=loop,
+        events=sorted(events, key=lambda e: e["at"]),
+        expect=expect,
+        source=str(p),
+    )
+
+
+def _disturbance(value: Any, where: str) -> bool | list[str]:
+    from firmware_sim.plant import DISTURBANCES
+
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, list) and all(v in DISTURBANCES for v in value):
+        return list(value)
+    raise ConfigError(
+        f"{where}.rig.disturbance: true, false or a list of {', '.join(DISTURBANCES)}"
+    )
+
+
+def shipped_scenarios() -> list[Path]:
+    """The scenario library shipped with hil."""
+    root = resources.files("hil") / "scenarios"
+    return sorted(Path(str(p)) for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+# -- executing: the scenario as a plan -----------------------------------------------------------
+
+
+class _Script:
+    """The scenario's events as an ``on_cycle`` hook of the guide loop."""
+
+    def __init__(self, sc: Scenario, speed: float, tension: float) -> None:
+        self.pending = list(sc.events)
+        self.speed, self.tension = speed, tension
+        self.offset = 0.0
+        self.offset_sine: tuple[float, float, float] = (0.0, 0.0, 0.0)  # amp, f, t0
+        self.point_sine: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.base_point = 0.0
+        self.ramp: tuple[float, float, float, float] | None = None  # t0, t1, v0, v1
+        self.counter = 0
+        self.last_web: tuple[float, float, float] | None = None
+
+    def __call__(self, loop: GuideLoop, t: float) -> None:
+        while self.pending and t >= self.pending[0]["at"]:
+            self._start(loop, self.pending.pop(0), t)
+        if self.ramp is not None:
+            t0, t1, v0, v1 = self.ramp
+            a = min(1.0, (t - t0) / (t1 - t0))
+            self.speed = v0 + a * (v1 - v0)
+            if a >= 1.0:
+                self.ramp = None
+        amp, f, t0 = self.point_sine
+        loop.config.guide_point = self.base_point + (
+            amp * math.sin(2 * math.pi * f * (t - t0)) if amp else 0.0
+        )
+        amp, f, t0 = self.offset_sine
+        offset = self.offset + (amp * math.sin(2 * math.pi * f * (t - t0)) if amp else 0.0)
+        web = (round(self.speed, 3), round(self.tension, 1), round(offset, 6))
+        if web != self.last_web:
+            self.last_web = web
+            self.counter = (self.counter + 1) % 16
+            loop.link.send("SimWeb", SimWeb(self.speed, self.tension, offset))
+
+    def _start(self, loop: GuideLoop, ev: dict[str, Any], t: float) -> None:
+        a = ev["action"]
+        if a == "fault":
+            self.counter = (self.counter + 1) % 256
+            loop.link.send(
+                "SimControl",
+                SimControl.inject(
+                    ev["fault"], self.counter, ev["channel"], round(ev["duration"] * 1000)
+                ),
+            )
+        elif a == "clear_faults":
+            loop.link.send("SimControl", SimControl.clear_faults(1))
+        elif a == "guide_point":
+            self.base_point = ev["value"]
+            self.point_sine = (ev["sine_amplitude"], ev["sine_frequency"], t)
+        elif a == "upstream":
+            self.offset = ev["value"]
+            self.offset_sine = (ev["sine_amplitude"], ev["sine_frequency"], t)
+        elif a == "speed":
+            self.speed = ev["value"]
+        elif a == "speed_ramp":
+            self.ramp = (t, t + ev["ramp"], self.speed, ev["value"])
+        elif a == "tension":
+            self.tension = ev["value"]
+        elif a == "mode":
+            loop.set_mode(ev["value"])
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """One expectation and its outcome."""
+
+    check: str
+    passed: bool
+    detail: str
+    spec: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        spec = {
+            k: (str(v) if not isinstance(v, int | float | str | bool) else v)
+            for k, v in self.spec.items()
+        }
+        return {"check": self.check, "passed": self.passed, "detail": self.detail, **spec}
+
+
+@dataclass
+class ScenarioResult:
+    """A scenario's verdict, the record it was judged on, and its files."""
+
+    name: str
+    passed: bool
+    checks: list[CheckResult]
+    record: LoopRecord | None
+    trace: str | None = None
+    error: str | None = None
+    link_rejected: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """The entry of ``hil bench --json``."""
+        return {
+            "name": self.name,
+            "passed": self.passed,
+            "checks": [c.to_dict() for c in self.checks],
+            "trace": self.trace,
+            "error": self.error,
+            "events": [] if self.record is None else self.record.events,
+        }
+
+
+def evaluate(
+    sc: Scenario, rec: LoopRecord, rate_hz: float, limits: tuple[float, float], link_rejected: int
+) -> list[CheckResult]:
+    """Judge a loop record against the scenario's expectations."""
+    out = []
+    events = rec.events
+    for c in sc.expect:
+        kind = c["check"]
+        if kind == "event_within":
+            times = [e["t"] for e in events if e["name"] == c["event"] and e["t"] >= c["after"]]
+            ok = bool(times) and times[0] - c["after"] <= c["within"] + 0.5 / rate_hz
+            detail = (
+                f"{c['event']} at {times[0]:.3f} s ({(times[0] - c['after']) * 1e3:.0f} ms "
+                f"after {c['after']:.3f} s; limit {c['within'] * 1e3:.0f} ms)"
+                if times
+                else f"no {c['event']} after {c['after']:.3f} s"
+            )
+        elif kind == "no_event":
+            times = [e["t"] for e in events if e["name"] == c["event"] and e["t"] >= c["after"]]
+            ok = not times
+            detail = "none" if ok else f"{c['event']} at {times[0]:.3f} s"
+        elif kind == "max_abs_error":
+            m = (rec.t >= c["from"]) & (rec.t <= c["to"]) & np.isfinite(rec.y)
+            peak = float(np.max(np.abs(rec.error[m]))) if np.any(m) else math.inf
+            ok = peak <= c["limit"]
+            detail = f"max |error| {peak * 1e3:.4f} mm (limit {c['limit'] * 1e3:.4f} mm)"
+        elif kind == "settles":
+            m = (rec.t >= c["after"] + c["within"]) & (rec.t <= c["to"]) & np.isfinite(rec.y)
+            peak = float(np.max(np.abs(rec.error[m]))) if np.any(m) else math.inf
+            ok = peak <= c["tolerance"]
+            detail = (
+                f"|error| <= {peak * 1e3:.4f} mm from {c['within'] * 1e3:.0f} ms after "
+                f"{c['after']:.3f} s (tolerance {c['tolerance'] * 1e3:.4f} mm)"
+            )
+        elif kind == "no_lost_log_records":
+            expected = round(sc.duration * rate_hz)
+            n = rec.t.size
+            gaps = int(np.sum(np.diff(rec.t) > 1.5 / rate_hz)) if n > 1 else 0
+            ok = n >= expected - 1 and gaps == 0
+            detail = f"{n} cycle records of {expected}, {gaps} gaps"
+        elif kind == "rejected_frames":
+            ok = link_rejected >= c["min"]
+            detail = f"{link_rejected} frames refused and counted by the link (min {c['min']})"
+        else:  # within_limits
+            lo, hi = limits
+            cmd = rec.command[np.isfinite(rec.command)]
+            ok = bool(np.all(cmd >= lo - 1e-9) and np.all(cmd <= hi + 1e-9))
+            detail = (
+                f"command {cmd.min() * 1e3:.3f} .. {cmd.max() * 1e3:.3f} mm within "
+                f"{lo * 1e3:.3f} .. {hi * 1e3:.3f} mm"
+            )
+        out.append(CheckResult(kind, bool(ok), detail, dict(c)))
+    return out
+
+
+def scenario_plan(
+    sc: Scenario, loop_config: LoopConfig, controller: Any, holder: dict[str, Any]
+) -> Generator[Msg, Any, LoopRecord]:
+    """The scenario as a plan: header, the guide loop with the script, the record."""
+    yield open_run(
+        {
+            "kind": "hil bench",
+            "scenario": sc.name,
+            "description": sc.description,
+            "source": sc.source,
+            "duration_s": sc.duration,
+            "rig": sc.profile,
+            "noise": sc.noise,
+            "disturbance": sc.disturbance,
+        }
+    )
+    script = _Script(sc, holder["speed"], holder["tension"])
+
+    def on_cycle(loop: GuideLoop, t: float) -> None:
+        holder["loop"] = loop
+        script(loop, t)
+
+    rec: LoopRecord = yield run_loop(LoopRun(controller, loop_config, sc.duration, on_cycle))
+    yield save({"scenario": sc.name, "cycles": int(rec.t.size), "events": len(rec.events)})
+    yield close_run("complete")
+    return rec
+
+
+def _trace(res: ScenarioResult, sc: Scenario, path: Path) -> str:
+    rec = res.record
+    assert rec is not None
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
+    ax1.plot(rec.t, rec.error * 1e3, lw=0.8, label="web error at the sensor")
+    ax1.set_ylabel("error (mm)")
+    ax2.plot(rec.t, rec.command * 1e3, lw=0.8, label="stroke command")
+    ax2.plot(rec.t, rec.stroke * 1e3, lw=0.8, label="slider stroke")
+    ax2.set_ylabel("guide (mm)")
+    ax2.set_xlabel("time (s)")
+    for ev in rec.events:
+        for ax in (ax1, ax2):
+            ax.axvline(ev["t"], color="r", lw=0.6, alpha=0.6)
+        ax1.annotate(
+            ev["name"],
+            (ev["t"], 0),
+            xycoords=("data", "axes fraction"),
+            rotation=90,
+            fontsize=7,
+            va="bottom",
+            color="r",
+        )
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    verdict = "PASS" if res.passed else "FAIL"
+    ax1.set_title(f"{sc.name}: {verdict}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return str(path)
+
+
+def run_scenario(
+    sc: Scenario,
+    out: Path,
+    *,
+    link: str = "socketcand",
+    realtime: bool = False,
+    profile_override: str | None = None,
+) -> ScenarioResult:
+    """Run one scenario on a fresh virtual rig; write its trace; return the verdict."""
+    profile = load_profile(profile_override or sc.profile)
+    extra = ["--seed", "1"]
+    if not sc.noise:
+        extra.append("--no-noise")
+    if sc.disturbance is False:
+        extra.append("--no-disturbance")
+    elif isinstance(sc.disturbance, list):
+        extra += ["--disturbances", ",".join(sc.disturbance)]
+    design = design_for_profile(profile)
+    controller = design.controller()
+    cfg = LoopConfig(sensor_timeout=profile.sensors_timeout, **sc.loop)
+    holder: dict[str, Any] = {"speed": profile.machine_speed, "tension": profile.machine_tension}
+    try:
+        with VirtualRig(
+            link,
+            rig=profile_override or sc.profile,
+            clock="realtime" if realtime else "lockstep",
+            fidelity=sc.fidelity,
+            extra_args=extra,
+        ) as rig:
+            lc = rig.link_config()
+            kind = lc.pop("kind")
+            rig_link = open_link(kind, **lc)
+            try:
+                runner = Runner(rig_link, profile, clock="realtime" if realtime else "lockstep")
+                rec = runner.run(scenario_plan(sc, cfg, controller, holder))
+                rejected = sum(rig_link.stats.rx_rejected.values())
+            finally:
+                rig_link.shutdown()
+    except (GuidectlError, OSError) as exc:
+        log.error("scenario %s could not run: %s", sc.name, exc)
+        return ScenarioResult(sc.name, False, [], None, error=str(exc))
+    loop = holder.get("loop")
+    limits = loop.limits if loop is not None else (-math.inf, math.inf)
+    checks = evaluate(sc, rec, cfg.rate_hz, limits, rejected)
+    res = ScenarioResult(
+        sc.name, all(c.passed for c in checks), checks, rec, link_rejected=rejected
+    )
+    res.trace = _trace(res, sc, out / f"{sc.name}.png")
+    return res
+
+
+def run_bench(
+    scenarios: Iterable[str | Path],
+    out: str | Path,
+    *,
+    link: str = "socketcand",
+    realtime: bool = False,
+    profile: str | None = None,
+    on_result: Callable[[ScenarioResult], None] | None = None,
+) -> list[ScenarioResult]:
+    """Run scenario files (or directories of them); write ``report.json`` as it goes."""
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    for s in scenarios:
+        p = Path(s)
+        paths.extend(sorted(p.glob("*.toml")) if p.is_dir() else [p])
+    parsed = [load_scenario(p) for p in paths]  # all errors before anything runs
+    results: list[ScenarioResult] = []
+    for sc in parsed:
+        res = run_scenario(sc, out_dir, link=link, realtime=realtime, profile_override=profile)
+        results.append(res)
+        report = {"scenarios": [r.to_dict() for r in results], "out": str(out_dir)}
+        (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str))
+        if on_result is not None:
+            on_result(res)
+    return results
