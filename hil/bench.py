@@ -523,13 +523,21 @@ def run_scenario(
         ) as rig:
             lc = rig.link_config()
             kind = lc.pop("kind")
-            rig_link = open_link(kind, **lc)
+            links: list[Any] = []
+
+            def factory() -> Any:
+                new = open_link(kind, **lc)
+                links.append(new)
+                return new
+
+            runner = Runner(factory(), profile, clock="realtime" if realtime else "lockstep",
+                            link_factory=factory)
             try:
-                runner = Runner(rig_link, profile, clock="realtime" if realtime else "lockstep")
                 rec = runner.run(scenario_plan(sc, cfg, controller, holder))
-                rejected = sum(rig_link.stats.rx_rejected.values())
+                rejected = sum(sum(ln.stats.rx_rejected.values()) for ln in links)
             finally:
-                rig_link.shutdown()
+                for ln in links:
+                    ln.shutdown()
     except (GuidectlError, OSError) as exc:
         log.error("scenario %s could not run: %s", sc.name, exc)
         return ScenarioResult(sc.name, False, [], None, error=str(exc))

@@ -358,6 +358,9 @@ class Runner:
         Progress bar.
     timeout_s : float
         Longest silence of the rig (or wait for a lockstep acknowledgement), s.
+    link_factory : callable, optional
+        Opens a new link to the rig; lets ``run_loop`` reconnect after a link loss (the
+        runner then continues on the new link, :attr:`link`).
 
     Examples
     --------
@@ -375,12 +378,14 @@ class Runner:
         subscribers: Sequence[Subscriber] = (),
         progress: ProgressCallback | None = None,
         timeout_s: float = 5.0,
+        link_factory: Callable[[], RigLink] | None = None,
     ) -> None:
         if clock not in ("lockstep", "realtime"):
             raise ExperimentError(f"clock must be lockstep or realtime (got {clock!r})")
         if not (0.001 <= max_step_s <= 0.099):
             raise ExperimentError(f"max_step_s must lie in [0.001, 0.099] s (got {max_step_s!r})")
         self.link = link
+        self.link_factory = link_factory
         self.profile = profile
         self.clock = clock
         self.max_step_ms = int(round(max_step_s * 1000))
@@ -531,16 +536,22 @@ class Runner:
     def _do_run_loop(self, spec: LoopRun) -> LoopRecord:
         rec = _LoopRecorder()
         clock: LockstepClock | RealtimeClock = (
-            LockstepClock(self.link, timeout=self.timeout_s)
+            # a missed acknowledgement inside the loop is a link fault the loop handles:
+            # wait briefly, not the runner's full timeout
+            LockstepClock(self.link, timeout=min(self.timeout_s, 0.25))
             if self.lockstep
             else RealtimeClock(spec.config.rate_hz)
         )
         loop = GuideLoop(
-            self.link, self.profile, spec.controller, spec.config, clock=clock, cycle_log=rec
+            self.link, self.profile, spec.controller, spec.config, clock=clock, cycle_log=rec,
+            link_factory=self.link_factory,
         )
         loop.run(spec.duration_s, on_cycle=spec.on_cycle)
         if loop.link is not self.link:
-            raise ExperimentError("the guide loop reconnected to another link")
+            if self.link_factory is None:
+                raise ExperimentError("the guide loop reconnected to another link")
+            log.info("the guide loop reconnected; the runner continues on the new link")
+            self.link = loop.link
         self._drain()
         if self.lockstep:
             status = self.link.latest("SimStatus")

@@ -26,6 +26,7 @@ import logging
 import math
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -318,6 +319,19 @@ class GuideLoop:
         self._update_limits()
         self.status: dict[str, Any] = {}
         self.implausible_web_state = 0
+        self.rejected_samples: Counter[str] = Counter()
+        self._accepted: dict[str, tuple[int, float, str]] = {}
+        self._last_counter: dict[str, int] = {}
+        self._refusals: dict[str, int] = {}
+        # plausible motion per rig cycle: the web cannot move faster than the guide can
+        # steer it (V times the largest roller angle) plus sensor noise; the slider not
+        # faster than its servo
+        cyc = 1e-3
+        max_angle = float(self.guide.roller_angle(profile.guide_max_stroke))
+        self._edge_jump = profile.machine_max_speed * max_angle * cyc + (
+            6 * profile.sensors_noise + 10e-6
+        )
+        self._slider_jump = 3 * profile.servo_max_rate * cyc + 5e-6
 
     # -- plumbing -------------------------------------------------------------------------
     def _attach(self, link: RigLink) -> None:
@@ -375,7 +389,16 @@ class GuideLoop:
         return self._limits
 
     # -- samples --------------------------------------------------------------------------
-    def _sample(self, name: str, signal: str) -> _Sample:
+    def _sample(self, name: str, signal: str, max_jump: float | None = None) -> _Sample:
+        """The latest ``signal`` of ``name`` (m) with its freshness.
+
+        With ``max_jump`` (m per rig cycle) a fresh sample is also checked for
+        plausibility: its rolling counter must have advanced by 1..4 and its value may
+        not jump further than physically possible; an implausible sample (a corrupted
+        frame that still decodes) is refused and counted in :attr:`rejected_samples`,
+        and the previous value is kept. After 5 refusals in a row the link is believed
+        (re-synchronisation after a genuine jump, e.g. a rig restart).
+        """
         latest = self.link.latest(name)
         st = self._st
         if latest is None:
@@ -383,14 +406,46 @@ class GuideLoop:
             return _Sample(None, "missing", False, st.stale[name])
         fresh = latest.t_rx != st.last_rx.get(name)
         st.last_rx[name] = latest.t_rx
-        st.stale[name] = 0 if fresh else st.stale.get(name, 0) + 1
-        value = latest.signals.get(signal)
+        raw = latest.signals.get(signal)
+        value = None if raw is None else float(raw) * UM
         status = str(latest.signals.get("Status", "valid"))
-        return _Sample(None if value is None else float(value) * UM, status, fresh, st.stale[name])
+        if fresh and max_jump is not None and value is not None:
+            value, status, fresh = self._plausible(name, latest.signals, value, status, max_jump)
+        st.stale[name] = 0 if fresh else st.stale.get(name, 0) + 1
+        if not fresh and name in self._accepted:
+            value, status = self._accepted[name][1], self._accepted[name][2]
+        return _Sample(value, status, fresh, st.stale[name])
+
+    def _plausible(
+        self, name: str, signals: Any, value: float, status: str, max_jump: float
+    ) -> tuple[float, str, bool]:
+        counter = int(signals.get("Counter", 0))
+        prev = self._accepted.get(name)
+        last_counter = self._last_counter.get(name)
+        self._last_counter[name] = counter
+        if prev is None:
+            self._accepted[name] = (counter, value, status)
+            return value, status, True
+        step = (counter - last_counter) % 16 if last_counter is not None else 1
+        reason = None
+        if not 1 <= step <= 4:
+            reason = "counter"
+        elif abs(value - prev[1]) > max_jump * ((counter - prev[0]) % 16 or 16):
+            reason = "jump"
+        if reason is None or self._refusals.get(name, 0) >= 5:
+            self._refusals[name] = 0
+            self._accepted[name] = (counter, value, status)
+            return value, status, True
+        self._refusals[name] = self._refusals.get(name, 0) + 1
+        self.rejected_samples[f"{name}:{reason}"] += 1
+        return prev[1], prev[2], False
 
     def _guiding_position(self) -> tuple[float | None, str, int]:
         """Web position at the guiding head(s), worst status, stale cycles."""
-        samples = [self._sample(n, "Position") for n in SOURCE_MESSAGES[self.config.source]]
+        samples = [
+            self._sample(n, "Position", self._edge_jump)
+            for n in SOURCE_MESSAGES[self.config.source]
+        ]
         timeout = max(1, round(self.config.sensor_timeout * self.config.rate_hz))
         usable = [
             s
@@ -431,7 +486,7 @@ class GuideLoop:
                     self._update_limits()
             else:
                 self.implausible_web_state += 1
-        slider = self._sample("SliderFeedback", "Stroke")
+        slider = self._sample("SliderFeedback", "Stroke", self._slider_jump)
         stroke = slider.value if slider.value is not None else st.command
         y, status, stale = self._guiding_position()
 
@@ -814,4 +869,6 @@ class GuideLoop:
             "log": None if log_path is None else str(log_path),
             "controller": self.controller.name,
             "limits_mm": [v * 1e3 for v in self._limits],
+            "rejected_samples": dict(self.rejected_samples),
+            "implausible_web_state": self.implausible_web_state,
         }
