@@ -530,8 +530,12 @@ def run_scenario(
                 links.append(new)
                 return new
 
-            runner = Runner(factory(), profile, clock="realtime" if realtime else "lockstep",
-                            link_factory=factory)
+            runner = Runner(
+                factory(),
+                profile,
+                clock="realtime" if realtime else "lockstep",
+                link_factory=factory,
+            )
             try:
                 rec = runner.run(scenario_plan(sc, cfg, controller, holder))
                 rejected = sum(sum(ln.stats.rx_rejected.values()) for ln in links)

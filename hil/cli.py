@@ -4,7 +4,7 @@
                 closed guide loop), results point by point, ``--resume``, Bode PNG;
 ``hil fit``     KL, T1 (L/L1) from a measured sweep, with confidence intervals;
 ``hil reproduce`` the §4.7 verification on the virtual rig, figures and summary;
-``hil bench``   bench-test scenarios (not yet).
+``hil bench``   bench-test scenarios on the virtual rig: verdicts, report, traces.
 
 Units at this edge: amplitudes in mm, frequencies as omega T1 or Hz; SI inside.
 """
@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import math
 import signal
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -352,9 +351,59 @@ def reproduce_command(args: argparse.Namespace) -> int:
 
 
 def bench_command(args: argparse.Namespace) -> int:
-    """``hil bench`` (scenarios to come)."""
-    print("hil bench: not yet", file=sys.stderr)
-    return 2
+    """``hil bench``: run scenarios, print the pass/fail table, exit 0 only if all pass."""
+    from hil.bench import load_scenario, run_bench, shipped_scenarios
+
+    targets = args.scenarios or [str(p) for p in shipped_scenarios()]
+    for t in targets:  # parse everything first: a typo fails before anything runs
+        p = Path(t)
+        if p.is_dir():
+            for f in sorted(p.glob("*.toml")):
+                load_scenario(f)
+        elif not p.exists():
+            raise ConfigError(f"no scenario file or directory {t!r}")
+        else:
+            load_scenario(p)
+    if args.link not in ("socketcand", "slcan", "serial"):
+        raise ConfigError(f"--link must be socketcand, slcan or serial (got {args.link!r})")
+
+    def row(res: Any) -> None:
+        if args.json:
+            return
+        mark = "PASS" if res.passed else "FAIL"
+        print(f"{mark}  {res.name}", flush=True)
+        for c in res.checks:
+            print(f"      {'ok ' if c.passed else 'BAD'} {c.check:20s} {c.detail}", flush=True)
+        if res.error:
+            print(f"      error: {res.error}", flush=True)
+
+    results = run_bench(
+        targets,
+        args.out,
+        link=args.link,
+        realtime=args.realtime,
+        profile=args.rig,
+        on_result=row,
+    )
+    passed = sum(r.passed for r in results)
+    if args.json:
+        emit_json(
+            {
+                "scenarios": [
+                    {
+                        "name": r.name,
+                        "passed": r.passed,
+                        "checks": [c.to_dict() for c in r.checks],
+                        "trace": r.trace,
+                    }
+                    for r in results
+                ],
+                "out": str(args.out),
+            }
+        )
+    else:
+        print(f"{passed}/{len(results)} scenarios passed; report {Path(args.out) / 'report.json'}")
+    return 0 if passed == len(results) else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -368,7 +417,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sweep(sub)
     _add_fit(sub)
     _add_reproduce(sub)
-    b = sub.add_parser("bench", help="run bench-test scenarios (not yet)")
+    b = sub.add_parser(
+        "bench",
+        help="run bench-test scenarios on the virtual rig (pass/fail, report, traces)",
+        description="Run scenario files (TOML; see hil/bench.py for the format) or directories "
+        "of them against a fresh virtual rig each, through the real link; print a pass/fail "
+        "table, write report.json and a PNG trace per scenario. With no SCENARIO the shipped "
+        "library runs. Exit code 0 only when every scenario passes.",
+    )
+    b.add_argument("scenarios", nargs="*", metavar="SCENARIO", help="scenario file or directory")
+    b.add_argument("--rig", help="rig profile overriding the scenarios' own")
+    b.add_argument("--link", default="socketcand", help="socketcand (default), slcan or serial")
+    b.add_argument("--realtime", action="store_true", help="timing-true run (default lockstep)")
+    b.add_argument("--out", type=Path, default=Path("bench-out"), help="report directory")
+    b.add_argument("--json", action="store_true", help="end with one JSON line")
     add_common_options(b)
     b.set_defaults(func=bench_command)
     return parser

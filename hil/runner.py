@@ -543,7 +543,12 @@ class Runner:
             else RealtimeClock(spec.config.rate_hz)
         )
         loop = GuideLoop(
-            self.link, self.profile, spec.controller, spec.config, clock=clock, cycle_log=rec,
+            self.link,
+            self.profile,
+            spec.controller,
+            spec.config,
+            clock=clock,
+            cycle_log=rec,
             link_factory=self.link_factory,
         )
         loop.run(spec.duration_s, on_cycle=spec.on_cycle)

@@ -1,0 +1,80 @@
+"""Bench scenarios: the shipped library passes on the virtual rig; bad files name the key."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from guidectl.errors import ConfigError
+from hil.bench import load_scenario, run_bench, shipped_scenarios
+from hil.cli import main
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(600)]
+
+REQUIRED = {
+    "sensor-silence",
+    "sensor-stuck",
+    "slider-stall",
+    "actuator-saturation",
+    "link-drop",
+    "rig-restart",
+    "corrupt-frames",
+    "splice",
+    "speed-ramp",
+    "tension-change",
+    "guide-point-step",
+    "upstream-step",
+    "upstream-sine",
+    "camber-drift",
+    "sensor-noise",
+}
+
+
+def test_library_covers_every_fault_and_disturbance() -> None:
+    names = {load_scenario(p).name for p in shipped_scenarios()}
+    assert REQUIRED <= names
+
+
+def test_shipped_library_passes(tmp_path: Path) -> None:
+    results = run_bench(shipped_scenarios(), tmp_path)
+    failed = {
+        r.name: [c.detail for c in r.checks if not c.passed] or r.error
+        for r in results
+        if not r.passed
+    }
+    assert not failed, failed
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert len(report["scenarios"]) == len(results)
+    for r in results:
+        assert r.trace and Path(r.trace).stat().st_size > 10_000
+
+
+def test_cli_json_and_exit_code(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    scen = Path(__file__).parents[2] / "hil/scenarios/guide-point-step.toml"
+    bad = tmp_path / "impossible.toml"
+    bad.write_text(scen.read_text().replace('tolerance = "0.12 mm"', 'tolerance = "0.1 um"'))
+    assert main(["bench", str(scen), "--out", str(tmp_path / "a"), "--json"]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["scenarios"][0]["name"] == "guide-point-step" and line["scenarios"][0]["passed"]
+    assert main(["bench", str(bad), "--out", str(tmp_path / "b"), "--json"]) == 1
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        ('action = "guide_point"', 'action = "teleport"', "action"),
+        ('duration = "2 s"', 'duration = "2"', "duration"),
+        ('check = "settles"', 'check = "vibes"', "check"),
+        ('value = "1 mm"', 'value = "1 parsec"', "value"),
+    ],
+)
+def test_bad_scenarios_name_the_key(tmp_path: Path, old: str, new: str, key: str) -> None:
+    text = (Path(__file__).parents[2] / "hil/scenarios/guide-point-step.toml").read_text()
+    assert old in text
+    f = tmp_path / "s.toml"
+    f.write_text(text.replace(old, new))
+    with pytest.raises(ConfigError, match=key):
+        load_scenario(f)
+    assert main(["bench", str(f), "--out", str(tmp_path)]) == 2
