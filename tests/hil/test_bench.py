@@ -34,7 +34,7 @@ REQUIRED = {
 
 def test_library_covers_every_fault_and_disturbance() -> None:
     names = {load_scenario(p).name for p in shipped_scenarios()}
-    assert REQUIRED <= names
+    assert names >= REQUIRED
 
 
 def test_shipped_library_passes(tmp_path: Path) -> None:
