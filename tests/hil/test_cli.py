@@ -109,9 +109,9 @@ def test_usage_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
     assert main(["fit", str(tmp_path / "missing")]) == 1
 
 
-def test_bench_is_not_there_yet(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["bench"]) == 2
-    assert "not yet" in capsys.readouterr().err
+def test_bench_refuses_a_missing_scenario(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["bench", "no-such-scenario.toml"]) == 2
+    assert "no scenario file" in capsys.readouterr().err
 
 
 def test_progress_bar_lines() -> None:
