@@ -539,6 +539,9 @@ class GuideLoop:
         elif self.mode == Mode.MANUAL:
             cmd = st.command + cfg.jog_speed * dt
             self.controller.manual(cmd)
+        elif stale > 0:
+            # no new sample this cycle: hold the command rather than integrate an old error
+            cmd = st.command
         else:
             cmd = self.controller.update(e_ctrl, self._speed, dt)
         # -- limits: travel + critical angle, then rate (limited when saturated)
