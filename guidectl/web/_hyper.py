@@ -79,6 +79,26 @@ def check_shear(shear: ArrayLike) -> NDArray[np.float64]:
     return arr
 
 
+def check_finite(name: str, value: object) -> float:
+    """A finite float, or :class:`PhysicsInputError` naming ``name``."""
+    try:
+        v = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError) as exc:
+        raise PhysicsInputError(f"{name} must be a number (got {value!r})") from exc
+    if not np.isfinite(v):
+        raise PhysicsInputError(f"{name} must be finite (got {value!r})")
+    return v
+
+
+def check_positive(name: str, value: object, unit: str = "") -> float:
+    """A finite float > 0, or :class:`PhysicsInputError` naming ``name``."""
+    v = check_finite(name, value)
+    if v <= 0.0:
+        suffix = f" {unit}" if unit else ""
+        raise PhysicsInputError(f"{name} must be finite and > 0{suffix} (got {value!r})")
+    return v
+
+
 def as_result(value: NDArray[np.float64]) -> float | NDArray[np.float64]:
     """Return a Python float for 0-d results, the array otherwise."""
     value = np.asarray(value, dtype=float)

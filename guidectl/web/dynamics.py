@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError
+from guidectl.web._hyper import check_finite, check_positive
 from guidectl.web.ends import end_functions, span_point_functions
 from guidectl.web.static import curvature_factor
 
@@ -53,23 +54,10 @@ __all__ = [
 
 
 def _time_constant(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise PhysicsInputError(f"{name} must be a number of seconds (got {value!r})") from exc
-    if not math.isfinite(v) or v <= 0.0:
-        raise PhysicsInputError(f"{name} must be finite and > 0 s (got {value!r})")
-    return v
+    return check_positive(name, value, "s")
 
 
-def _finite(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise PhysicsInputError(f"{name} must be a number (got {value!r})") from exc
-    if not math.isfinite(v):
-        raise PhysicsInputError(f"{name} must be finite (got {value!r})")
-    return v
+_finite = check_finite
 
 
 def _order(order: int) -> int:

@@ -71,6 +71,7 @@ from numpy.polynomial import chebyshev as cheb
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError
+from guidectl.web._hyper import check_finite
 
 __all__ = ["NumericSpan", "SpanInput", "default_nodes", "simulate_frequency_response"]
 
@@ -106,14 +107,7 @@ class SpanInput(NamedTuple):
     dtheta_r: float = 0.0
 
 
-def _finite(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise PhysicsInputError(f"{name} must be a number (got {value!r})") from exc
-    if not math.isfinite(v):
-        raise PhysicsInputError(f"{name} must be finite (got {value!r})")
-    return v
+_finite = check_finite
 
 
 def _positive(name: str, value: float) -> float:

@@ -7,18 +7,12 @@ from dataclasses import dataclass
 
 from guidectl.errors import PhysicsInputError
 from guidectl.units import INCH, LB_PER_IN3_WEIGHT, LBF, PSI
+from guidectl.web._hyper import check_positive
 
 __all__ = ["Span"]
 
 
-def _positive(name: str, value: float) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise PhysicsInputError(f"{name} must be a number (got {value!r})") from exc
-    if not math.isfinite(v) or v <= 0.0:
-        raise PhysicsInputError(f"{name} must be finite and > 0 (got {value!r})")
-    return v
+_positive = check_positive
 
 
 @dataclass(frozen=True)
