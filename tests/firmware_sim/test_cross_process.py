@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+import can
 import serial
 
 from guidectl.link import open_link
@@ -218,3 +219,44 @@ def test_simweb_scripts_speed_tension_and_upstream_error(lockstep_rig) -> None:
     assert float(web["Speed"]) == pytest.approx(5000)
     assert float(web["Tension"]) == pytest.approx(150.0)
     assert _um(link, "EdgeSensor1", "Position") == pytest.approx(2e-3, abs=2e-6)
+
+
+def test_python_can_logger_records_alongside_the_controller(realtime_socketcand, tmp_path) -> None:
+    """`python -m can.logger -i socketcand ...` as a recorder next to a controller link."""
+    import subprocess
+    import sys
+
+    info = realtime_socketcand.info
+    out = tmp_path / "rec.asc"
+    rec = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "can.logger",
+            "-i",
+            "socketcand",
+            "-c",
+            info["channel"],
+            "--bus-kwargs",
+            f"host={info['host']}",
+            f"port={info['port']}",
+            "-f",
+            str(out),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        cfg = realtime_socketcand.link_config()
+        with open_link(cfg.pop("kind"), **cfg) as link:
+            assert link.wait_for("EdgeSensor3", 5.0)
+            time.sleep(1.0)
+            link.send("ActuatorCommand", ActuatorCommand(1e-4, enable=False))
+            time.sleep(0.5)
+    finally:
+        rec.terminate()
+        rec.wait(10)
+    frames = list(can.LogReader(str(out)))
+    ids = {m.arbitration_id for m in frames}
+    assert len(frames) > 500
+    assert {0x102, 0x110, 0x080} <= ids  # the rig's frames and the controller's command
