@@ -8,9 +8,9 @@ import os
 import socket
 import time
 
+import can
 import numpy as np
 import pytest
-import can
 import serial
 
 from guidectl.link import open_link
