@@ -9,6 +9,7 @@ pty, and a socketcand server on 127.0.0.1. Everything binds to loopback only.
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import itertools
 import os
@@ -28,7 +29,7 @@ BACK_TO_BACK = ["virtual", "serial-pty", "slcan-pty", "socketcand"]
 _channels = itertools.count()
 
 
-class RigSide:
+class RigSide(abc.ABC):
     """Common encode/decode on top of ``send_raw`` / ``recv_raw``."""
 
     def __init__(self) -> None:
@@ -46,11 +47,13 @@ class RigSide:
             if time.monotonic() >= deadline:
                 raise TimeoutError("rig side received nothing")
 
+    @abc.abstractmethod
     def send_raw(self, can_id: int, data: bytes) -> None:
-        raise NotImplementedError
+        """Send one frame from the rig side."""
 
+    @abc.abstractmethod
     def recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
-        raise NotImplementedError
+        """Receive one frame on the rig side (None on timeout)."""
 
     def close(self) -> None:
         pass
@@ -255,12 +258,22 @@ def open_pair(kind: str, **link_options) -> tuple[RigLink, RigSide]:
         config = {"kind": "serial", "url": rig.path}
     elif kind == "slcan-pty":
         rig = SlcanPtyRig()
-        config = {"kind": "can", "interface": "slcan", "channel": rig.path,
-                  "bitrate": 1_000_000, "sleep_after_open": 0}
+        config = {
+            "kind": "can",
+            "interface": "slcan",
+            "channel": rig.path,
+            "bitrate": 1_000_000,
+            "sleep_after_open": 0,
+        }
     elif kind == "socketcand":
         rig = SocketcandRig()
-        config = {"kind": "can", "interface": "socketcand", "host": LOOPBACK, "port": rig.port,
-                  "channel": rig.channel}
+        config = {
+            "kind": "can",
+            "interface": "socketcand",
+            "host": LOOPBACK,
+            "port": rig.port,
+            "channel": rig.channel,
+        }
     else:  # pragma: no cover
         raise ValueError(kind)
     try:

@@ -16,8 +16,13 @@ pytestmark = pytest.mark.timeout(30)
 EDGE = {"Position": -1234, "Status": "valid", "Counter": 0}
 SLIDER = {"Stroke": 4200, "Status": "ok", "Counter": 0}
 WEB = {"Speed": 1500, "Tension": 120.5, "Counter": 0}
-COMMAND = {"StrokeSetpoint": 2500, "VelocityCommand": -1000, "Enable": 1, "Mode": "position",
-           "Counter": 9}
+COMMAND = {
+    "StrokeSetpoint": 2500,
+    "VelocityCommand": -1000,
+    "Enable": 1,
+    "Mode": "position",
+    "Counter": 9,
+}
 
 
 def test_latest_values_with_ages(pair):
@@ -73,8 +78,7 @@ def test_rejected_frames_are_counted_by_reason(pair):
     rig.send("EdgeSensor1", EDGE)
     assert link.recv(5.0).signals == EDGE
     stats = link.stats
-    assert stats.rx_rejected == {"unknown_id": 1, "bad_dlc": 1, "out_of_range": 1,
-                                 "bad_enum": 1}
+    assert stats.rx_rejected == {"unknown_id": 1, "bad_dlc": 1, "out_of_range": 1, "bad_enum": 1}
     assert stats.rx_frames == 5 and stats.rx_messages == 1
     assert link.recv(0.05) is None
 
@@ -93,8 +97,10 @@ def test_counter_gaps_and_repeats(pair):
 def test_wait_for_predicate_and_timeout(pair):
     link, rig = pair
     t0 = time.monotonic()
-    rig.send("SimStatus", {"SimTimeUs": 1000, "StepAck": 1, "Mode": "lockstep",
-                           "ActiveFault": "none", "Counter": 0})
+    rig.send(
+        "SimStatus",
+        {"SimTimeUs": 1000, "StepAck": 1, "Mode": "lockstep", "ActiveFault": "none", "Counter": 0},
+    )
     got = link.wait_for("SimStatus", 5.0, lambda s: s["StepAck"] == 1, since=t0)
     assert got.signals["SimTimeUs"] == 1000
     with pytest.raises(LinkTimeoutError):

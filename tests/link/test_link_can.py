@@ -38,8 +38,12 @@ def test_bus_level_rejects(virtual_pair):
     rig.send_raw(can_id, data, is_fd=True)
     rig.send_raw(can_id, data)
     assert link.recv(2.0).signals == EDGE
-    assert link.stats.rx_rejected == {"remote_frame": 1, "error_frame": 1, "unknown_id": 1,
-                                      "fd_frame": 1}
+    assert link.stats.rx_rejected == {
+        "remote_frame": 1,
+        "error_frame": 1,
+        "unknown_id": 1,
+        "fd_frame": 1,
+    }
 
 
 def test_recv_buffer_overflow_keeps_the_newest():
@@ -63,8 +67,7 @@ def test_send_to_a_full_receiver_counts_tx_errors_without_blocking():
     link = open_link("virtual", channel="full-rx", tx_timeout=0.01)
     try:
         for counter in range(3):
-            assert link.send("CtrlHeartbeat", {"State": "ready", "Counter": counter,
-                                               "UptimeMs": 0})
+            assert link.send("CtrlHeartbeat", {"State": "ready", "Counter": counter, "UptimeMs": 0})
         assert link.flush(2.0)
         stats = link.stats
         assert stats.tx_messages == 1 and stats.tx_errors == 2
@@ -109,8 +112,7 @@ def test_bad_link_options_are_config_errors():
 
 def test_unopenable_slcan_port_is_a_link_error(tmp_path):
     with pytest.raises(LinkError):
-        open_link("can", interface="slcan", channel=str(tmp_path / "no-tty"),
-                  sleep_after_open=0)
+        open_link("can", interface="slcan", channel=str(tmp_path / "no-tty"), sleep_after_open=0)
 
 
 class _FailingBus(can.BusABC):
@@ -160,8 +162,14 @@ def test_socketcand_refused_connection_fails_fast_and_quietly(caplog):
     server.close()  # nothing listens there now
     t0 = time.monotonic()
     with pytest.raises(LinkError, match="nothing accepts"):
-        open_link("can", interface="socketcand", host="127.0.0.1", port=port, channel="vcan0",
-                  connect_timeout=0.3)
+        open_link(
+            "can",
+            interface="socketcand",
+            host="127.0.0.1",
+            port=port,
+            channel="vcan0",
+            connect_timeout=0.3,
+        )
     assert time.monotonic() - t0 < 2.0
     assert len(caplog.records) < 10  # python-can alone: ~10^5 warnings per second
 
@@ -211,8 +219,7 @@ def test_socketcand_handshake_refusal_is_a_link_error_and_leaks_no_socket():
     thread.start()
     try:
         with pytest.raises(LinkError, match="could not open bus"):
-            open_link("can", interface="socketcand", host="127.0.0.1", port=port,
-                      channel="vcan9")
+            open_link("can", interface="socketcand", host="127.0.0.1", port=port, channel="vcan9")
     finally:
         thread.join(5)
         server.close()

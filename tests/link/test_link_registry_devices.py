@@ -104,8 +104,13 @@ def test_device_contracts_over_a_link():
         counters = [rig.recv(2.0)[1]["Counter"] for _ in range(17)]
         assert counters == [*range(16), 0]
         assert actuator.command(0.0, mode="off", enable=False)
-        assert rig.recv(2.0)[1] == {"StrokeSetpoint": 0, "VelocityCommand": 0, "Enable": 0,
-                                    "Mode": "off", "Counter": 1}
+        assert rig.recv(2.0)[1] == {
+            "StrokeSetpoint": 0,
+            "VelocityCommand": 0,
+            "Enable": 0,
+            "Mode": "off",
+            "Counter": 1,
+        }
         with pytest.raises(ConfigError):
             LinkEdgeSensor(link, 4)
     finally:

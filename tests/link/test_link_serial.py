@@ -77,8 +77,13 @@ def test_framing_rejects_and_seq_gaps_are_counted(pty_pair):
     link.wait_for("EdgeSensor1", 2.0, since=0.0)
     assert link.recv(2.0) is not None and link.recv(2.0) is not None
     stats = link.stats
-    assert stats.framing_rejected == {"bad_cobs": 1, "bad_crc": 1, "truncated": 0,
-                                      "too_long": 1, "bad_dlc": 0}
+    assert stats.framing_rejected == {
+        "bad_cobs": 1,
+        "bad_crc": 1,
+        "truncated": 0,
+        "too_long": 1,
+        "bad_dlc": 0,
+    }
     assert stats.seq_lost == 4
     assert stats.rx_messages == 2 and stats.rx_rejected == {}
     assert stats.counter_repeats == {"EdgeSensor1": 1}
@@ -99,8 +104,7 @@ def test_rig_going_away_fails_the_link(pty_pair):
 
 def test_send_never_blocks_on_an_undrained_port():
     rig = SerialPtyRig()  # never reads: the pty fills up (about 16 kB)
-    link = open_link("serial", url=rig.path, tx_queue_size=8, write_timeout=0.05,
-                     drain_timeout=0.2)
+    link = open_link("serial", url=rig.path, tx_queue_size=8, write_timeout=0.05, drain_timeout=0.2)
     try:
         worst = 0.0
         refused = 0
@@ -288,8 +292,7 @@ def test_pty_path_from_os_openpty_directly():
     master, slave = os.openpty()
     try:
         with open_link("serial", url=os.ttyname(slave)) as link:
-            os.write(master, frame(9, "WebState", {"Speed": 1500, "Tension": 120.5,
-                                                   "Counter": 2}))
+            os.write(master, frame(9, "WebState", {"Speed": 1500, "Tension": 120.5, "Counter": 2}))
             got = link.recv(2.0)
             assert got.name == "WebState" and got.signals["Speed"] == 1500
     finally:
