@@ -55,8 +55,8 @@ class RigSide(abc.ABC):
     def recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         """Receive one frame on the rig side (None on timeout)."""
 
-    def close(self) -> None:
-        pass
+    def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
+        """Release the rig side's resources (none by default)."""
 
 
 class VirtualRig(RigSide):
