@@ -852,8 +852,9 @@ class GuideLoop:
 
     def summary(self, log_path: str | Path | None = None) -> dict[str, Any]:
         """The JSON summary of ``guidectl run``."""
+        loop: dict[str, Any]
         if isinstance(self.clock, RealtimeClock):
-            loop = self.clock.stats().to_dict()
+            loop = dict(self.clock.stats().to_dict())
         else:
             loop = {
                 "rate_hz": self.config.rate_hz,
