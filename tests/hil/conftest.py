@@ -79,9 +79,9 @@ class RigPool:
     def prestart(self, *configs: tuple[str, dict[str, Any]]) -> None:
         """Start rigs ``(profile, {noise: ..., ...})`` concurrently."""
         specs = [_spec(p, **kw) for p, kw in configs]
-        todo = [s for s in dict.fromkeys(specs) if s not in self.rigs]
-        with ThreadPoolExecutor(max_workers=max(1, len(todo))) as ex:
-            futures = {s: ex.submit(_start, s) for s in todo}
+        to_start = [s for s in dict.fromkeys(specs) if s not in self.rigs]
+        with ThreadPoolExecutor(max_workers=max(1, len(to_start))) as ex:
+            futures = {s: ex.submit(_start, s) for s in to_start}
         errors = []
         for s, f in futures.items():
             try:
