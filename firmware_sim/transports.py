@@ -406,7 +406,29 @@ class _Pty:
                 os.close(fd)
 
 
-class SlcanAdapterBus(_QueueBus):
+class _PtyBus(_QueueBus):
+    """Common part of the rig sides on a pseudo-terminal: the pty, its reader thread,
+    dropped-frame count and an idempotent shutdown."""
+
+    _pty: _Pty
+    _thread: threading.Thread
+
+    @property
+    def dropped(self) -> int:
+        """Frames dropped because nobody was reading the terminal."""
+        return self._pty.dropped
+
+    def shutdown(self) -> None:
+        """Close the terminal (idempotent)."""
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self._thread.join(timeout=1.0)
+        self._pty.close()
+        super().shutdown()
+
+
+class SlcanAdapterBus(_PtyBus):
     """A Lawicel / CANable slcan USB-CAN adapter on a pseudo-terminal.
 
     The path of the terminal to give python-can (``interface="slcan",
@@ -428,11 +450,6 @@ class SlcanAdapterBus(_QueueBus):
         self.channel_info = f"slcan adapter on {self.tty}"
         self._thread = threading.Thread(target=self._reader, name="slcan-adapter", daemon=True)
         self._thread.start()
-
-    @property
-    def dropped(self) -> int:
-        """Frames dropped because nobody was reading the terminal."""
-        return self._pty.dropped
 
     def _reader(self) -> None:
         buf = b""
@@ -551,17 +568,8 @@ class SlcanAdapterBus(_QueueBus):
         if self._pty.write(line.encode("ascii")):
             self.sent += 1
 
-    def shutdown(self) -> None:
-        """Close the terminal (idempotent)."""
-        if self._closed.is_set():
-            return
-        self._closed.set()
-        self._thread.join(timeout=1.0)
-        self._pty.close()
-        super().shutdown()
 
-
-class SerialFramedBus(_QueueBus):
+class SerialFramedBus(_PtyBus):
     """The guidectl serial framing on a pseudo-terminal (the microcontroller rig).
 
     Frames are ``COBS(seq | can_id | dlc | payload | crc16) 0x00``
@@ -605,23 +613,9 @@ class SerialFramedBus(_QueueBus):
                 if count > self.rejected[reason]:
                     self.rejected[reason] = count
 
-    @property
-    def dropped(self) -> int:
-        """Frames dropped because nobody was reading the terminal."""
-        return self._pty.dropped
-
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one frame to the host."""
         data = encode_frame(self._seq, msg.arbitration_id, bytes(msg.data))
         self._seq = (self._seq + 1) % 256
         if self._pty.write(data):
             self.sent += 1
-
-    def shutdown(self) -> None:
-        """Close the terminal (idempotent)."""
-        if self._closed.is_set():
-            return
-        self._closed.set()
-        self._thread.join(timeout=1.0)
-        self._pty.close()
-        super().shutdown()

@@ -53,7 +53,7 @@ command            arguments                                   result
   finished, the current one is expected to take ``span_s`` of rig time (the
   runner interpolates the progress bar while the rig advances).
 
-Plans compose with ``yield from`` (plan stubs such as
+Plans compose with ``yield from`` (reusable plan pieces such as
 :func:`hil.plans.measure_point`). A handler error is thrown into the plan at its
 ``yield``, so a plan may catch it and carry on; if it does not, the run ends and
 the runner shuts down.

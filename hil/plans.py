@@ -388,7 +388,7 @@ def measure_point(
     freq: Frequency,
     gain_estimate: float | None,
 ) -> Generator[Msg, Any, dict[str, Any]]:
-    """Plan stub: measure one point of a web sweep; returns its record.
+    """Plan piece: measure one point of a web sweep; returns its record.
 
     Parameters
     ----------
