@@ -35,7 +35,7 @@ from typing import Any, Literal
 import can
 
 from firmware_sim.plant import Plant
-from guidectl.errors import GuidectlError, ProtocolError
+from guidectl.errors import ConfigError, GuidectlError, ProtocolError
 from guidectl.protocol.codec import Codec, get_codec
 from guidectl.protocol.counters import CounterGen
 from guidectl.protocol.messages import (
@@ -168,6 +168,10 @@ class RigNode:
             self.stats.rejected[exc.reason] += 1
             log.debug("rejected frame 0x%X: %s", msg.arbitration_id, exc)
             return
+        except GuidectlError as exc:  # decoded, but a value the rig cannot act on
+            self.stats.rejected["bad_value"] += 1
+            log.debug("rejected frame 0x%X: %s", msg.arbitration_id, exc)
+            return
         self.stats.rx_messages[name] += 1
 
     def _apply(self, name: str, signals: dict[str, Any]) -> None:
@@ -220,10 +224,18 @@ class RigNode:
 
     # -- faults ---------------------------------------------------------------------------
     def inject(self, fault: FaultCode | str, channel: int = 0, duration_ms: int = 0) -> None:
-        """Start a fault for ``duration_ms`` of sim time (0: until cleared)."""
+        """Start a fault for ``duration_ms`` of sim time (0: until cleared).
+
+        ``channel`` picks the sensor a sensor fault applies to: 1-4 for EdgeSensor1-4, 0 for
+        all of them. A channel outside 0-4 raises :class:`~guidectl.errors.ConfigError`.
+        """
         code = FaultCode(fault)
         if code == FaultCode.NONE:
             return
+        if not 0 <= channel <= len(EDGE_SENSOR_MESSAGES):
+            raise ConfigError(
+                f"fault channel must be 0 (all) or 1-{len(EDGE_SENSOR_MESSAGES)} (got {channel!r})"
+            )
         self.stats.faults_injected[str(code)] += 1
         log.info("fault injected: %s channel %d for %d ms", code, channel, duration_ms)
         until = self.sim_us + duration_ms * 1000 if duration_ms > 0 else None
@@ -235,7 +247,7 @@ class RigNode:
             self._restart()
             return
         if code in PLANT_FAULTS:
-            self.plant.inject(PLANT_FAULTS[code], channel=channel or 3)
+            self.plant.inject(PLANT_FAULTS[code], channel=channel)
         if code == FaultCode.LINK_DROP:
             disconnect = getattr(self.bus, "disconnect_clients", None)
             if disconnect is not None:
@@ -249,7 +261,7 @@ class RigNode:
 
     def _end_fault(self, f: _ActiveFault) -> None:
         if f.code in PLANT_FAULTS:
-            self.plant.inject(PLANT_FAULTS[f.code], channel=f.channel or 3, active=False)
+            self.plant.inject(PLANT_FAULTS[f.code], channel=f.channel, active=False)
         with contextlib.suppress(ValueError):
             self.faults.remove(f)
         log.info("fault cleared: %s", f.code)

@@ -38,7 +38,13 @@ from numpy.typing import NDArray
 from scipy.linalg import expm
 
 from guidectl.errors import ConfigError
-from guidectl.protocol.messages import ActuatorMode, EdgeStatus, ExciterTarget, SliderStatus
+from guidectl.protocol.messages import (
+    EDGE_SENSOR_MESSAGES,
+    ActuatorMode,
+    EdgeStatus,
+    ExciterTarget,
+    SliderStatus,
+)
 from guidectl.rig.profile import RigProfile
 from guidectl.web import dynamics
 from guidectl.web.numeric import NumericSpan
@@ -50,6 +56,7 @@ log = logging.getLogger(__name__)
 Fidelity = Literal["first", "second", "numeric"]
 FIDELITIES: tuple[str, ...] = ("first", "second", "numeric")
 DISTURBANCES: tuple[str, ...] = ("steps", "sine", "splice", "camber")
+N_SENSORS = len(EDGE_SENSOR_MESSAGES)
 
 
 @dataclass(frozen=True)
@@ -321,20 +328,45 @@ class Plant:
         self.tension = float(tension)
 
     def inject(self, fault: str, channel: int = 0, active: bool = True) -> None:
-        """Start (or clear) a plant-level fault: ``slider_stall``, ``actuator_saturation``,
-        ``sensor_stuck`` (channel 1-4), ``sensor_fault`` (channel 1-4)."""
+        """Start (or clear) a plant-level fault.
+
+        Parameters
+        ----------
+        fault : str
+            ``slider_stall``, ``actuator_saturation``, ``sensor_stuck`` or ``sensor_fault``.
+        channel : int
+            Sensor faults only: 1-4 for EdgeSensor1-4, 0 for every channel (as the DBC's
+            ``SimControl.FaultChannel`` says); ignored by the slider faults.
+        active : bool
+            True starts the fault, False clears it.
+
+        Raises
+        ------
+        ConfigError
+            An unknown fault, or a channel outside 0-4.
+        """
         f = self.faults
+        if fault in ("sensor_stuck", "sensor_fault"):
+            if not (isinstance(channel, int) and 0 <= channel <= N_SENSORS):
+                raise ConfigError(
+                    f"fault channel must be 0 (all) or 1-{N_SENSORS} for {fault} "
+                    f"(got {channel!r})"
+                )
+            channels = range(1, N_SENSORS + 1) if channel == 0 else (channel,)
         if fault == "slider_stall":
             f.slider_stall = active
         elif fault == "actuator_saturation":
             f.actuator_saturation = 0.2 * self.guide_travel if active else None
         elif fault == "sensor_stuck":
-            if active:
-                f.sensor_stuck[channel] = self._true_positions()[channel - 1]
-            else:
-                f.sensor_stuck.pop(channel, None)
+            true = self._true_positions()
+            for ch in channels:
+                if active:
+                    f.sensor_stuck[ch] = true[ch - 1]
+                else:
+                    f.sensor_stuck.pop(ch, None)
         elif fault == "sensor_fault":
-            (f.sensor_fault.add if active else f.sensor_fault.discard)(channel)
+            for ch in channels:
+                (f.sensor_fault.add if active else f.sensor_fault.discard)(ch)
         else:
             raise ConfigError(f"unknown plant fault {fault!r}")
 

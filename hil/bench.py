@@ -189,7 +189,13 @@ def load_scenario(path: str | Path) -> Scenario:
                 e["fault"] = FaultCode(ev.get("fault"))
             except ValueError:
                 raise ConfigError(f"{w}.fault: unknown fault {ev.get('fault')!r}") from None
-            e["channel"] = int(ev.get("channel", 0))
+            channel = ev.get("channel", 0)
+            if isinstance(channel, bool) or not isinstance(channel, int) or not 0 <= channel <= 4:
+                raise ConfigError(
+                    f"{w}.channel must be 0 (all sensors) or 1-4 (EdgeSensor1-4), "
+                    f"got {channel!r}"
+                )
+            e["channel"] = channel
             e["duration"] = _q(ev, "duration", "time", w, 0.0)
         elif action in ("guide_point", "upstream"):
             e["value"] = _q(ev, "value", "length", w)

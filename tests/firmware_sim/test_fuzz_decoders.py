@@ -40,6 +40,13 @@ def test_can_frame_decoders_never_raise(targets: FuzzTargets, name: str, data: b
     assert isinstance(reason, str) and reason
 
 
+def test_fault_channel_beyond_the_sensors_is_refused(targets: FuzzTargets) -> None:
+    """Regression (found by the fuzzer in CI): inject sensor_stuck on FaultChannel 5."""
+    frame = bytes.fromhex("5000") + b"\x21\x00\x00\x00\x00\x05\x00\x00"
+    assert targets.rig_node_frame(frame) == "out_of_range"
+    assert targets.dbc_decode(frame) == "out_of_range"
+
+
 @SETTINGS
 @given(
     data=st.one_of(

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from firmware_sim.plant import Plant
+from guidectl.errors import ConfigError
 from guidectl.protocol.messages import EdgeStatus, ExciterTarget, SliderStatus
 from guidectl.rig import load_profile
 from guidectl.units import INCH
@@ -129,6 +130,17 @@ def test_plant_faults() -> None:
     p.command_actuator("position", -0.2 * INCH, enable=True)
     p.advance(1.0)
     assert p.outputs().sensors[1].position == frozen
+
+
+def test_sensor_fault_channel_zero_means_every_head_and_others_are_refused() -> None:
+    p = quiet()
+    p.inject("sensor_fault", channel=0)
+    assert {r.status for r in p.outputs().sensors} == {EdgeStatus.FAULT}
+    p.inject("sensor_fault", channel=0, active=False)
+    assert EdgeStatus.FAULT not in {r.status for r in p.outputs().sensors}
+    for bad in (5, -1):
+        with pytest.raises(ConfigError, match="fault channel"):
+            p.inject("sensor_stuck", channel=bad)
 
 
 def test_sensor_band_saturates_and_noise_is_as_configured() -> None:

@@ -78,3 +78,13 @@ def test_bad_scenarios_name_the_key(tmp_path: Path, old: str, new: str, key: str
     with pytest.raises(ConfigError, match=key):
         load_scenario(f)
     assert main(["bench", str(f), "--out", str(tmp_path)]) == 2
+
+
+@pytest.mark.parametrize("channel", ["7", '"three"', "-1"])
+def test_bad_fault_channel_names_the_key(tmp_path: Path, channel: str) -> None:
+    text = (Path(__file__).parents[2] / "hil/scenarios/sensor-stuck.toml").read_text()
+    assert "channel = 3" in text
+    f = tmp_path / "s.toml"
+    f.write_text(text.replace("channel = 3", f"channel = {channel}"))
+    with pytest.raises(ConfigError, match=r"events\[\d+\]\.channel"):
+        load_scenario(f)
