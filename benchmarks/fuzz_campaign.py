@@ -1,7 +1,9 @@
 """Fuzz campaign: >= 100 000 inputs into every decoder of both link sides.
 
-Inputs are random bytes, valid frames with bit flips / truncation / extension, and
-structured near-misses (slcan lines, socketcand commands). Prints, per target, how
+Inputs are random bytes, valid frames with bit flips / truncation / extension,
+well-formed frames whose signals take arbitrary raw values (in range, at the range ends
+and beyond: these reach the code that acts on a decoded message), and structured
+near-misses (slcan lines, socketcand commands). Prints, per target, how
 many inputs were accepted and how many refused by reason, and the number of crashes
 (any exception escaping a decoder), which must be 0.
 
@@ -21,7 +23,7 @@ import traceback
 from collections import Counter
 from pathlib import Path
 
-from firmware_sim.fuzzing import FuzzTargets
+from firmware_sim.fuzzing import FuzzTargets, biased_raws, structured_frame
 from guidectl.protocol.codec import get_codec
 from guidectl.protocol.framing import encode_frame
 
@@ -52,6 +54,9 @@ def _mutate(rng: random.Random, data: bytes) -> bytes:
 
 def _input(rng: random.Random, target: str, valid: list[bytes]) -> bytes:
     if target in ("dbc_decode", "rig_node_frame", "link_frame"):
+        if rng.random() < 0.5:
+            frame_id = int.from_bytes(rng.choice(valid)[:2], "little")
+            return structured_frame(frame_id, biased_raws(frame_id, rng))
         return _mutate(rng, rng.choice(valid))
     if target == "serial_framing":
         f = rng.choice(valid)

@@ -9,8 +9,9 @@ raise: any exception is a bug. Used by the hypothesis tests and by
 from __future__ import annotations
 
 import contextlib
+import random
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import can
 
@@ -23,7 +24,75 @@ from guidectl.protocol.codec import get_codec
 from guidectl.protocol.framing import FrameDecoder
 from guidectl.rig import load_profile
 
-__all__ = ["FuzzTargets"]
+__all__ = ["FuzzTargets", "biased_raws", "structured_frame"]
+
+
+def biased_raws(frame_id: int, rng: random.Random) -> list[int]:
+    """Raw signal values for :func:`structured_frame`, mostly inside each DBC range.
+
+    Per signal: a DBC-range end, the value just beyond either end, one of its enum values, a
+    random in-range value, or any value of its width -- so that most frames decode and the
+    rest probe the edges.
+    """
+    msg = get_codec().database.get_message_by_frame_id(frame_id)
+    out = []
+    for sig in msg.signals:
+        lo_raw = -(1 << (sig.length - 1)) if sig.is_signed else 0
+        hi_raw = (1 << (sig.length - 1)) - 1 if sig.is_signed else (1 << sig.length) - 1
+        lo = lo_raw if sig.minimum is None else round((sig.minimum - sig.offset) / sig.scale)
+        hi = hi_raw if sig.maximum is None else round((sig.maximum - sig.offset) / sig.scale)
+        lo, hi = min(lo, hi), max(lo, hi)
+        pick = rng.random()
+        if pick < 0.15:
+            v = rng.choice((lo, hi))
+        elif pick < 0.25:
+            v = rng.choice((lo - 1, hi + 1))
+        elif pick < 0.45 and sig.choices:
+            v = int(rng.choice(list(sig.choices)))
+        elif pick < 0.9:
+            v = rng.randint(lo, hi)
+        else:
+            v = rng.randint(lo_raw, hi_raw)
+        out.append(v)
+    return out
+
+
+def structured_frame(frame_id: int, raws: Sequence[int]) -> bytes:
+    """A well-formed frame of a DBC message whose signals carry arbitrary raw values.
+
+    Random bytes rarely get past the decoder's DLC, enum and range checks, so they seldom
+    reach the code that acts on a decoded message. This builds frames that do: every signal
+    gets a raw value anywhere in its bit width (so in range, at the range ends and beyond
+    them), packed by cantools (``scaling=False``, ``strict=False``). A multiplexer signal
+    takes one of its multiplexer IDs.
+
+    Parameters
+    ----------
+    frame_id : int
+        A frame ID of the DBC.
+    raws : sequence of int
+        One arbitrary integer per signal, in DBC signal order (recycled if short; reduced
+        modulo the signal's width).
+
+    Returns
+    -------
+    bytes
+        The 11-bit ID (2 bytes, little-endian) followed by the payload: the targets' input.
+    """
+    msg = get_codec().database.get_message_by_frame_id(frame_id)
+    values: dict[str, int] = {}
+    for i, sig in enumerate(msg.signals):
+        r = raws[i % len(raws)] if raws else 0
+        if sig.multiplexer_ids is None and sig.is_multiplexer:
+            ids = sorted({i for s in msg.signals for i in (s.multiplexer_ids or ())})
+            values[sig.name] = ids[r % len(ids)] if ids else 0
+            continue
+        v = r % (1 << sig.length)
+        if sig.is_signed and v >= 1 << (sig.length - 1):
+            v -= 1 << sig.length
+        values[sig.name] = v
+    payload = msg.encode(values, scaling=False, strict=False)
+    return frame_id.to_bytes(2, "little") + bytes(payload)
 
 
 class _RecordingClient:

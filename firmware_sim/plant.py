@@ -349,8 +349,7 @@ class Plant:
         if fault in ("sensor_stuck", "sensor_fault"):
             if not (isinstance(channel, int) and 0 <= channel <= N_SENSORS):
                 raise ConfigError(
-                    f"fault channel must be 0 (all) or 1-{N_SENSORS} for {fault} "
-                    f"(got {channel!r})"
+                    f"fault channel must be 0 (all) or 1-{N_SENSORS} for {fault} (got {channel!r})"
                 )
             channels = range(1, N_SENSORS + 1) if channel == 0 else (channel,)
         if fault == "slider_stall":

@@ -192,8 +192,7 @@ def load_scenario(path: str | Path) -> Scenario:
             channel = ev.get("channel", 0)
             if isinstance(channel, bool) or not isinstance(channel, int) or not 0 <= channel <= 4:
                 raise ConfigError(
-                    f"{w}.channel must be 0 (all sensors) or 1-4 (EdgeSensor1-4), "
-                    f"got {channel!r}"
+                    f"{w}.channel must be 0 (all sensors) or 1-4 (EdgeSensor1-4), got {channel!r}"
                 )
             e["channel"] = channel
             e["duration"] = _q(ev, "duration", "time", w, 0.0)

@@ -56,6 +56,7 @@ def open_link_from_config(config: Mapping[str, Any]) -> RigLink:
     try:
         kind = options.pop("kind")
     except KeyError:
-        raise ConfigError("link config needs a 'kind' (one of: "
-                          + ", ".join(sorted(LINK_KINDS)) + ")") from None
+        raise ConfigError(
+            "link config needs a 'kind' (one of: " + ", ".join(sorted(LINK_KINDS)) + ")"
+        ) from None
     return open_link(kind, **options)

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.fuzzing import FuzzTargets
+from firmware_sim.fuzzing import FuzzTargets, biased_raws, structured_frame
 from guidectl.protocol.codec import get_codec
 from guidectl.protocol.framing import encode_frame
 
@@ -32,9 +32,21 @@ frames = st.tuples(
 ).map(lambda t: t[0].to_bytes(2, "little") + t[1])
 
 
+# well-formed frames with arbitrary raw signal values: these get past the decoder and
+# reach the code that acts on the message (hypothesis favours small values and edges)
+semantic_frames = st.one_of(
+    st.builds(structured_frame, st.sampled_from(IDS), st.lists(st.integers(0, 2**32), min_size=8)),
+    st.builds(
+        lambda fid, rng: structured_frame(fid, biased_raws(fid, rng)),
+        st.sampled_from(IDS),
+        st.randoms(use_true_random=False),
+    ),
+)
+
+
 @pytest.mark.parametrize("name", ["dbc_decode", "rig_node_frame", "link_frame"])
 @SETTINGS
-@given(data=frames)
+@given(data=st.one_of(frames, semantic_frames))
 def test_can_frame_decoders_never_raise(targets: FuzzTargets, name: str, data: bytes) -> None:
     reason = targets.targets[name](data)
     assert isinstance(reason, str) and reason

@@ -121,14 +121,31 @@ def test_edge_sensor_range_covers_the_proportional_band():
 
 def test_enums_of_the_brief():
     assert set(CODEC.info("SliderFeedback").signal("Status").choices.values()) == {
-        "ok", "left_limit", "right_limit", "fault"}
+        "ok",
+        "left_limit",
+        "right_limit",
+        "fault",
+    }
     assert set(CODEC.info("ActuatorCommand").signal("Mode").choices.values()) == {
-        "off", "position", "velocity", "centre"}
+        "off",
+        "position",
+        "velocity",
+        "centre",
+    }
     assert set(CODEC.info("SimControl").signal("FaultCode").choices.values()) == {
-        "none", "sensor_silence", "sensor_stuck", "slider_stall", "actuator_saturation",
-        "corrupt_frames", "link_drop", "rig_restart"}
+        "none",
+        "sensor_silence",
+        "sensor_stuck",
+        "slider_stall",
+        "actuator_saturation",
+        "corrupt_frames",
+        "link_drop",
+        "rig_restart",
+    }
     assert set(CODEC.info("ExciterCommand").signal("Target").choices.values()) == {
-        "error_input_guide", "steering_guide"}
+        "error_input_guide",
+        "steering_guide",
+    }
 
 
 def test_codec_is_loaded_once():
@@ -142,8 +159,10 @@ def test_bad_dbc_path_is_a_config_error(tmp_path):
 
 def test_extended_ids_in_a_dbc_are_refused(tmp_path):
     dbc = tmp_path / "ext.dbc"
-    dbc.write_text('VERSION ""\n\nBS_:\n\nBU_: A\n\nBO_ 2147484672 Ext: 1 A\n'
-                   ' SG_ X : 0|8@1+ (1,0) [0|255] "" A\n')
+    dbc.write_text(
+        'VERSION ""\n\nBS_:\n\nBU_: A\n\nBO_ 2147484672 Ext: 1 A\n'
+        ' SG_ X : 0|8@1+ (1,0) [0|255] "" A\n'
+    )
     with pytest.raises(ConfigError, match="11-bit"):
         Codec(dbc)
 
@@ -168,20 +187,25 @@ def test_round_trip_every_message(name, data):
 
 
 def test_known_payload():
-    assert CODEC.encode("EdgeSensor1", {"Position": -1234, "Status": "saturated",
-                                        "Counter": 5}) == (0x100, bytes.fromhex("2EFB1F50"))
+    assert CODEC.encode(
+        "EdgeSensor1", {"Position": -1234, "Status": "saturated", "Counter": 5}
+    ) == (0x100, bytes.fromhex("2EFB1F50"))
 
 
 def test_module_level_helpers_use_the_packaged_dbc():
     from guidectl.protocol import decode, encode
 
     assert decode(*encode("WebState", {"Speed": 1500, "Tension": 12.3, "Counter": 0})) == (
-        "WebState", {"Speed": 1500, "Tension": pytest.approx(12.3), "Counter": 0})
+        "WebState",
+        {"Speed": 1500, "Tension": pytest.approx(12.3), "Counter": 0},
+    )
 
 
 def test_enum_as_raw_number_and_bool_are_accepted():
-    _, payload = CODEC.encode("ActuatorCommand", {"StrokeSetpoint": 1, "VelocityCommand": 0,
-                                                  "Enable": True, "Mode": 2, "Counter": 0})
+    _, payload = CODEC.encode(
+        "ActuatorCommand",
+        {"StrokeSetpoint": 1, "VelocityCommand": 0, "Enable": True, "Mode": 2, "Counter": 0},
+    )
     assert CODEC.decode(0x080, payload)[1]["Mode"] == "velocity"
 
 
@@ -232,12 +256,15 @@ def test_multiplexed_message_needs_the_selected_branch_only():
     base = {"Amplitude": 100, "Enable": 1, "Target": "steering_guide", "Counter": 1}
     CODEC.encode("ExciterCommand", {**base, "FrequencyRef": "fixed_hz", "FrequencyHz": 2.5})
     with pytest.raises(ProtocolError) as err:  # the other branch's signal as well
-        CODEC.encode("ExciterCommand", {**base, "FrequencyRef": "fixed_hz", "FrequencyHz": 2.5,
-                                        "OmegaT1": 1.0})
+        CODEC.encode(
+            "ExciterCommand",
+            {**base, "FrequencyRef": "fixed_hz", "FrequencyHz": 2.5, "OmegaT1": 1.0},
+        )
     assert err.value.reason == "unknown_signal"
     with pytest.raises(ProtocolError) as err:  # the selected branch missing
-        CODEC.encode("ExciterCommand", {**base, "FrequencyRef": "locked_omega_t1",
-                                        "FrequencyHz": 2.5})
+        CODEC.encode(
+            "ExciterCommand", {**base, "FrequencyRef": "locked_omega_t1", "FrequencyHz": 2.5}
+        )
     assert err.value.reason in ("missing_signal", "unknown_signal")
     with pytest.raises(ProtocolError) as err:
         CODEC.encode("ExciterCommand", {**base, "FrequencyRef": "sideways", "FrequencyHz": 1})
@@ -297,8 +324,10 @@ def test_decode_rejects_bad_values(frame_id, payload, reason):
 
 
 @settings(max_examples=300, deadline=None)
-@given(frame_id=st.sampled_from(sorted(SPEC.values())).map(lambda v: v[0]),
-       payload=st.binary(min_size=0, max_size=8))
+@given(
+    frame_id=st.sampled_from(sorted(SPEC.values())).map(lambda v: v[0]),
+    payload=st.binary(min_size=0, max_size=8),
+)
 def test_decode_never_raises_anything_but_protocol_error(frame_id, payload):
     try:
         name, signals = CODEC.decode(frame_id, payload)

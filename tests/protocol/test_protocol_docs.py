@@ -84,13 +84,18 @@ def generated_tables() -> str:
         cycle = f"{m.cycle_time_s * 1000:g} ms" if m.cycle_time_s else "event"
         if m.send_type == "CyclicAndEvent":
             cycle += " + event"
-        out.append(f"| `{m.name}` | 0x{m.frame_id:03X} | {m.senders[0]} → "
-                   f"{', '.join(m.receivers)} | {cycle} | {m.length} | {m.comment} |")
+        out.append(
+            f"| `{m.name}` | 0x{m.frame_id:03X} | {m.senders[0]} → "
+            f"{', '.join(m.receivers)} | {cycle} | {m.length} | {m.comment} |"
+        )
     out.append("")
     for m in CODEC.messages:
-        out += [f"### {m.name} — 0x{m.frame_id:03X}, {m.senders[0]} → {', '.join(m.receivers)}",
-                "", "| Signal | Bits | Type | Unit | Scale | Range | Values | Meaning |",
-                "|---|---|---|---|---|---|---|---|"]
+        out += [
+            f"### {m.name} — 0x{m.frame_id:03X}, {m.senders[0]} → {', '.join(m.receivers)}",
+            "",
+            "| Signal | Bits | Type | Unit | Scale | Range | Values | Meaning |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         message = CODEC.database.get_message_by_name(m.name)
         for s, cs in zip(m.signals, message.signals, strict=True):
             kind = ("int" if s.is_signed else "uint") + str(s.length)
@@ -98,9 +103,11 @@ def generated_tables() -> str:
             note = " (multiplexer)" if s.is_multiplexer else ""
             if s.multiplexer_ids:
                 note = f" (when FrequencyRef = {s.multiplexer_ids[0]})"
-            out.append(f"| `{s.name}`{note} | {cs.start}–{cs.start + s.length - 1} | {kind} | "
-                       f"{s.unit} | {_fmt(s.scale)} | {_fmt(s.minimum)} … {_fmt(s.maximum)} | "
-                       f"{values} | {s.comment} |")
+            out.append(
+                f"| `{s.name}`{note} | {cs.start}–{cs.start + s.length - 1} | {kind} | "
+                f"{s.unit} | {_fmt(s.scale)} | {_fmt(s.minimum)} … {_fmt(s.maximum)} | "
+                f"{values} | {s.comment} |"
+            )
         out.append("")
     return "\n".join(out) + "\n"
 

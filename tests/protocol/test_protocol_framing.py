@@ -63,8 +63,7 @@ COBS_VECTORS = [
     (b"\x00" + SEQ_01_FE, b"\x01\xff" + SEQ_01_FE),
     (SEQ_01_FE + b"\xff", b"\xff" + SEQ_01_FE + b"\x02\xff"),
     (bytes(range(0x02, 0x100)) + b"\x00", b"\xff" + bytes(range(0x02, 0x100)) + b"\x01\x01"),
-    (bytes(range(0x03, 0x100)) + b"\x00\x01",
-     b"\xfe" + bytes(range(0x03, 0x100)) + b"\x02\x01"),
+    (bytes(range(0x03, 0x100)) + b"\x00\x01", b"\xfe" + bytes(range(0x03, 0x100)) + b"\x02\x01"),
 ]
 
 
@@ -84,8 +83,9 @@ def test_cobs_decode_errors(block):
 # -- frames ---------------------------------------------------------------------------
 def test_worked_example_of_docs():
     codec = get_codec()
-    can_id, data = codec.encode("EdgeSensor1", {"Position": -1234, "Status": "saturated",
-                                                "Counter": 5})
+    can_id, data = codec.encode(
+        "EdgeSensor1", {"Position": -1234, "Status": "saturated", "Counter": 5}
+    )
     assert pack_frame(7, can_id, data) == bytes.fromhex("07 00 01 04 2E FB 1F 50 8F F5")
     wire = encode_frame(7, can_id, data)
     assert wire == bytes.fromhex("02 07 09 01 04 2E FB 1F 50 8F F5 00")
@@ -94,8 +94,12 @@ def test_worked_example_of_docs():
 
 @pytest.mark.parametrize(
     ("seq", "can_id", "data", "reason"),
-    [(256, 1, b"", "bad_seq"), (-1, 1, b"", "bad_seq"), (0, 0x800, b"", "unknown_id"),
-     (0, 1, bytes(9), "bad_dlc")],
+    [
+        (256, 1, b"", "bad_seq"),
+        (-1, 1, b"", "bad_seq"),
+        (0, 0x800, b"", "unknown_id"),
+        (0, 1, bytes(9), "bad_dlc"),
+    ],
 )
 def test_pack_frame_refuses_bad_fields(seq, can_id, data, reason):
     with pytest.raises(ProtocolError) as err:
@@ -135,8 +139,10 @@ def test_round_trip_in_any_chunking(frames, data):
 
 
 @settings(max_examples=200, deadline=None)
-@given(garbage=st.lists(st.binary(min_size=1, max_size=40), max_size=5),
-       frames=st.lists(frames_st, min_size=1, max_size=5))
+@given(
+    garbage=st.lists(st.binary(min_size=1, max_size=40), max_size=5),
+    frames=st.lists(frames_st, min_size=1, max_size=5),
+)
 def test_resynchronises_after_delimited_garbage(garbage, frames):
     decoder = FrameDecoder()
     good = []
@@ -250,19 +256,31 @@ def expected_exchanges(script) -> Iterator[ScriptedRig]:
     assert not rig.script, f"exchanges left over: {rig.script}"
 
 
-def controller_step(rig: ScriptedRig, decoder: FrameDecoder, seq: int, name: str,
-                    signals: dict) -> list[tuple[str, dict]]:
+def controller_step(
+    rig: ScriptedRig, decoder: FrameDecoder, seq: int, name: str, signals: dict
+) -> list[tuple[str, dict]]:
     codec = get_codec()
     reply = rig.write(encode_frame(seq, *codec.encode(name, signals)))
     return [codec.decode(f.can_id, f.data) for f in decoder.feed(reply)]
 
 
 def test_scripted_lockstep_exchange_is_fully_consumed():
-    advance = {"Command": "advance", "Counter": 1, "AdvanceUs": 1000, "FaultCode": "none",
-               "FaultChannel": 0, "FaultDurationMs": 0}
+    advance = {
+        "Command": "advance",
+        "Counter": 1,
+        "AdvanceUs": 1000,
+        "FaultCode": "none",
+        "FaultChannel": 0,
+        "FaultDurationMs": 0,
+    }
     edge = {"Position": 250, "Status": "valid", "Counter": 0}
-    status = {"SimTimeUs": 1000, "StepAck": 1, "Mode": "lockstep", "ActiveFault": "none",
-              "Counter": 0}
+    status = {
+        "SimTimeUs": 1000,
+        "StepAck": 1,
+        "Mode": "lockstep",
+        "ActiveFault": "none",
+        "Counter": 0,
+    }
     heartbeat = {"State": "running", "Counter": 0, "UptimeMs": 100}
     script = [
         (("SimControl", advance), [("EdgeSensor1", edge), ("SimStatus", status)]),

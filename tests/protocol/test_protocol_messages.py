@@ -40,9 +40,12 @@ def test_every_message_has_a_typed_view():
     assert set(MESSAGE_TYPES) == set(CODEC.names)
 
 
-@given(um=st.integers(-100000, 100000), status=st.sampled_from(EdgeStatus),
-       counter=st.integers(0, 15), name=st.sampled_from(["EdgeSensor1", "EdgeSensor2",
-                                                         "EdgeSensor3"]))
+@given(
+    um=st.integers(-100000, 100000),
+    status=st.sampled_from(EdgeStatus),
+    counter=st.integers(0, 15),
+    name=st.sampled_from(["EdgeSensor1", "EdgeSensor2", "EdgeSensor3"]),
+)
 def test_edge_reading_in_metres(um, status, counter, name):
     obj = EdgeReading(um * UM, status, counter)
     assert through_wire(name, obj) == obj
@@ -50,7 +53,10 @@ def test_edge_reading_in_metres(um, status, counter, name):
 
 def test_units_at_the_edge():
     assert EdgeReading(-0.001234, EdgeStatus.SATURATED, 5).to_signals() == {
-        "Position": pytest.approx(-1234), "Status": "saturated", "Counter": 5}
+        "Position": pytest.approx(-1234),
+        "Status": "saturated",
+        "Counter": 5,
+    }
     got = through_wire("WebState", WebStateReading(1.5, 120.5, 3))
     assert got.speed_m_s == pytest.approx(1.5) and got.tension_n == pytest.approx(120.5)
     got = through_wire("SliderFeedback", SliderFeedback(-0.0125, SliderStatus.LEFT_LIMIT, 2))
@@ -58,19 +64,29 @@ def test_units_at_the_edge():
     assert EdgeStatus.VALID == "valid"
 
 
-@given(stroke=st.integers(-100000, 100000), vel=st.integers(-500000, 500000),
-       enable=st.booleans(), mode=st.sampled_from(ActuatorMode), counter=st.integers(0, 15))
+@given(
+    stroke=st.integers(-100000, 100000),
+    vel=st.integers(-500000, 500000),
+    enable=st.booleans(),
+    mode=st.sampled_from(ActuatorMode),
+    counter=st.integers(0, 15),
+)
 def test_actuator_command(stroke, vel, enable, mode, counter):
     obj = ActuatorCommand(stroke * UM, vel * UM, enable, mode, counter)
     assert through_wire("ActuatorCommand", obj) == obj
 
 
-@given(amp=st.integers(0, 50000), milli=st.integers(0, 65535), locked=st.booleans(),
-       target=st.sampled_from(ExciterTarget))
+@given(
+    amp=st.integers(0, 50000),
+    milli=st.integers(0, 65535),
+    locked=st.booleans(),
+    target=st.sampled_from(ExciterTarget),
+)
 def test_exciter_command_hz_or_omega_t1(amp, milli, locked, target):
     freq = milli / 1000
-    obj = ExciterCommand(amp * UM, None if locked else freq, freq if locked else None,
-                         True, target, 7)
+    obj = ExciterCommand(
+        amp * UM, None if locked else freq, freq if locked else None, True, target, 7
+    )
     got = through_wire("ExciterCommand", obj)
     assert got.locked_to_web_speed is locked
     assert got.amplitude_m == pytest.approx(obj.amplitude_m)
@@ -91,7 +107,8 @@ def test_heartbeat_uptime_wraps():
 
 def test_sim_control_constructors():
     assert through_wire("SimControl", SimControl.advance(1000, 200)) == SimControl(
-        "advance", 200, advance_us=1000)
+        "advance", 200, advance_us=1000
+    )
     inj = SimControl.inject("sensor_stuck", 3, channel=2, duration_ms=250)
     assert through_wire("SimControl", inj) == inj and inj.fault is FaultCode.SENSOR_STUCK
     for make in (SimControl.clear_faults, SimControl.enter_lockstep, SimControl.leave_lockstep):
