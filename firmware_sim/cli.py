@@ -194,6 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "stopped": True,
                     "stats": node.stats.to_dict(),
                     "transport_rejected": dict(getattr(bus, "rejected", {})),
+                    "dropped_clients": dict(getattr(bus, "dropped_clients", {})),
                 }
             ),
             file=sys.stderr,

@@ -99,13 +99,12 @@ class _RecordingClient:
     """Stands in for a TCP client of the socketcand server: records the replies."""
 
     def __init__(self) -> None:
+        self.opened = True
         self.raw = True
         self.alive = True
-        self.ready_at = 0.0
-        self.pending: list[str] = []
         self.replies: list[str] = []
 
-    def send_text(self, text: str) -> None:
+    def send_text(self, text: str, frame: bool = False) -> None:
         self.replies.append(text)
 
 

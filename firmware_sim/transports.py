@@ -54,6 +54,10 @@ reads each handshake reply with one ``recv`` and compares it exactly, so a frame
 must not share that TCP segment."""
 
 
+_SNDBUF = 256 * 1024
+"""Kernel send buffer per socketcand client, bytes."""
+
+
 def check_bind_address(host: str, allow_remote: bool = False) -> str:
     """Refuse non-loopback bind addresses unless explicitly allowed.
 
@@ -122,25 +126,63 @@ class _QueueBus(can.BusABC):
 
 
 class _SocketcandClient:
-    """One TCP client of the socketcand server."""
+    """One TCP client of the socketcand server, with its own writer thread.
+
+    The rig thread only queues text (:meth:`send_text` never blocks), so a client that
+    stops reading cannot stall the rig or the other clients: when its queue of
+    :attr:`QUEUE_LIMIT` items fills, it is disconnected (``too_slow``), as a socketcand
+    daemon drops a dead peer.
+    """
+
+    QUEUE_LIMIT = 8192
+    """Queued items before a client counts as too slow (over 1 s of the rig's traffic)."""
 
     def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         self.sock = sock
         self.addr = addr
+        self.opened = False
         self.raw = False
-        self.ready_at = float("inf")
-        self.lock = threading.Lock()
         self.alive = True
-        self.pending: list[str] = []  # frames queued during the handshake settle time
+        self.too_slow = False
+        self.ready_at = 0.0  # frames wait until the handshake has settled
+        self._out: queue.Queue[tuple[str, bool]] = queue.Queue(maxsize=self.QUEUE_LIMIT)
+        self._writer = threading.Thread(
+            target=self._write_loop, name=f"socketcand-tx-{addr[1]}", daemon=True
+        )
+        self._writer.start()
 
-    def flush_pending(self) -> None:
-        with self.lock:
-            text, self.pending = "".join(self.pending), []
-        if text:
-            self.send_text(text)
+    def send_text(self, text: str, frame: bool = False) -> None:
+        """Queue ``text`` for the client (never blocks); ``frame``: a bus frame."""
+        if not self.alive:
+            return
+        try:
+            self._out.put_nowait((text, frame))
+        except queue.Full:
+            self.too_slow = True
+            self.close()
 
-    def send_text(self, text: str) -> None:
-        with self.lock:
+    def close(self) -> None:
+        """Drop the connection (the reader and the writer threads then end)."""
+        self.alive = False
+        with contextlib.suppress(OSError):
+            self.sock.shutdown(socket.SHUT_RDWR)
+
+    def _write_loop(self) -> None:
+        while self.alive:
+            try:
+                text, frame = self._out.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if frame:
+                delay = self.ready_at - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                # after the handshake, send whatever has queued up in one write
+                batch = [text]
+                with contextlib.suppress(queue.Empty):
+                    while len(batch) < 256:
+                        batch.append(self._out.get_nowait()[0])
+                text = "".join(batch)
             try:
                 self.sock.sendall(text.encode("ascii"))
             except OSError:
@@ -179,6 +221,7 @@ class SocketcandServerBus(_QueueBus):
         self.port: int = self._server.getsockname()[1]
         self._clients: list[_SocketcandClient] = []
         self._clients_lock = threading.Lock()
+        self.dropped_clients: Counter[str] = Counter()
         self.channel_name = channel
         super().__init__(channel=channel, **kwargs)
         self.channel_info = f"socketcand server {self.host}:{self.port} channel {channel}"
@@ -203,6 +246,9 @@ class SocketcandServerBus(_QueueBus):
             except OSError:
                 return
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            # a bounded kernel buffer (about a second of traffic) so that a client that
+            # stops reading is noticed in seconds, not after megabytes
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SNDBUF)
             client = _SocketcandClient(sock, addr)
             with self._clients_lock:
                 self._clients.append(client)
@@ -216,9 +262,7 @@ class SocketcandServerBus(_QueueBus):
         buf = ""
         try:
             while not self._closed.is_set() and client.alive:
-                if client.pending and time.monotonic() >= client.ready_at:
-                    client.flush_pending()
-                r, _, _ = select.select([client.sock], [], [], 0.01 if client.pending else 0.1)
+                r, _, _ = select.select([client.sock], [], [], 0.1)
                 if not r:
                     continue
                 chunk = client.sock.recv(4096)
@@ -240,7 +284,15 @@ class SocketcandServerBus(_QueueBus):
             with self._clients_lock:
                 if client in self._clients:
                     self._clients.remove(client)
-            log.info("socketcand client %s disconnected", client.addr)
+            if client.too_slow:
+                self.dropped_clients["too_slow"] += 1
+                log.warning(
+                    "socketcand client %s disconnected: it stopped reading (%d frames queued)",
+                    client.addr,
+                    client.QUEUE_LIMIT,
+                )
+            else:
+                log.info("socketcand client %s disconnected", client.addr)
 
     def _consume(self, client: _SocketcandClient, buf: str) -> str:
         while True:
@@ -261,40 +313,51 @@ class SocketcandServerBus(_QueueBus):
             buf = buf[end + 1 :]
 
     def _command(self, client: _SocketcandClient, body: str) -> None:
+        """Carry out one ``< ... >`` command.
+
+        Before raw mode, a bad command is answered ``< error ... >`` (the handshake fails,
+        as it should). In raw mode, bad input is counted and dropped without a reply, as
+        socketcand does: python-can's client reads any ``< error`` line as an error frame
+        and would fail on a text one.
+        """
         parts = body.split()
-        if not parts:
-            self._reject("empty_command")
-            client.send_text("< error empty command >")
-            return
-        cmd = parts[0]
-        if cmd == "open":
+        cmd = parts[0] if parts else ""
+
+        def refuse(reason: str, reply: str) -> None:
+            self._reject(reason, body)
+            if not client.raw:
+                client.send_text(f"< error {reply} >")
+
+        if cmd == "open" and not client.raw:
             if len(parts) == 2 and parts[1] == self.channel_name:
+                client.opened = True
                 client.send_text("< ok >")
             else:
-                self._reject("bad_channel", body)
-                client.send_text("< error could not open bus >")
-        elif cmd == "rawmode":
+                refuse("bad_channel", "could not open bus")
+        elif cmd == "rawmode" and not client.raw:
+            if not client.opened:
+                refuse("rawmode_before_open", "no bus open")
+                return
             client.send_text("< ok >")
-            client.raw = True
             client.ready_at = time.monotonic() + _HANDSHAKE_SETTLE
+            client.raw = True
         elif cmd == "echo":
             client.send_text("< echo >")
         elif cmd == "send":
             if not client.raw:
-                self._reject("send_before_rawmode", body)
-                client.send_text("< error not in rawmode >")
+                refuse("send_before_rawmode", "not in rawmode")
                 return
             try:
                 msg = self._parse_send(parts)
             except ProtocolError as exc:
-                self._reject(exc.reason, body)
-                client.send_text("< error bad frame >")
+                refuse(exc.reason, "bad frame")
                 return
             self._put(msg)
             self._broadcast(msg, exclude=client)
+        elif not cmd:
+            refuse("empty_command", "empty command")
         else:
-            self._reject("unknown_command", body)
-            client.send_text("< error unknown command >")
+            refuse("unknown_command", "unknown command")
 
     @staticmethod
     def _parse_send(parts: list[str]) -> can.Message:
@@ -310,7 +373,10 @@ class SocketcandServerBus(_QueueBus):
             raise ProtocolError("non-hex field in send", "bad_hex") from None
         if dlc != len(data) or dlc > 8 or any(b > 0xFF for b in data):
             raise ProtocolError("length does not match data", "bad_length")
-        extended = len(ident) > 3
+        # socketcand's rule: an 8-digit identifier is extended, up to 3 digits standard
+        if len(ident) not in (1, 2, 3, 8):
+            raise ProtocolError("identifier must have 1-3 or 8 hex digits", "bad_id")
+        extended = len(ident) == 8
         if (not extended and can_id > 0x7FF) or can_id > 0x1FFFFFFF:
             raise ProtocolError("identifier out of range", "bad_id")
         return can.Message(
@@ -325,15 +391,10 @@ class SocketcandServerBus(_QueueBus):
 
     def _broadcast(self, msg: can.Message, exclude: _SocketcandClient | None = None) -> None:
         text = self._frame_text(msg)
-        now = time.monotonic()
         with self._clients_lock:
             targets = [c for c in self._clients if c.raw and c.alive and c is not exclude]
         for c in targets:
-            if now >= c.ready_at and not c.pending:
-                c.send_text(text)
-            else:
-                with c.lock:
-                    c.pending.append(text)
+            c.send_text(text, frame=True)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Put a rig frame on the bus (to every connected client)."""
@@ -345,9 +406,7 @@ class SocketcandServerBus(_QueueBus):
         with self._clients_lock:
             clients = list(self._clients)
         for c in clients:
-            c.alive = False
-            with contextlib.suppress(OSError):
-                c.sock.shutdown(socket.SHUT_RDWR)
+            c.close()
 
     def shutdown(self) -> None:
         """Close the server and every client (idempotent)."""

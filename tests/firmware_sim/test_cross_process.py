@@ -260,3 +260,55 @@ def test_python_can_logger_records_alongside_the_controller(realtime_socketcand,
     ids = {m.arbitration_id for m in frames}
     assert len(frames) > 500
     assert {0x102, 0x110, 0x080} <= ids  # the rig's frames and the controller's command
+
+
+def test_a_client_that_stops_reading_does_not_stall_the_rig(realtime_socketcand) -> None:
+    """A stalled peer is dropped; the rig and the other clients carry on without a gap."""
+    host, port = realtime_socketcand.info["host"], realtime_socketcand.info["port"]
+    stalled = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    stalled.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    stalled.connect((host, port))
+    try:
+        assert stalled.recv(64) == b"< hi >"
+        stalled.sendall(b"< open rig >")
+        assert stalled.recv(64) == b"< ok >"
+        stalled.sendall(b"< rawmode >")
+        assert stalled.recv(64) == b"< ok >"
+        # ... and never reads again
+        cfg = realtime_socketcand.link_config()
+        with open_link(cfg.pop("kind"), **cfg) as link:
+            counters: list[int] = []
+            end = time.monotonic() + 6.0
+            while time.monotonic() < end:
+                m = link.recv(timeout=0.1)
+                if m is not None and m.name == "SliderFeedback":
+                    counters.append(int(m.signals["Counter"]))
+            assert len(counters) > 3000  # 1 kHz for 6 s, less start-up
+            gaps = sum((b - a) % 16 != 1 for a, b in zip(counters, counters[1:], strict=False))
+            assert gaps <= 2, gaps
+        # the server has hung up on it: what is left in the buffers ends in EOF
+        stalled.settimeout(1.0)
+        closed, end = False, time.monotonic() + 5.0
+        while not closed and time.monotonic() < end:
+            try:
+                closed = stalled.recv(1 << 16) == b""
+            except OSError:
+                closed = True
+        assert closed
+    finally:
+        stalled.close()
+    stats = _final_stats(realtime_socketcand)
+    assert stats["dropped_clients"].get("too_slow") == 1
+
+
+def test_python_can_client_survives_frames_the_server_refuses(realtime_socketcand) -> None:
+    """A refused send in raw mode gets no ``< error >`` reply (python-can would choke on it)."""
+    info = realtime_socketcand.info
+    with can.Bus(
+        interface="socketcand", host=info["host"], port=info["port"], channel=info["channel"]
+    ) as bus:
+        bus.send(can.Message(arbitration_id=0x123, is_remote_frame=True, dlc=2, data=b""))
+        got = [bus.recv(timeout=1.0) for _ in range(50)]
+        assert all(m is not None and not m.is_error_frame for m in got)
+    stats = _final_stats(realtime_socketcand)
+    assert stats["transport_rejected"].get("bad_length", 0) >= 1
