@@ -433,20 +433,37 @@ class _Pty:
         os.set_blocking(self.master, False)
         self.path = os.ttyname(self.slave)
         self.dropped = 0
+        self._tail = b""  # the unwritten end of a partly written line
+        self._write_lock = threading.Lock()
 
     def write(self, data: bytes) -> bool:
-        """Write without blocking; a full buffer (no reader) drops the data."""
-        try:
-            n = os.write(self.master, data)
-        except OSError as exc:
-            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EIO):
+        """Write one whole line or frame without blocking, or drop it.
+
+        When the terminal's buffer takes only part of ``data`` (a slow reader), the rest is
+        kept and goes out first on the next write, so the reader never sees half a line
+        glued to the next one; while that rest cannot be written, new data is dropped
+        (counted in :attr:`dropped`). Returns whether ``data`` was accepted.
+        """
+        with self._write_lock:
+            if self._tail:
+                self._tail = self._tail[self._write_some(self._tail) :]
+                if self._tail:
+                    self.dropped += 1
+                    return False
+            n = self._write_some(data)
+            if n == 0:
                 self.dropped += 1
                 return False
+            self._tail = data[n:]
+            return True
+
+    def _write_some(self, data: bytes) -> int:
+        try:
+            return os.write(self.master, data)
+        except OSError as exc:
+            if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EIO):
+                return 0
             raise
-        if n < len(data):
-            self.dropped += 1
-            return False
-        return True
 
     def read(self, timeout: float) -> bytes:
         r, _, _ = select.select([self.master], [], [], timeout)

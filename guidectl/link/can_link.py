@@ -22,7 +22,10 @@ Behaviour of python-can 4.6 that this module works around or documents:
   busy loop without ever raising (a full core, and the link never notices), so a
   closed connection now raises ``CanOperationError`` and the link fails.
 * ``slcan`` sleeps ``sleep_after_open`` (default 2 s) after opening the port; pass
-  ``sleep_after_open=0`` for a pseudo-terminal.
+  ``sleep_after_open=0`` for a pseudo-terminal. Its reader takes the port one byte per
+  ``read`` call, which tops out near 2 700 frames/s in a separate process (measured,
+  2 cores), about half of the rig's 1 ms traffic; :class:`SlcanBus`, which the ``can``
+  kind uses for ``interface="slcan"``, reads whatever has arrived in one call instead.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ import time
 from typing import Any
 
 import can
+from can.interfaces.slcan import slcanBus
+from can.exceptions import error_check
 from can.interfaces.socketcand import SocketCanDaemonBus
 
 from guidectl.errors import ConfigError, LinkError
@@ -120,6 +125,35 @@ class SocketcandBus(SocketCanDaemonBus):
         return super()._recv_internal(0)
 
 
+class SlcanBus(slcanBus):
+    """python-can's slcan client, reading the port in blocks instead of byte by byte.
+
+    Same constructor, commands and parsing as :class:`can.interfaces.slcan.slcanBus`;
+    only the line reader differs: it takes every byte waiting on the port in one
+    ``read`` and hands out the lines (ended by CR, or BEL for an error) one at a time.
+    """
+
+    def _read(self, timeout: float | None) -> str | None:
+        buf = getattr(self, "_buffer", None)
+        if not isinstance(buf, bytearray):  # a python-can without it: its own reader
+            return super()._read(timeout)
+        port = self.serialPortOrig
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with error_check("Could not read from serial device"):
+            while True:
+                ends = [i for i in (buf.find(b"\r"), buf.find(b"\a")) if i >= 0]
+                if ends:
+                    end = min(ends)
+                    line = bytes(buf[: end + 1])
+                    del buf[: end + 1]
+                    return line.decode("ascii", errors="replace")
+                chunk = port.read(max(1, port.in_waiting))
+                if chunk:
+                    buf.extend(chunk)
+                elif deadline is not None and time.monotonic() >= deadline:
+                    return None
+
+
 class CanLink(RigLink):
     """A rig on a CAN bus, through any python-can interface.
 
@@ -172,6 +206,9 @@ class CanLink(RigLink):
             if resolved.get("interface") == "socketcand":
                 del resolved["interface"]
                 return SocketcandBus(**resolved)
+            if resolved.get("interface") == "slcan":
+                del resolved["interface"]
+                return SlcanBus(**resolved)
             return can.Bus(ignore_config=True, **resolved)
         except (can.CanInterfaceNotImplementedError, NotImplementedError) as exc:
             raise ConfigError(

@@ -224,3 +224,20 @@ def test_socketcand_handshake_refusal_is_a_link_error_and_leaks_no_socket():
         thread.join(5)
         server.close()
     gc.collect()  # an unclosed socket would raise ResourceWarning (an error here)
+
+
+def test_slcan_client_reads_blocks_and_hands_out_whole_lines() -> None:
+    from guidectl.link.can_link import SlcanBus
+
+    bus = SlcanBus(channel="loop://", sleep_after_open=0)
+    try:
+        bus.serialPortOrig.reset_input_buffer()  # the open sequence echoed back by loop://
+        bus.serialPortOrig.write(b"t1002AABB\rt10B1CC\r\at1100\r")
+        a, b = bus.recv(timeout=1.0), bus.recv(timeout=1.0)
+        assert a is not None and (a.arbitration_id, bytes(a.data)) == (0x100, b"\xaa\xbb")
+        assert b is not None and (b.arbitration_id, bytes(b.data)) == (0x10B, b"\xcc")
+        c = bus.recv(timeout=1.0)  # the BEL (an error reply) is skipped, not a frame
+        assert c is not None and (c.arbitration_id, c.dlc) == (0x110, 0)
+        assert bus.recv(timeout=0.05) is None
+    finally:
+        bus.shutdown()
