@@ -36,8 +36,8 @@ import time
 from typing import Any
 
 import can
-from can.interfaces.slcan import slcanBus
 from can.exceptions import error_check
+from can.interfaces.slcan import slcanBus
 from can.interfaces.socketcand import SocketCanDaemonBus
 
 from guidectl.errors import ConfigError, LinkError

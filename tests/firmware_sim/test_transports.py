@@ -12,7 +12,7 @@ def test_pty_writes_whole_lines_or_none_when_the_reader_is_slow() -> None:
     """A full terminal buffer must not cut a line in two (the reader would glue halves)."""
     pty = _Pty()
     try:
-        lines = [f"t{0x100 + i % 0x600:03X}8{'%016X' % i}\r".encode() for i in range(20_000)]
+        lines = [f"t{0x100 + i % 0x600:03X}8{i:016X}\r".encode() for i in range(20_000)]
         accepted = sum(pty.write(line) for line in lines)
         assert pty.dropped > 0 and accepted + pty.dropped == len(lines)
         received = b""
