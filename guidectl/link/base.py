@@ -95,6 +95,8 @@ class LinkStats:
     """Frames the transport accepted."""
     tx_dropped: int = 0
     """Frames refused by :meth:`RigLink.send` because the transmit queue was full."""
+    tx_superseded: int = 0
+    """Queued frames of a cyclic message replaced by a newer one before they went out."""
     tx_errors: int = 0
     """Frames the transport failed to send."""
     link_error: str | None = None
@@ -172,7 +174,14 @@ class RigLink(abc.ABC):
         self._rx_errors_in_row = 0
         self._link_error: BaseException | None = None
 
-        self._txq: deque[tuple[int, bytes]] = deque()
+        self._txq: deque[list[Any]] = deque()  # [arbitration_id, data, t_queued] slots
+        self._tx_waiting: dict[int, list[Any]] = {}  # cyclic message id -> newest queued slot
+        self._tx_cycle = {
+            info.frame_id: info.cycle_time_s
+            for info in self.codec.messages
+            if info.cycle_time_s is not None
+        }
+        self._tx_superseded = 0
         self._tx_cond = threading.Condition(threading.Lock())
         self._tx_busy = False
         self._tx_failing = False
@@ -380,6 +389,13 @@ class RigLink(abc.ABC):
         :mod:`guidectl.protocol.messages` (anything with ``to_signals()``). Raises
         :class:`ProtocolError` for a bad value (nothing is sent) and :class:`LinkError`
         if the link is shut down or has failed. Never blocks on the transport.
+
+        A message with a cycle time in the DBC carries state (a set-point, a heartbeat):
+        if one of its frames has been waiting in the queue for a cycle time or more (the
+        transport is stalled), the new frame takes its place (counted in
+        ``tx_superseded``), so a transport that stalls and recovers sends the latest
+        set-point, never a backlog of stale ones. Frames sent faster than the cycle, and
+        event messages (``SimControl``), queue in order.
         """
         if hasattr(signals, "to_signals"):
             signals = signals.to_signals()
@@ -389,10 +405,19 @@ class RigLink(abc.ABC):
         with self._tx_cond:
             if self._tx_stop:
                 raise LinkError(f"{self} is shut down")
+            now = time.monotonic()
+            waiting = self._tx_waiting.get(arbitration_id)
+            if waiting is not None and now - waiting[2] >= self._tx_cycle[arbitration_id]:
+                waiting[1], waiting[2] = data, now
+                self._tx_superseded += 1
+                return True
             if len(self._txq) >= self._tx_queue_size:
                 self._tx_dropped += 1
                 return False
-            self._txq.append((arbitration_id, data))
+            slot = [arbitration_id, data, now]
+            self._txq.append(slot)
+            if arbitration_id in self._tx_cycle:
+                self._tx_waiting[arbitration_id] = slot
             self._tx_cond.notify_all()
         return True
 
@@ -415,7 +440,10 @@ class RigLink(abc.ABC):
                 if not self._txq:  # stopping and drained
                     self._tx_cond.notify_all()
                     return
-                arbitration_id, data = self._txq.popleft()
+                slot = self._txq.popleft()
+                arbitration_id, data = slot[0], slot[1]
+                if self._tx_waiting.get(arbitration_id) is slot:
+                    del self._tx_waiting[arbitration_id]
                 self._tx_busy = True
             try:
                 self._send_internal(arbitration_id, data)
@@ -459,6 +487,7 @@ class RigLink(abc.ABC):
             tx: dict[str, Any] = {
                 "tx_messages": self._tx_messages,
                 "tx_dropped": self._tx_dropped,
+                "tx_superseded": self._tx_superseded,
                 "tx_errors": self._tx_errors,
             }
         return LinkStats(**rx, **tx, **self._extra_stats())
@@ -478,6 +507,7 @@ class RigLink(abc.ABC):
                     with self._tx_cond:
                         self._tx_dropped += len(self._txq)
                         self._txq.clear()
+                        self._tx_waiting.clear()
                     log.warning(
                         "%s: transmit thread still busy after %s s", self, self._drain_timeout
                     )

@@ -17,11 +17,15 @@ from guidectl.protocol.messages import (
 
 
 class LinkEdgeSensor:
-    """:class:`~guidectl.link.contracts.EdgeSensor` for head ``index`` (1: y0, 2: yL, 3: y2)."""
+    """:class:`~guidectl.link.contracts.EdgeSensor` for head ``index``.
+
+    1: input span (y0), 2: at the guide roller (yL), 3: exiting span, edge 1 (y2),
+    4: exiting span, edge 2.
+    """
 
     def __init__(self, link: RigLink, index: int) -> None:
-        if index not in (1, 2, 3):
-            raise ConfigError(f"edge sensor index must be 1, 2 or 3, got {index!r}")
+        if index not in range(1, len(EDGE_SENSOR_MESSAGES) + 1):
+            raise ConfigError(f"edge sensor index must be 1-4, got {index!r}")
         self.link = link
         self.message = EDGE_SENSOR_MESSAGES[index - 1]
 

@@ -8,9 +8,10 @@ into a :class:`~guidectl.protocol.framing.FrameDecoder` and hands each frame to
 :meth:`RigLink._on_frame`.
 
 Bandwidth: a frame with a d-byte payload takes d + 8 bytes on the wire (d + 6 framed,
-one COBS overhead byte, one delimiter). The 1 ms messages (3 × EdgeSensor, SliderFeedback,
-ActuatorCommand) need about 62 kB/s — about 620 kBd with 8N1 — so a real UART must run
-at 1 MBd or more (the default here); USB CDC ports ignore the baud rate.
+one COBS overhead byte, one delimiter). The 1 ms messages (4 × EdgeSensor, SliderFeedback,
+ActuatorCommand) need 74 kB/s (:func:`guidectl.protocol.budget.link_budget`) — about
+740 kBd with 8N1 — so a real UART must run at 1 MBd or more (the default here); USB CDC
+ports ignore the baud rate.
 """
 
 from __future__ import annotations

@@ -111,8 +111,10 @@ def test_device_contracts_over_a_link():
             "Mode": "off",
             "Counter": 1,
         }
-        with pytest.raises(ConfigError):
-            LinkEdgeSensor(link, 4)
+        assert LinkEdgeSensor(link, 4).message == "EdgeSensor4"
+        for bad in (0, 5):
+            with pytest.raises(ConfigError, match="1-4"):
+                LinkEdgeSensor(link, bad)
     finally:
         link.shutdown()
         rig.close()

@@ -17,6 +17,7 @@ from guidectl.errors import ConfigError, LinkError
 from guidectl.link import open_link
 from guidectl.link.serial_link import SerialLink
 from guidectl.protocol import FrameDecoder, encode_frame, get_codec
+from guidectl.protocol.messages import SimControl
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -112,7 +113,8 @@ def test_send_never_blocks_on_an_undrained_port():
         counter = 0
         while link.stats.tx_errors == 0 and time.monotonic() < deadline:
             t0 = time.perf_counter()
-            ok = link.send("CtrlHeartbeat", {**HEARTBEAT, "Counter": counter % 16})
+            # an event message: each one queues (a cyclic one would replace its waiting frame)
+            ok = link.send("SimControl", SimControl.clear_faults(counter % 256))
             worst = max(worst, time.perf_counter() - t0)
             counter += 1
             if not ok:
