@@ -354,14 +354,22 @@ def bench_command(args: argparse.Namespace) -> int:
     """``hil bench``: run scenarios, print the pass/fail table, exit 0 only if all pass."""
     from hil.bench import load_scenario, run_bench, shipped_scenarios
 
-    targets = args.scenarios or [str(p) for p in shipped_scenarios()]
+    library = {p.stem: p for p in shipped_scenarios()}
+    targets = []
+    for t in args.scenarios or [str(p) for p in library.values()]:
+        if not Path(t).exists() and t.removesuffix(".toml") in library:
+            t = str(library[t.removesuffix(".toml")])  # a scenario of the library, by name
+        targets.append(t)
     for t in targets:  # parse everything first: a typo fails before anything runs
         p = Path(t)
         if p.is_dir():
             for f in sorted(p.glob("*.toml")):
                 load_scenario(f)
         elif not p.exists():
-            raise ConfigError(f"no scenario file or directory {t!r}")
+            raise ConfigError(
+                f"no scenario file or directory {t!r}, and no scenario of that name in the "
+                f"library ({', '.join(library)})"
+            )
         else:
             load_scenario(p)
     if args.link not in ("socketcand", "slcan", "serial"):

@@ -22,6 +22,7 @@ from guidectl.design import design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
+from guidectl.protocol.codec import get_codec
 from guidectl.rig.profile import RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
 from hil.plans import THESIS_POINTS, Frequency, SweepSettings, closed_loop_plan, web_sweep_plan
@@ -59,6 +60,16 @@ def _frequencies(points: Sequence[float] | None, freqs: Sequence[float] | None) 
         out = [Frequency(wT1=float(w)) for w in (THESIS_POINTS if points is None else points)]
     if not out:
         raise ConfigError("the frequency list is empty")
+    # the oscillator's range, as the protocol carries it (ExciterCommand in rig.dbc)
+    exciter = get_codec().info("ExciterCommand")
+    for f in out:
+        key, value, sig = (
+            ("--freqs", f.hz, "FrequencyHz") if f.hz is not None else ("--points", f.wT1, "OmegaT1")
+        )
+        top = exciter.signal(sig).maximum
+        if value is not None and top is not None and not 0 < value <= top:
+            unit = "Hz" if sig == "FrequencyHz" else "(omega T1)"
+            raise ConfigError(f"{key}: {value:g} is beyond the exciter's range (0, {top:g}] {unit}")
     return out
 
 

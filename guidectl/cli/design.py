@@ -120,24 +120,26 @@ def _print_text(d: dict[str, Any]) -> None:
     )
     print(
         f"{'':10s}{'PM deg':>9s}{'GM dB':>9s}{'fc Hz':>9s}{'Ms':>7s}"
-        f"{'OS %':>8s}{'ts s':>8s}{'dist pk um':>12s}{'dist IAE um.s':>15s}{'ts s':>8s}"
+        f"{'OS %':>8s}{'step ts s':>10s}{'dist pk um':>12s}{'dist IAE um.s':>15s}"
+        f"{'dist ts s':>10s}"
     )
     for label, r in (("design", d), ("zn-pid", d["zn_pid"])):
         st, di = r["step"], r["disturbance"]
         print(
             f"{label:10s}{_fmt(r['phase_margin_deg'], '9.1f')}{_fmt(r['gain_margin_db'], '9.1f')}"
             f"{_fmt(r['crossover_hz'], '9.3g')}{_fmt(r['peak_sensitivity'], '7.2f')}"
-            f"{_fmt(st['overshoot_pct'], '8.1f')}{_fmt(st['settling_time'], '8.3f')}"
+            f"{_fmt(st['overshoot_pct'], '8.1f')}{_fmt(st['settling_time'], '10.3f')}"
             f"{_fmt(_um(di['peak']), '12.2f')}{_fmt(_um(di['iae']), '15.3f')}"
-            f"{_fmt(di['settling_time'], '8.3f')}"
+            f"{_fmt(di['settling_time'], '10.3f')}"
             + ("" if r["stable"] else "  UNSTABLE closed loop")
         )
     s = d["schedule"]
     rc = d["rate_check"]
     print(
-        f"schedule: {len(s['speeds_m_per_s'])} speeds {s['speeds_m_per_s'][0]:.3g}.."
-        f"{s['speeds_m_per_s'][-1]:.3g} m/s, worst PM {s['worst_phase_margin_deg']:.1f} deg, "
-        f"worst GM {s['worst_gain_margin_db']:.1f} dB over {s['speeds_checked']} speeds "
+        f"schedule: designs at {len(s['speeds_m_per_s'])} speeds "
+        f"{s['speeds_m_per_s'][0]:.3g}..{s['speeds_m_per_s'][-1]:.3g} m/s, interpolated; "
+        f"checked at {s['speeds_checked']} speeds: worst PM "
+        f"{s['worst_phase_margin_deg']:.1f} deg, worst GM {s['worst_gain_margin_db']:.1f} dB "
         f"({'pass' if s['passed'] else 'FAIL'})"
     )
     print(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as dt
+import math
 import signal
 import sys
 from collections.abc import Callable, Iterator
@@ -19,7 +20,7 @@ from guidectl.link.base import RigLink
 from guidectl.loop.clock import LockstepClock
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, GuideSource, LoopConfig, Mode
 from guidectl.loop.recorder import CycleLog, FrameRecorder
-from guidectl.loop.timing import RealtimeClock
+from guidectl.loop.timing import MAX_LOOP_RATE, RealtimeClock
 from guidectl.rig import DEFAULT_PROFILE, RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
 
@@ -54,7 +55,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="socketcand",
         help="link to the virtual rig (default socketcand)",
     )
-    p.add_argument("--lockstep", action="store_true", help="virtual rig in lockstep (fast)")
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance a virtual rig in lockstep (fast, deterministic): the one guidectl "
+        "starts, or with --link a `firmware-sim --lockstep` started by you",
+    )
     p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
     p.add_argument("--controller", choices=["pi-lead", "zn-pid"], default="pi-lead")
     p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
@@ -124,9 +130,9 @@ def run_command(args: argparse.Namespace) -> int:
     profile = load_profile(args.rig)
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s (got {args.duration!r})")
-    if args.lockstep and args.link is not None:
-        raise ConfigError("--lockstep is for the virtual rig only (no --link)")
-    rate = args.rate or profile.loop_rate
+    rate = args.rate if args.rate is not None else profile.loop_rate
+    if not (math.isfinite(rate) and 0 < rate <= MAX_LOOP_RATE):
+        raise ConfigError(f"--rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate!r})")
     design = design_for_profile(profile, loop_rate=rate)
     controller = design.controller("design" if args.controller == "pi-lead" else "zn-pid")
     config = LoopConfig(
@@ -200,6 +206,7 @@ def run_command(args: argparse.Namespace) -> int:
         summary = loop.summary(out / "cycles.csv")
         summary["can_log"] = None if frame_log is None else str(frame_log.path)
         summary["rig"] = rig_info
+    no_data = config.mode == Mode.AUTO and summary["error_mm"]["samples"] == 0
     if args.json:
         emit_json(summary)
     else:
@@ -210,6 +217,13 @@ def run_command(args: argparse.Namespace) -> int:
             f"loop p99 lateness {summary['loop']['p99_us']:.0f} us, overruns "
             f"{summary['loop']['overruns']}; faults {len(summary['faults'])}; log {out}"
         )
+    if no_data:
+        print(
+            "error: no guiding-sensor reading arrived during the run: is the rig running"
+            " and sending? (a rig started with `firmware-sim --lockstep` needs --lockstep)",
+            file=sys.stderr,
+        )
+        return 1
     return 0
 
 

@@ -275,6 +275,7 @@ class Design:
             f"(T1 = {p.T1:.3g} s), {p.loop_rate:g} Hz, {p.delay_cycles} cycle delay"
         )
         out = Path(path)
+        out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out, dpi=110)
         return out
 

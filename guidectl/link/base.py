@@ -41,6 +41,27 @@ log = logging.getLogger(__name__)
 BUS_REJECT_REASONS = ("error_frame", "remote_frame", "fd_frame")
 """Frames refused before decoding (CAN links); decoding adds the codec's reasons."""
 
+BUS_ERROR_CLASSES = (
+    (0x001, "tx_timeout"),
+    (0x002, "lost_arbitration"),
+    (0x004, "controller"),
+    (0x008, "protocol"),
+    (0x010, "transceiver"),
+    (0x020, "no_ack"),
+    (0x040, "bus_off"),
+    (0x080, "bus_error"),
+    (0x100, "restarted"),
+)
+"""Error classes of a SocketCAN error frame (``linux/can/error.h``: the class bits of its
+identifier), as :attr:`LinkStats.bus_errors` counts them; ``other`` for an error frame
+that sets none (interfaces that do not classify)."""
+
+
+def error_frame_classes(arbitration_id: int) -> list[str]:
+    """The error classes an error frame's identifier carries (``["other"]`` if none)."""
+    found = [name for bit, name in BUS_ERROR_CLASSES if arbitration_id & bit]
+    return found or ["other"]
+
 
 FrameTap = Callable[[int, bytes, float, bool], None]
 """``tap(arbitration_id, data, timestamp, is_rx)``, see :meth:`RigLink.add_frame_tap`."""
@@ -91,6 +112,10 @@ class LinkStats:
     """Per message: frames whose counter repeated the previous one."""
     rx_errors: int = 0
     """Errors raised by the transport while receiving."""
+    bus_errors: Mapping[str, int] = field(default_factory=dict)
+    """Error frames received, by class (:data:`BUS_ERROR_CLASSES`): ``bus_off``,
+    ``no_ack``, ``controller`` (error-passive, overruns), ... They are also counted in
+    ``rx_rejected["error_frame"]``."""
     tx_messages: int = 0
     """Frames the transport accepted."""
     tx_dropped: int = 0
@@ -99,6 +124,8 @@ class LinkStats:
     """Queued frames of a cyclic message replaced by a newer one before they went out."""
     tx_errors: int = 0
     """Frames the transport failed to send."""
+    tx_failing: bool = False
+    """The last frame handed to the transport failed: the rig is not hearing us."""
     link_error: str | None = None
     """Why the receive side stopped, if it did."""
 
@@ -172,6 +199,7 @@ class RigLink(abc.ABC):
         self._rx_overflow = 0
         self._rx_errors = 0
         self._rx_errors_in_row = 0
+        self._bus_errors: Counter[str] = Counter()
         self._link_error: BaseException | None = None
 
         self._txq: deque[list[Any]] = deque()  # [arbitration_id, data, t_queued] slots
@@ -263,6 +291,13 @@ class RigLink(abc.ABC):
                 reason = exc.reason
         with self._cond:
             self._rx_frames += 1
+            if is_error_frame:  # the bus reporting trouble: not a sign the link is well
+                self._rx_rejected[reason or "error_frame"] += 1
+                for cls in error_frame_classes(arbitration_id):
+                    if not self._bus_errors[cls] or cls == "bus_off":
+                        log.warning("%s: CAN error frame: %s", self, cls)
+                    self._bus_errors[cls] += 1
+                return
             self._rx_errors_in_row = 0
             if reason is not None:
                 self._rx_rejected[reason] += 1
@@ -481,6 +516,7 @@ class RigLink(abc.ABC):
                 "counter_lost": {n: c.lost for n, c in self._counters.items() if c.lost},
                 "counter_repeats": {n: c.repeats for n, c in self._counters.items() if c.repeats},
                 "rx_errors": self._rx_errors,
+                "bus_errors": dict(self._bus_errors),
                 "link_error": None if self._link_error is None else repr(self._link_error),
             }
         with self._tx_cond:
@@ -489,6 +525,7 @@ class RigLink(abc.ABC):
                 "tx_dropped": self._tx_dropped,
                 "tx_superseded": self._tx_superseded,
                 "tx_errors": self._tx_errors,
+                "tx_failing": self._tx_failing,
             }
         return LinkStats(**rx, **tx, **self._extra_stats())
 

@@ -30,6 +30,8 @@ Behaviour of python-can 4.6 that this module works around or documents:
 
 from __future__ import annotations
 
+import logging
+import os
 import select
 import socket
 import time
@@ -82,10 +84,28 @@ def wait_for_listener(host: str, port: int, timeout: float, poll: float = 0.05) 
             time.sleep(poll)
 
 
+class _DropSplitFrameWarnings(logging.Filter):
+    """python-can's socketcand client logs a WARNING whenever a TCP read ends inside a
+    frame -- routine on a busy stream, and it then reads on, losing nothing. Dropped
+    here (it flooded stderr: ~1000 lines per sweep); every other record passes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Got incomplete message")
+
+
+logging.getLogger(SocketCanDaemonBus.__module__).addFilter(_DropSplitFrameWarnings())
+
+
 class SocketcandBus(SocketCanDaemonBus):
     """python-can's socketcand client that fails fast: it waits for a listener before
     connecting, and raises ``CanOperationError`` once the server has closed the
-    connection (python-can 4.6 busy-loops in both cases)."""
+    connection (python-can 4.6 busy-loops in both cases).
+
+    ``tcp_tune`` (TCP_NODELAY) is on by default here, off in python-can: without it
+    Nagle's algorithm holds a second small frame until the first is acknowledged, and
+    the peer's delayed ACK makes that ~40 ms (measured: a lockstep cycle took 43 ms
+    instead of under 1 ms).
+    """
 
     def __init__(
         self,
@@ -94,11 +114,12 @@ class SocketcandBus(SocketCanDaemonBus):
         port: int,
         *,
         connect_timeout: float = 5.0,
+        tcp_tune: bool = os.name != "nt",
         **kwargs: Any,
     ) -> None:
         wait_for_listener(host, int(port), float(connect_timeout))
         try:
-            super().__init__(channel, host, int(port), **kwargs)
+            super().__init__(channel, host, int(port), tcp_tune=tcp_tune, **kwargs)
         except BaseException:
             # python-can leaves its socket open when the handshake fails
             sock = getattr(self, "_SocketCanDaemonBus__socket", None)

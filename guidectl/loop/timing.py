@@ -22,9 +22,12 @@ import numpy as np
 
 from guidectl.errors import ConfigError
 
-__all__ = ["LatencyHistogram", "RealtimeClock", "TimingStats"]
+__all__ = ["MAX_LOOP_RATE", "LatencyHistogram", "RealtimeClock", "TimingStats"]
 
 log = logging.getLogger(__name__)
+
+MAX_LOOP_RATE = 20_000.0
+"""Highest loop rate a :class:`RealtimeClock` accepts, Hz."""
 
 
 class LatencyHistogram:
@@ -116,8 +119,8 @@ class RealtimeClock:
         cpu: int | None = None,
         freeze_gc: bool = True,
     ) -> None:
-        if not (rate_hz > 0 and rate_hz <= 20_000):
-            raise ConfigError(f"loop rate must lie in (0, 20000] Hz (got {rate_hz!r})")
+        if not (rate_hz > 0 and rate_hz <= MAX_LOOP_RATE):
+            raise ConfigError(f"loop rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate_hz!r})")
         self.rate_hz = float(rate_hz)
         self.period_ns = round(1e9 / rate_hz)
         self.spin_ns = int(spin_us * 1000)

@@ -44,6 +44,19 @@ def test_bus_level_rejects(virtual_pair):
         "unknown_id": 1,
         "fd_frame": 1,
     }
+    assert link.stats.bus_errors == {"restarted": 1}  # its ID 0x100 is CAN_ERR_RESTARTED
+
+
+def test_error_frames_are_counted_by_class(virtual_pair):
+    link, rig = virtual_pair
+    rig.send_raw(0x040, bytes(8), is_error_frame=True)  # CAN_ERR_BUSOFF
+    rig.send_raw(0x024, bytes(8), is_error_frame=True)  # CAN_ERR_ACK | CAN_ERR_CRTL
+    rig.send("EdgeSensor1", EDGE)
+    assert link.wait_for("EdgeSensor1", 2.0).signals == EDGE
+    stats = link.stats
+    assert stats.bus_errors == {"bus_off": 1, "no_ack": 1, "controller": 1}
+    assert stats.rx_rejected == {"error_frame": 2}
+    assert stats.tx_failing is False
 
 
 def test_recv_buffer_overflow_keeps_the_newest():
