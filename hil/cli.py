@@ -410,6 +410,12 @@ def bench_command(args: argparse.Namespace) -> int:
             }
         )
     else:
+        print()
+        print(f"{'scenario':24s} {'verdict':7s} checks")
+        for r in results:
+            ok = sum(c.passed for c in r.checks)
+            verdict = "PASS" if r.passed else "FAIL"
+            print(f"{r.name:24s} {verdict:7s} {ok}/{len(r.checks)}" + (" (error)" * bool(r.error)))
         print(f"{passed}/{len(results)} scenarios passed; report {Path(args.out) / 'report.json'}")
     return 0 if passed == len(results) else 1
 
