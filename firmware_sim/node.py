@@ -329,8 +329,14 @@ class RigNode:
             and self._active(FaultCode.CORRUPT_FRAMES)
             and self._rng.random() < 0.3
         ):
-            msg = self._corrupt(msg)
             self.stats.corrupted_sent += 1
+            on_wire = getattr(self.bus, "send_corrupted", None)
+            if on_wire is not None and self._rng.random() < 0.5:
+                # a transport with its own integrity check (the serial CRC): damage the
+                # bytes on the wire, as line noise would
+                on_wire(msg, self._rng)
+                return
+            msg = self._corrupt(msg)
         try:
             self.bus.send(msg)
         except can.CanError as exc:

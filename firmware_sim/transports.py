@@ -31,6 +31,7 @@ import ipaddress
 import logging
 import os
 import queue
+import random
 import select
 import socket
 import threading
@@ -509,9 +510,11 @@ class SlcanAdapterBus(_PtyBus):
 
     The path of the terminal to give python-can (``interface="slcan",
     channel=<path>``) is :attr:`tty`. The adapter answers the Lawicel commands
-    (``O``, ``L``, ``C``, ``S0``-``S8``, ``sxxyy``, ``V``, ``v``, ``N``, ``F``, ``Z``,
+    (``O``, ``L``, ``C``, ``S0``-``S8``, ``sxxyy``, ``V``, ``v``, ``N``, ``F``, ``Z0``/``Z1``,
     ``t``/``T``/``r``/``R`` frames) with ``CR`` or ``BEL``, and forwards bus frames to the
-    host only while the channel is open, as a real adapter does.
+    host only while the channel is open, as a real adapter does: a second ``O``, a
+    transmit after ``L`` (listen only) and ``S``/``Z`` while open are refused with BEL;
+    ``Z1`` appends the 4-hex-digit millisecond timestamp (0-59999) to every frame.
     """
 
     VERSION = "V1013"
@@ -521,6 +524,8 @@ class SlcanAdapterBus(_PtyBus):
         self._pty = _Pty()
         self.tty: str = self._pty.path
         self.is_open = False
+        self.listen_only = False  # opened with L: receive only, transmits refused
+        self.timestamps = False  # Z1: a 4-digit millisecond timestamp on every frame
         self.bitrate_code = "S6"
         super().__init__(channel=channel, **kwargs)
         self.channel_info = f"slcan adapter on {self.tty}"
@@ -559,10 +564,13 @@ class SlcanAdapterBus(_PtyBus):
             return err
         c = text[0]
         if c in "OL" and len(text) == 1:
-            self.is_open = True
+            if self.is_open:  # a real adapter refuses to open twice
+                self._reject("already_open", text)
+                return err
+            self.is_open, self.listen_only = True, c == "L"
             return ok
         if c == "C" and len(text) == 1:
-            self.is_open = False
+            self.is_open = self.listen_only = False
             return ok
         if c == "S" and len(text) == 2 and text[1] in "012345678":
             if self.is_open:
@@ -578,7 +586,11 @@ class SlcanAdapterBus(_PtyBus):
             return (self.SERIAL + "\r").encode()
         if text == "F":
             return b"F00\r"
-        if c == "Z" and len(text) == 2:
+        if c == "Z" and text in ("Z0", "Z1"):
+            if self.is_open:
+                self._reject("timestamps_while_open", text)
+                return err
+            self.timestamps = text == "Z1"
             return ok
         if c in "tTrR":
             try:
@@ -588,6 +600,9 @@ class SlcanAdapterBus(_PtyBus):
                 return err
             if not self.is_open:
                 self._reject("channel_closed", text)
+                return err
+            if self.listen_only:
+                self._reject("listen_only", text)
                 return err
             self._put(msg)
             return b"z\r" if c in "tr" else b"Z\r"
@@ -636,11 +651,16 @@ class SlcanAdapterBus(_PtyBus):
         """Forward a bus frame to the host (only while the channel is open)."""
         if not self.is_open:
             return
+        kind = "r" if msg.is_remote_frame else "t"
         if msg.is_extended_id:
-            line = f"T{msg.arbitration_id:08X}{msg.dlc:d}"
-        else:
-            line = f"t{msg.arbitration_id:03X}{msg.dlc:d}"
-        line += bytes(msg.data).hex().upper() + "\r"
+            kind = kind.upper()
+        ident = f"{msg.arbitration_id:08X}" if msg.is_extended_id else f"{msg.arbitration_id:03X}"
+        line = f"{kind}{ident}{msg.dlc:d}"
+        if not msg.is_remote_frame:
+            line += bytes(msg.data).hex().upper()
+        if self.timestamps:
+            line += f"{int(time.monotonic() * 1000) % 60000:04X}"
+        line += "\r"
         if self._pty.write(line.encode("ascii")):
             self.sent += 1
 
@@ -694,4 +714,21 @@ class SerialFramedBus(_PtyBus):
         data = encode_frame(self._seq, msg.arbitration_id, bytes(msg.data))
         self._seq = (self._seq + 1) % 256
         if self._pty.write(data):
+            self.sent += 1
+
+    def send_corrupted(self, msg: can.Message, rng: random.Random) -> None:
+        """Send one frame damaged on the wire, as line noise would: a flipped bit (the
+        CRC or the COBS structure catches it), a dropped byte, or a cut-off frame."""
+        wire = bytearray(encode_frame(self._seq, msg.arbitration_id, bytes(msg.data)))
+        self._seq = (self._seq + 1) % 256
+        body = len(wire) - 1  # keep the closing delimiter: the next frame stays intact
+        kind = rng.choice(("flip", "drop", "cut"))
+        i = rng.randrange(body)
+        if kind == "flip":
+            wire[i] ^= 1 << rng.randrange(8)
+        elif kind == "drop":
+            del wire[i]
+        else:
+            wire = wire[:i] + wire[-1:]
+        if self._pty.write(bytes(wire)):
             self.sent += 1

@@ -103,6 +103,8 @@ class LinkStats:
     (:data:`~guidectl.protocol.framing.REJECT_REASONS`)."""
     seq_lost: int = 0
     """Serial links: frames lost according to the framing's ``seq``."""
+    seq_repeats: int = 0
+    """Serial links: frames whose ``seq`` repeated the previous one (duplicates)."""
     rx_overflow: int = 0
     """Messages dropped (oldest first) from the :meth:`RigLink.recv` buffer because it
     was full; :meth:`RigLink.latest` is not affected."""

@@ -25,6 +25,7 @@ import serial
 
 from guidectl.errors import ConfigError, LinkError
 from guidectl.link.base import RigLink, _check_timeout
+from guidectl.protocol.counters import CounterCheck
 from guidectl.protocol.framing import DELIMITER, FrameDecoder, encode_frame
 
 
@@ -92,8 +93,7 @@ class SerialLink(RigLink):
             self._ser = self._open(url, baudrate, serial_options)
         self._decoder = FrameDecoder()
         self._tx_seq = 0
-        self._rx_seq: int | None = None
-        self._seq_lost = 0
+        self._rx_seq = CounterCheck(256)  # the framing's sequence number
         self._resync = True  # a leading delimiter cuts off whatever the rig has pending
         self._stop = threading.Event()
         self._reader = threading.Thread(
@@ -140,13 +140,15 @@ class SerialLink(RigLink):
                 continue
             t_rx = time.monotonic()
             for frame in self._decoder.feed(chunk):
-                if self._rx_seq is not None:
-                    self._seq_lost += (frame.seq - self._rx_seq - 1) % 256
-                self._rx_seq = frame.seq
+                self._rx_seq.check(frame.seq)
                 self._on_frame(frame.can_id, frame.data, t_rx)
 
     def _extra_stats(self) -> dict[str, Any]:
-        return {"framing_rejected": dict(self._decoder.rejected), "seq_lost": self._seq_lost}
+        return {
+            "framing_rejected": dict(self._decoder.rejected),
+            "seq_lost": self._rx_seq.lost,
+            "seq_repeats": self._rx_seq.repeats,
+        }
 
     # -- transmit ------------------------------------------------------------------
     def _send_internal(self, arbitration_id: int, data: bytes) -> None:

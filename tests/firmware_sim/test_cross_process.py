@@ -16,7 +16,13 @@ import serial
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
 from guidectl.loop.clock import LockstepClock
-from guidectl.protocol.messages import ActuatorCommand, ActuatorMode, ExciterCommand, ExciterTarget
+from guidectl.protocol.messages import (
+    ActuatorCommand,
+    ActuatorMode,
+    ExciterCommand,
+    ExciterTarget,
+    SimControl,
+)
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 from guidectl.units import INCH
@@ -312,3 +318,24 @@ def test_python_can_client_survives_frames_the_server_refuses(realtime_socketcan
         assert all(m is not None and not m.is_error_frame for m in got)
     stats = _final_stats(realtime_socketcand)
     assert stats["transport_rejected"].get("bad_length", 0) >= 1
+
+
+def test_serial_corruption_is_damage_on_the_wire_caught_by_the_framing() -> None:
+    """On the serial link, ``corrupt_frames`` also damages bytes on the wire: the link's
+    CRC / COBS checks refuse them (counted), and the stream resynchronises."""
+    rig = VirtualRig("serial", clock="realtime", extra_args=["--no-noise"])
+    rig.start()
+    try:
+        cfg = rig.link_config()
+        with open_link(cfg.pop("kind"), **cfg) as link:
+            assert link.wait_for("EdgeSensor3", 2.0)
+            link.send("SimControl", SimControl.inject("corrupt_frames", 1, duration_ms=500))
+            time.sleep(1.0)
+            t0 = time.monotonic()
+            assert link.wait_for("EdgeSensor3", 2.0, since=t0)  # still decoding afterwards
+            stats = link.stats
+    finally:
+        rig.stop()
+    framing = stats.framing_rejected
+    assert framing.get("bad_crc", 0) + framing.get("bad_cobs", 0) >= 20, framing
+    assert sum(stats.rx_rejected.values()) >= 20, stats.rx_rejected  # the CAN-level kinds

@@ -88,6 +88,9 @@ def test_framing_rejects_and_seq_gaps_are_counted(pty_pair):
     assert stats.seq_lost == 4
     assert stats.rx_messages == 2 and stats.rx_rejected == {}
     assert stats.counter_repeats == {"EdgeSensor1": 1}
+    rig.write(encode_frame(5, can_id, data))  # the same frame again: a duplicate, not 255 lost
+    assert link.recv(2.0) is not None
+    assert link.stats.seq_lost == 4 and link.stats.seq_repeats == 1
 
 
 def test_rig_going_away_fails_the_link(pty_pair):
