@@ -93,6 +93,11 @@ def parse_quantity(value: object, dimension: str, key: str = "value") -> float:
         x = float(number)
     except ValueError:
         raise ConfigError(f"{key}: cannot read a number in {value!r}") from None
+    if not unit and "" not in units:
+        raise ConfigError(
+            f"{key}: a {dimension} needs a unit, e.g. '{_example(dimension)}' (got {value!r}); "
+            f"units: {', '.join(u for u in units if u)}"
+        )
     if unit not in units:
         raise ConfigError(
             f"{key}: unknown {dimension} unit {unit!r} in {value!r}; "

@@ -262,7 +262,10 @@ def sweep(
     out = Path(out)
     stored = ResultWriter.load(out)
     if stored is not None and not resume and stored.get("points"):
-        raise ConfigError(f"{out} already holds a sweep; use --resume or another --out")
+        raise ConfigError(
+            f"{out} already holds a sweep; resume it (--resume; resume=True in Python) "
+            "or use another output directory"
+        )
     done: list[dict[str, Any]] = []
     if resume and stored is not None:
         plan_stored = stored["header"].get("plan", {})

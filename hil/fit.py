@@ -347,7 +347,9 @@ def fit_sweep(
         dof=dof,
         confidence=confidence,
         success=bool(sol.success),
-        message="; ".join([str(sol.message), *notes]),
+        message="; ".join(
+            ["converged" if sol.success else f"did not converge ({sol.message})", *notes]
+        ),
         residuals_db=[float(v) for v in res_db],
         residuals_deg=[float(v) for v in res_deg],
     )

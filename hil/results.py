@@ -176,7 +176,8 @@ class ResultWriter:
             if stored["header"].get("plan") != header.get("plan"):
                 raise ConfigError(
                     f"{self.out}: the stored sweep was planned differently; resume it with the "
-                    "same experiment, rig, frequencies and settings (or use another --out)"
+                    "same experiment, rig, frequencies and settings (or use another output "
+                    "directory)"
                 )
             self.header = stored["header"]
             self.records = list(stored.get("points", []))
@@ -185,7 +186,8 @@ class ResultWriter:
         else:
             if stored is not None and stored.get("points"):
                 raise ConfigError(
-                    f"{self.out} already holds a sweep; use --resume or another --out"
+                    f"{self.out} already holds a sweep; resume it (--resume; "
+                    "resume=True in Python) or use another output directory"
                 )
             self.header = header
             self.records, self.history = [], []
