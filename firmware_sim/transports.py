@@ -25,6 +25,7 @@ the server keeps running. Only loopback addresses are bound unless
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import errno
 import ipaddress
@@ -43,6 +44,7 @@ from typing import Any
 import can
 
 from guidectl.errors import ConfigError, ProtocolError
+from guidectl.protocol.counters import CounterCheck
 from guidectl.protocol.framing import FrameDecoder, encode_frame
 
 __all__ = ["SerialFramedBus", "SlcanAdapterBus", "SocketcandServerBus", "check_bind_address"]
@@ -485,10 +487,28 @@ class _Pty:
 
 class _PtyBus(_QueueBus):
     """Common part of the rig sides on a pseudo-terminal: the pty, its reader thread,
-    dropped-frame count and an idempotent shutdown."""
+    dropped-frame count and an idempotent shutdown. Subclasses handle what arrives in
+    :meth:`_on_chunk`."""
 
     _pty: _Pty
     _thread: threading.Thread
+
+    def _start_reader(self, name: str) -> None:
+        self._thread = threading.Thread(target=self._reader, name=name, daemon=True)
+        self._thread.start()
+
+    def _reader(self) -> None:
+        while not self._closed.is_set():
+            try:
+                chunk = self._pty.read(0.05)
+            except OSError:
+                return
+            if chunk:
+                self._on_chunk(chunk)
+
+    @abc.abstractmethod
+    def _on_chunk(self, chunk: bytes) -> None:
+        """Handle bytes the host wrote (reader thread)."""
 
     @property
     def dropped(self) -> int:
@@ -529,29 +549,21 @@ class SlcanAdapterBus(_PtyBus):
         self.bitrate_code = "S6"
         super().__init__(channel=channel, **kwargs)
         self.channel_info = f"slcan adapter on {self.tty}"
-        self._thread = threading.Thread(target=self._reader, name="slcan-adapter", daemon=True)
-        self._thread.start()
+        self._buf = b""
+        self._start_reader("slcan-adapter")
 
-    def _reader(self) -> None:
-        buf = b""
-        while not self._closed.is_set():
-            try:
-                chunk = self._pty.read(0.05)
-            except OSError:
-                return
-            if not chunk:
-                continue
-            buf += chunk
-            while True:
-                idx = buf.find(b"\r")
-                if idx == -1:
-                    if len(buf) > 64:
-                        self._reject("too_long", buf)
-                        buf = b""
-                    break
-                line, buf = buf[:idx], buf[idx + 1 :]
-                line = line.lstrip(b"\n")
-                self._pty.write(self._handle(line))
+    def _on_chunk(self, chunk: bytes) -> None:
+        buf = self._buf + chunk
+        while True:
+            idx = buf.find(b"\r")
+            if idx == -1:
+                if len(buf) > 64:
+                    self._reject("too_long", buf)
+                    buf = b""
+                break
+            line, buf = buf[:idx], buf[idx + 1 :]
+            self._pty.write(self._handle(line.lstrip(b"\n")))
+        self._buf = buf
 
     def _handle(self, line: bytes) -> bytes:
         ok, err = b"\r", b"\a"
@@ -678,36 +690,26 @@ class SerialFramedBus(_PtyBus):
         self.tty: str = self._pty.path
         self._decoder = FrameDecoder()
         self._seq = 0
-        self.last_rx_seq: int | None = None
-        self.seq_gaps = 0
+        self.rx_seq = CounterCheck(256)
+        """The host's framing sequence numbers as received (gaps, repeats)."""
         super().__init__(channel=channel, **kwargs)
         self.channel_info = f"serial framing on {self.tty}"
-        self._thread = threading.Thread(target=self._reader, name="serial-rig", daemon=True)
-        self._thread.start()
+        self._start_reader("serial-rig")
 
-    def _reader(self) -> None:
-        while not self._closed.is_set():
-            try:
-                chunk = self._pty.read(0.05)
-            except OSError:
-                return
-            if not chunk:
-                continue
-            for frame in self._decoder.feed(chunk):
-                if self.last_rx_seq is not None and frame.seq != (self.last_rx_seq + 1) % 256:
-                    self.seq_gaps += 1
-                self.last_rx_seq = frame.seq
-                self._put(
-                    can.Message(
-                        timestamp=time.time(),
-                        arbitration_id=frame.can_id,
-                        is_extended_id=False,
-                        data=frame.data,
-                    )
+    def _on_chunk(self, chunk: bytes) -> None:
+        for frame in self._decoder.feed(chunk):
+            self.rx_seq.check(frame.seq)
+            self._put(
+                can.Message(
+                    timestamp=time.time(),
+                    arbitration_id=frame.can_id,
+                    is_extended_id=False,
+                    data=frame.data,
                 )
-            for reason, count in self._decoder.rejected.items():
-                if count > self.rejected[reason]:
-                    self.rejected[reason] = count
+            )
+        for reason, count in self._decoder.rejected.items():
+            if count > self.rejected[reason]:
+                self.rejected[reason] = count
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one frame to the host."""
