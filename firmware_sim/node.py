@@ -148,6 +148,7 @@ class RigNode:
         self._counters = {name: CounterGen() for name in self.codec.names}
         self._step_ack = 0
         self._last_cmd_us: int | None = None
+        self._pending_cmd: tuple[ActuatorCommand, int] | None = None
         self.state = NodeState.READY
 
     # -- inbound --------------------------------------------------------------------------
@@ -176,10 +177,9 @@ class RigNode:
 
     def _apply(self, name: str, signals: dict[str, Any]) -> None:
         if name == "ActuatorCommand":
-            cmd = ActuatorCommand.from_signals(signals)
-            self.plant.command_actuator(
-                cmd.mode, cmd.stroke_setpoint_m, cmd.velocity_m_s, cmd.enable
-            )
+            # latched at the rig's next 1 ms cycle, as a drive that samples its command
+            # once a cycle does: the one cycle of delay the controller is designed for
+            self._pending_cmd = (ActuatorCommand.from_signals(signals), self.sim_us)
             self._last_cmd_us = self.sim_us
         elif name == "ExciterCommand":
             ex = ExciterCommand.from_signals(signals)
@@ -397,11 +397,23 @@ class RigNode:
             self._watchdog()
             self.plant.advance(step * 1e-6)
             self.sim_us += step
+            self._latch_command()
             remaining -= step
             self._expire_faults()
             if self.sim_us % CYCLE_US == 0:
                 self.publish_cycle()
         self.stats.steps += 1
+
+    def _latch_command(self) -> None:
+        """At a cycle boundary, apply the command that arrived before it."""
+        if self._pending_cmd is None or self.sim_us % CYCLE_US:
+            return
+        cmd, arrived_us = self._pending_cmd
+        if arrived_us < self.sim_us:
+            self._pending_cmd = None
+            self.plant.command_actuator(
+                cmd.mode, cmd.stroke_setpoint_m, cmd.velocity_m_s, cmd.enable
+            )
 
     def _watchdog(self) -> None:
         if self._last_cmd_us is None:

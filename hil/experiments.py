@@ -317,7 +317,8 @@ def sweep(
         runner = Runner(lk, profile, clock=run_clock, subscribers=[writer], progress=progress)
         if experiment == "closed-loop":
             design = design_for_profile(profile, loop_rate=profile.loop_rate)
-            delay = 0 if run_clock == "lockstep" else design.plant.delay_cycles
+            # the rig latches a command at its next cycle, in lockstep as in real time
+            delay = design.plant.delay_cycles
             header["design"] = design.design.to_dict()
             header["design"]["prediction_delay_cycles"] = delay
             plan = closed_loop_plan(

@@ -59,6 +59,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_design)
 
 
+def _or_inf(x: float | None) -> float:
+    return math.inf if x is None else x  # JSON keeps an infinite margin as null
+
+
 def _fmt(x: Any, spec: str = ".4g") -> str:
     width = "".join(ch for ch in spec.split(".")[0] if ch.isdigit())
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
@@ -139,7 +143,8 @@ def _print_text(d: dict[str, Any]) -> None:
         f"schedule: designs at {len(s['speeds_m_per_s'])} speeds "
         f"{s['speeds_m_per_s'][0]:.3g}..{s['speeds_m_per_s'][-1]:.3g} m/s, interpolated; "
         f"checked at {s['speeds_checked']} speeds: worst PM "
-        f"{s['worst_phase_margin_deg']:.1f} deg, worst GM {s['worst_gain_margin_db']:.1f} dB "
+        f"{_fmt(s['worst_phase_margin_deg'], '.1f')} deg, worst GM "
+        f"{_fmt(_or_inf(s['worst_gain_margin_db']), '.1f')} dB "
         f"({'pass' if s['passed'] else 'FAIL'})"
     )
     print(

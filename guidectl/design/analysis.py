@@ -213,6 +213,18 @@ def loop_margins(
     resp = compensator.response(omega, Ts) * plant.frequency_response(omega, Ts)
     frd = control.FRD(resp, omega, smooth=True)
     gm, pm, sm, w180, wc, _ = control.stability_margins(frd)
+    # the grid stops just short of Nyquist, where L(z = -1) is real: a phase crossing
+    # exactly there (common without delay) is checked on its own
+    w_nyq = math.pi / Ts
+    l_nyq = complex(
+        (
+            compensator.response(np.array([w_nyq]), Ts)
+            * plant.frequency_response(np.array([w_nyq]), Ts)
+        )[0]
+    )
+    if l_nyq.real < 0 and abs(l_nyq) > 0 and (not math.isfinite(gm) or 1 / abs(l_nyq) < gm):
+        gm, w180 = 1.0 / abs(l_nyq), w_nyq
+    sm = min(sm, abs(1.0 + l_nyq)) if math.isfinite(sm) else abs(1.0 + l_nyq)
     cl = closed_loop(compensator, plant, Ts)
     stable = bool(np.max(np.abs(np.linalg.eigvals(np.asarray(cl.A)))) < 1.0 - 1e-12)
     gm_db = 20.0 * math.log10(gm) if math.isfinite(gm) and gm > 0 else math.inf

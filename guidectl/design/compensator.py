@@ -41,9 +41,14 @@ GM ~3 dB, below both targets; on the *linear, noise-free* model its disturbance 
 ~80x smaller than the design's, because its integral gain is. It pays with 70 %
 overshoot, ~2 m/s of stroke rate asked for by a 1 mm guide-point step (the servo
 gives 0.1 m/s), and a noise gain ``Kp (1 + N)`` ~ 100: on the virtual rig with its
-25 um sensor noise the ZN loop rides the servo's rate limit and loses to the design
+25 um sensor noise the ZN loop rides the servo's rate limit (measured: the command
+moves by the full rate step in 94 % of the cycles of a 10 s lockstep run, mostly
+alternating: noise amplified ~100x through the derivative) and loses to the design
 on IAE (see ``tests/design/test_design_virtual_rig.py``), except on the
 understeering rig, whose static gain of 0.25 leaves the design's capped ``Ki`` slow.
+Its 3 dB gain margin is also a margin on the delay: ZN tuned for one cycle of delay is
+unstable with none or with two (``guidectl design --delay-cycles 0`` / ``2`` shows it),
+where the design keeps PM > 58 deg and GM > 30 dB.
 
 Design rule (``design_pi_lead``)
 --------------------------------
@@ -399,7 +404,13 @@ def ultimate_gain(plant: LoopPlant, Ts: float | None = None) -> tuple[float, flo
     ph = np.unwrap(np.angle(resp))
     below = np.nonzero(ph <= -math.pi)[0]
     if below.size == 0:
-        raise ConfigError("zn-pid: the loop phase never reaches -180 deg below Nyquist")
+        # at Nyquist (z = -1) a discrete loop's response is real: if it is negative, that
+        # is where the phase reaches -180 deg (a loop without delay often does it only there)
+        w_nyq = math.pi / Ts
+        r_nyq = complex(plant.frequency_response(np.array([w_nyq]), Ts)[0])
+        if r_nyq.real < 0:
+            return float(1.0 / abs(r_nyq)), float(2.0 * Ts)
+        raise ConfigError("zn-pid: the loop phase never reaches -180 deg up to Nyquist")
     i = int(below[0])
 
     def f(w: float) -> float:
@@ -428,6 +439,8 @@ def ziegler_nichols(plant: LoopPlant, Ts: float | None = None, N: float = 10.0) 
         ``kind="pid"``, pre-warped at the ultimate frequency ``2 pi / Pu``.
     """
     ku, pu = ultimate_gain(plant, Ts)
-    return Compensator(
-        "pid", 0.6 * ku, pu / 2.0, Td=pu / 8.0, N=float(N), prewarp=2.0 * math.pi / pu
-    )
+    Ts = plant.Ts if Ts is None else float(Ts)
+    # Tustin cannot pre-warp at Nyquist itself (tan(pi/2)): a loop whose ultimate
+    # frequency is Nyquist (no delay) is pre-warped at half of it
+    prewarp = min(2.0 * math.pi / pu, 0.5 * math.pi / Ts)
+    return Compensator("pid", 0.6 * ku, pu / 2.0, Td=pu / 8.0, N=float(N), prewarp=prewarp)

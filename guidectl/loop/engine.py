@@ -46,6 +46,10 @@ __all__ = ["ErrorStats", "GuideLoop", "GuideSource", "LoopConfig", "LoopEvent", 
 
 log = logging.getLogger(__name__)
 
+_STOP_MARGIN = 1e-4
+"""How far (m) a command may lead the slider into an end stop; a larger gap counts as
+the stop holding the slider back (anti-windup tracks the stroke then)."""
+
 UM = 1e-6
 
 
@@ -235,6 +239,8 @@ class _State:
     stuck_since: float = 0.0
     stuck_command: float = 0.0
     at_limit: bool = False
+    last_error: float | None = None  # the controller's input (deadband applied), last fresh
+    # sample; given to the controller on a return to automatic, so there is no kick
 
 
 LOG_COLUMNS = (
@@ -356,7 +362,7 @@ class GuideLoop:
             return
         self.event("mode", f"{self.mode} -> {mode}")
         if mode == Mode.AUTO:
-            self.controller.automatic(command=self._st.command)
+            self.controller.automatic(command=self._st.command, error=self._st.last_error)
         else:
             self.controller.manual(self._st.command)
         self.mode = mode
@@ -524,6 +530,8 @@ class GuideLoop:
         # -- mode logic
         error = 0.0 if y is None else cfg.guide_point - y
         e_ctrl = 0.0 if abs(error) <= cfg.deadband else error
+        if y is not None:
+            st.last_error = e_ctrl
         enable = True
         mode = ActuatorMode.POSITION
         cmd = st.command
@@ -547,12 +555,18 @@ class GuideLoop:
         # -- limits: travel + critical angle, then rate (limited when saturated)
         lo, hi = self._limits
         cmd = min(max(cmd, lo), hi)
+        if st.at_limit:
+            # at an end stop, command no further into it than the slider is: a command
+            # left far beyond the stop would throw the slider there once it comes free
+            cmd = max(cmd, stroke - _STOP_MARGIN) if stroke < 0 else min(cmd, stroke + _STOP_MARGIN)
         rate = self.profile.servo_max_rate * (cfg.saturated_rate_fraction if sat else 1.0)
         step = rate * dt
         cmd = min(max(cmd, st.command - step), st.command + step)
         if self.mode == Mode.AUTO and enable and not (st.fault_web_lost or st.fault_stuck):
             # anti-windup on every limit (travel, angle, rate, and the slider's end stop)
-            self.controller.track(stroke if st.at_limit and abs(cmd - stroke) > 1e-4 else cmd)
+            self.controller.track(
+                stroke if st.at_limit and abs(cmd - stroke) > _STOP_MARGIN else cmd
+            )
         st.command = cmd
         # expected servo response (for the actuator-fault detector)
         if enable:
@@ -592,6 +606,10 @@ class GuideLoop:
                     self.controller.automatic(command=st.command, error=cfg.guide_point - y)
             st.stuck_value, st.stuck_since, st.stuck_command = y, t, st.command
             return
+        if st.at_limit:
+            # the guide is held by its end stop: a still reading is expected, not a fault
+            st.stuck_since, st.stuck_command = t, st.command
+            return
         if (
             not st.fault_stuck
             and t - st.stuck_since >= cfg.stuck_time
@@ -630,7 +648,7 @@ class GuideLoop:
                 st.command = st.expected_stroke = stroke
                 self.event("actuator_retry", "re-enabling the servo at the present stroke")
                 if self.mode == Mode.AUTO:
-                    self.controller.automatic(command=stroke)
+                    self.controller.automatic(command=stroke, error=st.last_error)
             return
         following = abs(stroke - st.expected_stroke) <= cfg.actuator_fault_error
         if slider.status == SliderStatus.FAULT:
@@ -690,7 +708,7 @@ class GuideLoop:
                     st.command = st.expected_stroke = stroke
                     self.event("link_recovered", "fresh data")
                     if self.mode == Mode.AUTO:
-                        self.controller.automatic(command=stroke)
+                        self.controller.automatic(command=stroke, error=st.last_error)
             elif (failed or time.monotonic() - self._lost_wall > cfg.reconnect_after) and (
                 self.link_factory is not None
                 and time.monotonic() >= self._next_reconnect

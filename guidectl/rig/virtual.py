@@ -18,6 +18,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import weakref
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self
@@ -27,6 +28,12 @@ from guidectl.errors import ConfigError, LinkError, LinkTimeoutError
 __all__ = ["VirtualRig"]
 
 log = logging.getLogger(__name__)
+
+
+def _remove(path: str) -> None:
+    with contextlib.suppress(OSError):
+        os.unlink(path)
+
 
 LINKS = ("socketcand", "slcan", "serial")
 
@@ -90,6 +97,9 @@ class VirtualRig:
         self._stderr = tempfile.NamedTemporaryFile(  # noqa: SIM115 - closed in stop()
             prefix="firmware-sim-", suffix=".log", delete=False
         )
+        # the log outlives stop() (its final statistics are read after it) and goes with
+        # this object; kept only when a ``with`` block ends in an exception (diagnosis)
+        self._cleanup = weakref.finalize(self, _remove, self._stderr.name)
 
     @property
     def stderr_path(self) -> Path:
@@ -201,4 +211,7 @@ class VirtualRig:
     ) -> None:
         self.stop()
         if exc_type is None:
-            self.stderr_path.unlink(missing_ok=True)
+            self._cleanup()
+        else:
+            self._cleanup.detach()
+            log.warning("virtual rig log kept for diagnosis: %s", self.stderr_path)

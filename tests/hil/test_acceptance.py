@@ -146,7 +146,8 @@ def test_fit_recovers_the_true_web(fixed_quiet: SweepResult, over_quiet: SweepRe
 
 def test_closed_loop_matches_the_design(rig_factory: Any, tmp_path: Path) -> None:
     res = _sweep(rig_factory("shelton1968"), "closed-loop", (4.0, 8.0), tmp_path)
-    assert res.header["design"]["prediction_delay_cycles"] == 0  # lockstep: no link delay
+    # the rig latches a command at its next cycle: the delay the design assumes
+    assert res.header["design"]["prediction_delay_cycles"] == 1
     for p in res.points:
         for key in ("", "S_", "T_"):
             assert abs(p[f"{key}err_db"]) < 0.1, (key, p)

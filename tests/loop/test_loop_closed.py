@@ -148,6 +148,27 @@ def test_manual_and_servo_centre_modes(quiet_bench: Bench) -> None:
     assert abs(loop.status["error_mm"]) < 0.01
 
 
+def test_manual_to_automatic_is_bumpless_with_an_error_standing(
+    quiet_bench: Bench, tmp_path: Path
+) -> None:
+    """A 1 mm error stands while in manual; going to automatic must not kick the slider
+    (the first automatic steps are the integral's, ~Ki Ts e = 45 um, not a Kp jump)."""
+    loop = quiet_bench.loop(
+        LoopConfig(mode=Mode.MANUAL, jog_speed=0.0, guide_point=1e-3), logdir=tmp_path
+    )
+
+    def auto(lp: GuideLoop) -> None:
+        lp.set_mode(Mode.AUTO)
+
+    loop.run(1.0, on_cycle=at({0.5: auto}))
+    _, cols, rows = read_cycle_log(tmp_path / "cycles.csv")
+    t = [float(r[cols.index("t_s")]) for r in rows]
+    u = [float(r[cols.index("command_m")]) for r in rows]
+    i = next(k for k, tk in enumerate(t) if tk >= 0.5)
+    steps = [abs(b - a) for a, b in zip(u[i - 1 : i + 10], u[i : i + 11], strict=True)]
+    assert max(steps) < 0.06e-3, steps  # a kick would ride the rate limit, 0.1016 mm a cycle
+
+
 def test_can_log_replays_with_python_can(quiet_bench: Bench, tmp_path: Path) -> None:
     loop = quiet_bench.loop(logdir=tmp_path)
     loop.run(0.3)
