@@ -635,7 +635,7 @@ def closed_loop_plan(
     header: Mapping[str, Any],
     done: Sequence[Mapping[str, Any]] = (),
     *,
-    delay_cycles: int = 0,
+    delay_cycles: int = 1,
     loop_rate: float | None = None,
 ) -> Plan:
     """Loop gain, sensitivity and complementary sensitivity of the running guide loop.
@@ -661,7 +661,8 @@ def closed_loop_plan(
     done : sequence of dict
         Records already measured.
     delay_cycles : int
-        Link delay of the prediction's plant beyond the hold (0 in lockstep).
+        Link delay of the prediction's plant beyond the hold (the rig latches a command
+        at its next cycle: 1, in lockstep as in real time).
     loop_rate : float, optional
         Loop rate, Hz (default the profile's).
 

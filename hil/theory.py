@@ -155,8 +155,8 @@ def loop_prediction(
     loop_rate : float, optional
         Loop rate, Hz (default the profile's).
     delay_cycles : int
-        Link delay in loop cycles beyond the zero-order hold (0 in lockstep, where a
-        command reaches the rig before the cycle it acts in).
+        Link delay in loop cycles beyond the zero-order hold (1 for the rig, which
+        latches a command at its next cycle, in lockstep as in real time).
 
     Returns
     -------
