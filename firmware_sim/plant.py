@@ -57,6 +57,10 @@ Fidelity = Literal["first", "second", "numeric"]
 FIDELITIES: tuple[str, ...] = ("first", "second", "numeric")
 DISTURBANCES: tuple[str, ...] = ("steps", "sine", "splice", "camber")
 N_SENSORS = len(EDGE_SENSOR_MESSAGES)
+LIMIT_SWITCH_BAND = 0.1e-3
+"""The end-of-travel switches close this far (m) before the stop: the servo approaches a
+stop exponentially, so a switch at the stop itself would close only after ~16 time
+constants while the controller keeps commanding into it."""
 
 
 @dataclass(frozen=True)
@@ -497,9 +501,9 @@ class Plant:
             travel = self.faults.actuator_saturation
         if self.faults.slider_stall:
             sstat = SliderStatus.FAULT
-        elif self.stroke <= -travel + 1e-9:
+        elif self.stroke <= -travel + LIMIT_SWITCH_BAND:
             sstat = SliderStatus.LEFT_LIMIT
-        elif self.stroke >= travel - 1e-9:
+        elif self.stroke >= travel - LIMIT_SWITCH_BAND:
             sstat = SliderStatus.RIGHT_LIMIT
         else:
             sstat = SliderStatus.OK

@@ -111,6 +111,30 @@ def test_slider_stall_stops_the_actuator_and_retries(quiet_bench: Bench) -> None
     assert abs(loop.status["error_mm"]) < 0.05  # guiding again after the retry
 
 
+@pytest.mark.parametrize("which", ["design", "zn-pid"])
+def test_at_an_end_stop_the_command_stays_with_the_slider(
+    quiet_bench: Bench, tmp_path: Path, which: str
+) -> None:
+    """The slider's travel cut to a fifth (an end stop at 7.6 mm) while the error asks for
+    more: the command must not run on to the angle limit, and the still web is no
+    stuck sensor."""
+    loop = quiet_bench.loop(which=which, logdir=tmp_path)
+
+    def far(lp: GuideLoop) -> None:
+        lp.config.guide_point = 15e-3
+
+    loop.run(2.0, on_cycle=at({0.2: inject(FaultCode.ACTUATOR_SATURATION), 0.3: far}))
+    _, cols, rows = read_cycle_log(tmp_path / "cycles.csv")
+    u = [abs(float(r[cols.index("command_m")])) for r in rows]
+    x = [abs(float(r[cols.index("stroke_m")])) for r in rows]
+    assert "actuator_limit" in names(loop)
+    assert "sensor_stuck" not in names(loop)
+    t_stop = first(loop, "actuator_limit")
+    late = [k for k, r in enumerate(rows) if float(r[cols.index("t_s")]) > t_stop + 0.05]
+    gap = max(u[k] - x[k] for k in late)
+    assert gap < 0.5e-3, f"command ran {gap * 1e3:.2f} mm past the stopped slider"
+
+
 def test_link_drop_and_rig_restart_recover(quiet_bench: Bench) -> None:
     loop = quiet_bench.loop()
     loop.run(
