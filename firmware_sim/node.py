@@ -40,6 +40,7 @@ from guidectl.protocol.codec import Codec, get_codec
 from guidectl.protocol.counters import CounterGen
 from guidectl.protocol.messages import (
     EDGE_SENSOR_MESSAGES,
+    FAULT_CHANNELS,
     ActuatorCommand,
     EdgeReading,
     ExciterCommand,
@@ -232,7 +233,7 @@ class RigNode:
         code = FaultCode(fault)
         if code == FaultCode.NONE:
             return
-        if not 0 <= channel <= len(EDGE_SENSOR_MESSAGES):
+        if channel not in FAULT_CHANNELS:
             raise ConfigError(
                 f"fault channel must be 0 (all) or 1-{len(EDGE_SENSOR_MESSAGES)} (got {channel!r})"
             )

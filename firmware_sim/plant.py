@@ -40,6 +40,7 @@ from scipy.linalg import expm
 from guidectl.errors import ConfigError
 from guidectl.protocol.messages import (
     EDGE_SENSOR_MESSAGES,
+    FAULT_CHANNELS,
     ActuatorMode,
     EdgeStatus,
     ExciterTarget,
@@ -351,7 +352,7 @@ class Plant:
         """
         f = self.faults
         if fault in ("sensor_stuck", "sensor_fault"):
-            if not (isinstance(channel, int) and 0 <= channel <= N_SENSORS):
+            if not (isinstance(channel, int) and channel in FAULT_CHANNELS):
                 raise ConfigError(
                     f"fault channel must be 0 (all) or 1-{N_SENSORS} for {fault} (got {channel!r})"
                 )

@@ -58,7 +58,7 @@ from guidectl.design import design_for_profile  # noqa: E402
 from guidectl.errors import ConfigError, GuidectlError  # noqa: E402
 from guidectl.link import open_link  # noqa: E402
 from guidectl.loop.engine import GuideLoop, GuideSource, LoopConfig, Mode  # noqa: E402
-from guidectl.protocol.messages import FaultCode, SimControl, SimWeb  # noqa: E402
+from guidectl.protocol.messages import FAULT_CHANNELS, FaultCode, SimControl, SimWeb  # noqa: E402
 from guidectl.rig import load_profile  # noqa: E402
 from guidectl.rig.virtual import VirtualRig  # noqa: E402
 from guidectl.units import parse_quantity  # noqa: E402
@@ -190,7 +190,11 @@ def load_scenario(path: str | Path) -> Scenario:
             except ValueError:
                 raise ConfigError(f"{w}.fault: unknown fault {ev.get('fault')!r}") from None
             channel = ev.get("channel", 0)
-            if isinstance(channel, bool) or not isinstance(channel, int) or not 0 <= channel <= 4:
+            if (
+                isinstance(channel, bool)
+                or not isinstance(channel, int)
+                or channel not in FAULT_CHANNELS
+            ):
                 raise ConfigError(
                     f"{w}.channel must be 0 (all sensors) or 1-4 (EdgeSensor1-4), got {channel!r}"
                 )

@@ -29,6 +29,9 @@ EDGE_SENSOR_MESSAGES = ("EdgeSensor1", "EdgeSensor2", "EdgeSensor3", "EdgeSensor
 """Edge sensing heads: input span y0, guide roller yL, exiting span y2 (edge 1), exiting
 span y2 (edge 2, the opposite edge)."""
 
+FAULT_CHANNELS = range(len(EDGE_SENSOR_MESSAGES) + 1)
+"""``SimControl.FaultChannel`` values: 0 = every head, 1-4 = EdgeSensor1-4 (the DBC's range)."""
+
 
 class EdgeStatus(StrEnum):
     VALID = "valid"

@@ -125,3 +125,11 @@ def test_sim_status_time():
 def test_unknown_typed_message():
     with pytest.raises(ProtocolError):
         from_signals("Nope", {})
+
+
+def test_fault_channels_are_the_dbc_range() -> None:
+    from guidectl.protocol.codec import get_codec
+    from guidectl.protocol.messages import FAULT_CHANNELS
+
+    sig = get_codec().info("SimControl").signal("FaultChannel")
+    assert (sig.minimum, sig.maximum) == (FAULT_CHANNELS[0], FAULT_CHANNELS[-1])
