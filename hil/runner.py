@@ -38,9 +38,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from guidectl.design.controller import Controller
-from guidectl.errors import ExperimentError, GuidectlError
+from guidectl.errors import ExperimentError, GuidectlError, LinkError, LinkTimeoutError
 from guidectl.link.base import Received, RigLink
-from guidectl.loop.clock import LockstepClock
+from guidectl.loop.clock import LockstepClock, LockstepStepper
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.timing import RealtimeClock
 from guidectl.protocol.messages import (
@@ -207,9 +207,10 @@ class LoopRecord:
 
     Attributes
     ----------
-    t, y, error, command, stroke, speed : ndarray
+    t, y, error, command, stroke, speed, true_error : ndarray
         Loop time (s), guiding position, error ``guide point - y``, stroke command and
-        measured stroke (m), web speed (m/s); ``y`` and ``stroke`` are nan when missing.
+        measured stroke (m), web speed (m/s), and the true error ``guide point - true
+        position`` (m, virtual rig only); nan when missing.
     flags : list of str
         The loop's fault flags per cycle.
     events : list of dict
@@ -222,12 +223,13 @@ class LoopRecord:
     command: NDArray[np.float64]
     stroke: NDArray[np.float64]
     speed: NDArray[np.float64]
+    true_error: NDArray[np.float64]
     flags: list[str]
     events: list[dict[str, Any]] = field(default_factory=list)
 
 
 class _LoopRecorder:
-    """Duck-typed :class:`~guidectl.loop.recorder.CycleLog` that keeps the rows in memory."""
+    """A :class:`~guidectl.loop.recorder.RowSink` that keeps the rows in memory."""
 
     _IDX = {name: LOG_COLUMNS.index(name) for name in LOG_COLUMNS}
 
@@ -253,6 +255,7 @@ class _LoopRecorder:
             command=col("command_m"),
             stroke=col("stroke_m"),
             speed=col("speed_m_s"),
+            true_error=col("true_error_m"),
             flags=[str(r[i_flags]) for r in self.rows],
             events=events,
         )
@@ -394,7 +397,7 @@ class Runner:
         self.timeout_s = float(timeout_s)
         self.lockstep = clock == "lockstep"
         self._sim_us = 0
-        self._step_counter = 0
+        self._stepper = LockstepStepper(link, timeout=timeout_s)
         self._sampler = _Sampler()
         self._held: dict[str, _Held] = {}
         self._run_open = False
@@ -538,7 +541,7 @@ class Runner:
         clock: LockstepClock | RealtimeClock = (
             # a missed acknowledgement inside the loop is a link fault the loop handles:
             # wait briefly, not the runner's full timeout
-            LockstepClock(self.link, timeout=min(self.timeout_s, 0.25))
+            LockstepClock(LockstepStepper(self.link, timeout=min(self.timeout_s, 0.25)))
             if self.lockstep
             else RealtimeClock(spec.config.rate_hz)
         )
@@ -569,12 +572,10 @@ class Runner:
         return rec.record([e.to_dict() for e in loop.events])
 
     def _do_inject_fault(self, fault: Any, channel: int = 0, duration_ms: int = 0) -> None:
-        self._send(
-            "SimControl", SimControl.inject(fault, self._next_counter(), channel, duration_ms)
-        )
+        self._send("SimControl", SimControl.inject(fault, 0, channel, duration_ms))
 
     def _do_clear_faults(self) -> None:
-        self._send("SimControl", SimControl.clear_faults(self._next_counter()))
+        self._send("SimControl", SimControl.clear_faults(0))
 
     def _do_open_run(self, header: Mapping[str, Any]) -> None:
         if self._run_open:
@@ -684,33 +685,21 @@ class Runner:
             s.rows = None
         return s.block(rows, s.lost - lost0) if collect else s.block([], 0)
 
-    def _next_counter(self) -> int:
-        self._step_counter = (self._step_counter + 1) % 256
-        return self._step_counter
-
     def _step(self, advance_us: int) -> int:
         """One ``SimControl advance``: read every frame up to its acknowledgement, in order.
 
         Consuming the receive buffer while waiting (rather than waiting for the
         acknowledgement and reading afterwards) halves the host's share of the cost.
         """
-        counter = self._next_counter()
-        self._send("SimControl", SimControl.advance(advance_us, counter))
-        feed = self._sampler.feed
-        recv = self.link.recv
-        deadline = time.monotonic() + self.timeout_s
-        while True:
-            r = recv(timeout=max(0.0, deadline - time.monotonic()))
-            if r is None:
-                raise ExperimentError(
-                    f"the rig did not acknowledge a lockstep advance within {self.timeout_s:g} s"
-                )
-            if r.name == "SimStatus":
-                if int(r.signals["StepAck"]) == counter:
-                    self._sim_us = int(r.signals["SimTimeUs"])
-                    return self._sim_us
-            else:
-                feed(r)
+        stepper = self._stepper
+        stepper.link, stepper.timeout = self.link, self.timeout_s
+        try:
+            self._sim_us = stepper.step(advance_us, on_message=self._sampler.feed)
+        except LinkTimeoutError as exc:
+            raise ExperimentError(str(exc)) from exc
+        except LinkError as exc:
+            raise ExperimentError(f"the link refused SimControl: {exc}") from exc
+        return self._sim_us
 
     def _advance_lockstep(self, n: int) -> None:
         s = self._sampler

@@ -34,7 +34,7 @@ from typing import Any, ClassVar, NamedTuple, Self
 
 from guidectl.errors import ConfigError, LinkError, LinkTimeoutError, ProtocolError
 from guidectl.protocol.codec import COUNTER_SIGNAL, Codec, SignalValue, get_codec
-from guidectl.protocol.counters import CounterCheck
+from guidectl.protocol.counters import CounterCheck, CounterGen
 
 log = logging.getLogger(__name__)
 
@@ -65,6 +65,8 @@ def error_frame_classes(arbitration_id: int) -> list[str]:
 
 FrameTap = Callable[[int, bytes, float, bool], None]
 """``tap(arbitration_id, data, timestamp, is_rx)``, see :meth:`RigLink.add_frame_tap`."""
+FrameListener = Callable[[str, Mapping[str, SignalValue], float], None]
+"""``(name, signals, t_rx)`` of one decoded frame (see :meth:`RigLink.add_listener`)."""
 
 
 class Latest(NamedTuple):
@@ -212,6 +214,11 @@ class RigLink(abc.ABC):
             if info.cycle_time_s is not None
         }
         self._tx_superseded = 0
+        self._tx_counters = {
+            info.name: CounterGen(info.counter_modulo)
+            for info in self.codec.messages
+            if info.counter_modulo
+        }
         self._tx_cond = threading.Condition(threading.Lock())
         self._tx_busy = False
         self._tx_failing = False
@@ -224,6 +231,7 @@ class RigLink(abc.ABC):
         self._closed = False
         self._shutdown_lock = threading.Lock()
         self._taps: tuple[FrameTap, ...] = ()
+        self._listeners: tuple[FrameListener, ...] = ()
 
     # -- frame taps (logging) ------------------------------------------------------
     def add_frame_tap(self, tap: FrameTap) -> None:
@@ -231,6 +239,13 @@ class RigLink(abc.ABC):
         (before decoding, so rejected frames too) and every frame sent; ``timestamp`` is
         ``time.time()``. For CAN logs; a tap must be quick and must not raise."""
         self._taps = (*self._taps, tap)
+
+    def add_listener(self, listener: FrameListener) -> None:
+        """Call ``listener(name, signals, t_rx)`` for every decoded frame, in arrival
+        order, on the receive side (under the link's lock: it must be quick, must not
+        call back into the link, and must not raise). The rig port's per-frame counter
+        and plausibility checks use it, so a late loop never misses a frame."""
+        self._listeners = (*self._listeners, listener)
 
     def _tap(self, arbitration_id: int, data: bytes | bytearray, is_rx: bool) -> None:
         if not self._taps:
@@ -309,6 +324,12 @@ class RigLink(abc.ABC):
             if check is not None:
                 check.check(int(signals[COUNTER_SIGNAL]))
             frozen = MappingProxyType(signals)  # shared by latest() and recv(): read-only
+            # listeners see every decoded frame, in order, before latest() does
+            for listener in self._listeners:
+                try:
+                    listener(name, frozen, t_rx)
+                except Exception:  # a listener must never take the link down
+                    log.exception("frame listener failed")
             self._latest[name] = Latest(frozen, t_rx)
             if len(self._rxq) >= self._rx_buffer_size:
                 self._rxq.popleft()
@@ -433,30 +454,64 @@ class RigLink(abc.ABC):
         ``tx_superseded``), so a transport that stalls and recovers sends the latest
         set-point, never a backlog of stale ones. Frames sent faster than the cycle, and
         event messages (``SimControl``), queue in order.
+
+        The link owns every message's transmit rolling counter: whatever ``Counter`` the
+        caller gives is replaced by the next value of that message's counter, so frames
+        of one message step by exactly one on the wire whoever sends them.
         """
+        return self._queue(name, signals) is not None
+
+    def send_numbered(self, name: str, signals: Mapping[str, Any] | Any) -> int:
+        """Like :meth:`send`, but return the rolling counter the frame carries.
+
+        For requests answered by the counter (``SimControl advance`` / ``StepAck``).
+        Raises :class:`LinkError` if the transmit queue refuses the frame.
+        """
+        counter = self._queue(name, signals)
+        if counter is None:
+            raise LinkError(f"{self}: transmit queue full, {name} not sent")
+        return counter
+
+    def _queue(self, name: str, signals: Mapping[str, Any] | Any) -> int | None:
+        """Stamp the rolling counter, encode and queue; the counter used (-1 if the
+        message has none), ``None`` if the queue was full."""
         if hasattr(signals, "to_signals"):
             signals = signals.to_signals()
-        arbitration_id, data = self.codec.encode(name, signals)
+        gen = self._tx_counters.get(name)
+        if gen is None:
+            arbitration_id, data = self.codec.encode(name, signals)  # validates the name
         with self._cond:
             self._raise_if_unusable()
         with self._tx_cond:
             if self._tx_stop:
                 raise LinkError(f"{self} is shut down")
+            counter = -1
+            if gen is not None:
+                # the link is the one owner of each message's transmit counter: stamped
+                # here, in queue order, whoever sends (loop, runner, bench, plans)
+                counter = gen.peek()
+                arbitration_id, data = self.codec.encode(
+                    name, {**signals, COUNTER_SIGNAL: counter}
+                )
             now = time.monotonic()
             waiting = self._tx_waiting.get(arbitration_id)
             if waiting is not None and now - waiting[2] >= self._tx_cycle[arbitration_id]:
                 waiting[1], waiting[2] = data, now
                 self._tx_superseded += 1
-                return True
+                if gen is not None:
+                    next(gen)
+                return counter
             if len(self._txq) >= self._tx_queue_size:
-                self._tx_dropped += 1
-                return False
+                self._tx_dropped += 1  # not sent: the counter is not used up
+                return None
             slot = [arbitration_id, data, now]
             self._txq.append(slot)
             if arbitration_id in self._tx_cycle:
                 self._tx_waiting[arbitration_id] = slot
+            if gen is not None:
+                next(gen)
             self._tx_cond.notify_all()
-        return True
+        return counter
 
     def flush(self, timeout: float = 1.0) -> bool:
         """Wait until every queued frame has been handed to the transport."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 from guidectl.errors import ConfigError
 from guidectl.link.base import RigLink
 from guidectl.link.contracts import Timed
-from guidectl.protocol.counters import CounterGen
 from guidectl.protocol.messages import (
     EDGE_SENSOR_MESSAGES,
     ActuatorCommand,
@@ -37,13 +36,11 @@ class LinkEdgeSensor:
 
 
 class LinkActuator:
-    """:class:`~guidectl.link.contracts.Actuator` over ActuatorCommand / SliderFeedback;
-    keeps the command's rolling counter."""
+    """:class:`~guidectl.link.contracts.Actuator` over ActuatorCommand / SliderFeedback
+    (the link stamps the command's rolling counter)."""
 
     def __init__(self, link: RigLink) -> None:
         self.link = link
-        modulo = link.codec.info("ActuatorCommand").counter_modulo or 16
-        self._counter = CounterGen(modulo)
 
     def command(
         self,
@@ -53,9 +50,7 @@ class LinkActuator:
         mode: ActuatorMode = ActuatorMode.POSITION,
         enable: bool = True,
     ) -> bool:
-        cmd = ActuatorCommand(
-            stroke_m, velocity_m_s, enable, ActuatorMode(mode), next(self._counter)
-        )
+        cmd = ActuatorCommand(stroke_m, velocity_m_s, enable, ActuatorMode(mode))
         return self.link.send("ActuatorCommand", cmd)
 
     def feedback(self) -> Timed[SliderFeedback] | None:

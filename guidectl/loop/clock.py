@@ -1,79 +1,213 @@
-"""Clocks of the guide loop: absolute-deadline real time, or the virtual rig's lockstep.
+"""The loop's clocks: one :class:`Clock` protocol, real time or the virtual rig's lockstep.
 
-:class:`LockstepClock` is the controller's side of ``SimControl advance``: each
-:meth:`~LockstepClock.step` asks the virtual rig to advance N microseconds and waits
-for the ``SimStatus`` whose ``StepAck`` echoes the request's counter, after which the
-rig's frames for that instant have arrived (they precede the SimStatus on the link).
+* :class:`~guidectl.loop.timing.RealtimeClock` -- absolute deadlines on the monotonic
+  clock (sleep, then spin);
+* :class:`LockstepClock` -- the virtual rig's time: each :meth:`~LockstepClock.wait`
+  asks the rig to advance one cycle and waits for its acknowledgement, through the one
+  :class:`LockstepStepper` that the hil runner uses too.
+
+The rig's ``SimControl advance`` is answered by a ``SimStatus`` whose ``StepAck``
+echoes the request's rolling counter (stamped by the link); the rig's frames for that
+instant precede the acknowledgement on the link.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
 
 from guidectl.errors import LinkTimeoutError
-from guidectl.link.base import RigLink
+from guidectl.link.base import Received, RigLink
+from guidectl.loop.timing import LatencyHistogram, RealtimeClock
 from guidectl.protocol.messages import SimControl
 
-__all__ = ["LockstepClock"]
+__all__ = ["RIG_CYCLE_US", "Clock", "LockstepClock", "LockstepStepper", "RealtimeClock"]
 
 log = logging.getLogger(__name__)
 
+RIG_CYCLE_US = 1000
+"""The rig's cycle, µs: the period of its 1 ms messages in rig.dbc (checked by a test)."""
 
-class LockstepClock:
-    """Drive a virtual rig in lockstep.
+
+@runtime_checkable
+class Clock(Protocol):
+    """What the guide loop needs from a clock."""
+
+    rate_hz: float
+
+    def start(self) -> None:
+        """Cycle 0 starts now."""
+        ...
+
+    def now_s(self) -> float:
+        """Loop time, s."""
+        ...
+
+    def wait(self) -> int:
+        """End the cycle and wait for the next one; its lateness, ns. A lockstep clock
+        raises :class:`~guidectl.errors.LinkError` when the rig does not answer."""
+        ...
+
+    def settle(self) -> None:
+        """After the last command: let the rig act on it (lockstep: one more step)."""
+        ...
+
+    def summary(self) -> dict[str, Any]:
+        """The ``loop`` object of the run summary."""
+        ...
+
+
+class LockstepStepper:
+    """``SimControl advance`` and its acknowledgement: the one lockstep step.
 
     Parameters
     ----------
     link : RigLink
-        An open link to a rig started with ``--lockstep``.
-    cycle_us : int
-        Default advance per :meth:`step`, microseconds.
-    timeout : float
-        Seconds to wait for each acknowledgement.
-    first_timeout : float
-        Seconds to wait for the first acknowledgement (connection set-up).
+        A link to a rig in lockstep.
+    timeout, first_timeout : float
+        Seconds to wait for each acknowledgement, and for the first one (set-up).
     """
 
-    def __init__(
-        self, link: RigLink, cycle_us: int = 1000, timeout: float = 0.5, first_timeout: float = 3.0
-    ) -> None:
+    def __init__(self, link: RigLink, timeout: float = 0.5, first_timeout: float = 3.0) -> None:
         self.link = link
-        self.cycle_us = int(cycle_us)
         self.timeout = float(timeout)
         self.first_timeout = float(first_timeout)
-        self._counter = 0
         self.sim_time_us = 0
         self.steps = 0
 
-    def step(self, advance_us: int | None = None) -> int:
-        """Advance the rig and wait until it has; returns the rig's sim time in µs.
+    def step(self, advance_us: int, on_message: Callable[[Received], None] | None = None) -> int:
+        """Advance the rig ``advance_us`` µs and wait until it has; the rig's sim time, µs.
+
+        With ``on_message`` every message received until the acknowledgement is handed
+        to it in order (the hil runner's sampler); without, only the acknowledgement is
+        waited for (the loop reads the newest values through its port).
 
         Raises
         ------
         LinkTimeoutError
-            If no acknowledgement arrives within :attr:`timeout`.
+            If no acknowledgement arrives in time.
         """
-        n = self.cycle_us if advance_us is None else int(advance_us)
-        self._counter = (self._counter + 1) % 256
-        counter = self._counter
+        timeout = self.timeout if self.steps else max(self.timeout, self.first_timeout)
         since = time.monotonic()
-        self.link.send("SimControl", SimControl.advance(n, counter))
-        try:
-            latest = self.link.wait_for(
-                "SimStatus",
-                self.timeout if self.steps else max(self.timeout, self.first_timeout),
-                lambda s: int(s["StepAck"]) == counter,
-                since=since,
-            )
-        except LinkTimeoutError:
-            log.warning("lockstep: no acknowledgement of step %d", counter)
-            raise
-        self.sim_time_us = int(latest.signals["SimTimeUs"])
+        counter = self.link.send_numbered("SimControl", SimControl.advance(int(advance_us), 0))
+        if on_message is None:
+            try:
+                ack = self.link.wait_for(
+                    "SimStatus", timeout, lambda s: int(s["StepAck"]) == counter, since=since
+                )
+            except LinkTimeoutError:
+                log.warning("lockstep: no acknowledgement of step %d", counter)
+                raise
+            self.sim_time_us = int(ack.signals["SimTimeUs"])
+        else:
+            self.sim_time_us = self._consume(counter, timeout, on_message)
         self.steps += 1
         return self.sim_time_us
+
+    def _consume(self, counter: int, timeout: float, on_message: Callable[[Received], None]) -> int:
+        deadline = time.monotonic() + timeout
+        recv = self.link.recv
+        while True:
+            r = recv(timeout=max(0.0, deadline - time.monotonic()))
+            if r is None:
+                raise LinkTimeoutError(
+                    f"the rig did not acknowledge a lockstep advance within {timeout:g} s"
+                )
+            if r.name == "SimStatus":
+                if int(r.signals["StepAck"]) == counter:
+                    return int(r.signals["SimTimeUs"])
+            else:
+                on_message(r)
 
     @property
     def sim_time(self) -> float:
         """The rig's sim time at the last acknowledged step, s."""
         return self.sim_time_us * 1e-6
+
+
+class LockstepClock:
+    """The loop's clock in lockstep with a virtual rig.
+
+    Parameters
+    ----------
+    stepper : LockstepStepper or RigLink
+        The stepper (a link is wrapped in one).
+    cycle_us : int
+        Advance per cycle, µs.
+    timeout, first_timeout : float
+        See :class:`LockstepStepper` (used when a link is given).
+    """
+
+    def __init__(
+        self,
+        stepper: LockstepStepper | RigLink,
+        cycle_us: int = RIG_CYCLE_US,
+        timeout: float = 0.5,
+        first_timeout: float = 3.0,
+    ) -> None:
+        if isinstance(stepper, RigLink):
+            stepper = LockstepStepper(stepper, timeout, first_timeout)
+        self.stepper = stepper
+        self.cycle_us = int(cycle_us)
+        self.rate_hz = 1e6 / self.cycle_us
+        self.compute = LatencyHistogram()
+        self._k = 0
+        self._wall0 = 0.0
+        self._cycle_start = 0
+
+    @property
+    def link(self) -> RigLink:
+        return self.stepper.link
+
+    @link.setter
+    def link(self, link: RigLink) -> None:
+        self.stepper.link = link
+
+    def start(self) -> None:
+        self._k = 0
+        self._wall0 = time.perf_counter()
+        self._cycle_start = time.perf_counter_ns()
+
+    def now_s(self) -> float:
+        return self._k * self.cycle_us * 1e-6
+
+    def wait(self) -> int:
+        self.compute.add(time.perf_counter_ns() - self._cycle_start)
+        self._k += 1
+        self.step()
+        self._cycle_start = time.perf_counter_ns()
+        return 0
+
+    def step(self, advance_us: int | None = None) -> int:
+        """Advance the rig one cycle (or ``advance_us``); its sim time, µs."""
+        return self.stepper.step(self.cycle_us if advance_us is None else int(advance_us))
+
+    def settle(self) -> None:
+        self.stepper.step(self.cycle_us)
+
+    @property
+    def steps(self) -> int:
+        return self.stepper.steps
+
+    @property
+    def sim_time(self) -> float:
+        return self.stepper.sim_time
+
+    def summary(self) -> dict[str, Any]:
+        wall = time.perf_counter() - self._wall0 if self._wall0 else 0.0
+        sim = self._k * self.cycle_us * 1e-6
+        return {
+            "clock": "lockstep",
+            "rate_hz": self.rate_hz,
+            "cycles": self._k,
+            "p50_us": 0.0,
+            "p99_us": 0.0,
+            "max_us": 0.0,
+            "overruns": 0,
+            "compute_p50_us": self.compute.percentile_us(50),
+            "compute_p99_us": self.compute.percentile_us(99),
+            "wall_s": wall,
+            "realtime_factor": sim / wall if wall > 0 else 0.0,
+        }

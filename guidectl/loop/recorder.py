@@ -18,11 +18,11 @@ import logging
 import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import can
 
-__all__ = ["CycleLog", "FrameRecorder", "read_cycle_log"]
+__all__ = ["CycleLog", "FrameRecorder", "RowSink", "read_cycle_log"]
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +62,9 @@ class CycleLog:
         self._rows: list[str] = []
         self._lock = threading.Lock()
         self.rows_written = 0
+        self.rows_lost = 0
+        """Rows dropped because the file could not be written (disk full, I/O error)."""
+        self.write_error: OSError | None = None
         self._f: io.TextIOWrapper | None = self.path.open("w", encoding="utf-8", newline="")
         for key, value in header.items():
             self._f.write(f"# {key}: {json.dumps(value, default=str)}\n")
@@ -81,8 +84,22 @@ class CycleLog:
     def _write_locked(self) -> None:
         if self._f is None or not self._rows:
             return
-        self._f.write("\n".join(self._rows) + "\n")
-        self._f.flush()
+        if self.write_error is not None:  # the disk failed once: count, never retry
+            self.rows_lost += len(self._rows)
+            self._rows.clear()
+            return
+        try:
+            self._f.write("\n".join(self._rows) + "\n")
+            self._f.flush()
+        except OSError as exc:
+            # a full disk must not stop the guide: say so once, count what is lost
+            self.write_error = exc
+            self.rows_lost += len(self._rows)
+            self._rows.clear()
+            log.error(
+                "cycle log %s can no longer be written (%s): rows are dropped", self.path, exc
+            )
+            return
         self.rows_written += len(self._rows)
         self._rows.clear()
 
@@ -96,8 +113,35 @@ class CycleLog:
         with self._lock:
             self._write_locked()
             if self._f is not None:
-                self._f.close()
+                try:
+                    self._f.close()
+                except OSError as exc:  # the last buffered bytes did not fit
+                    if self.write_error is None:
+                        self.write_error = exc
+                        log.error("cycle log %s: closing failed: %s", self.path, exc)
                 self._f = None
+
+    def report(self) -> dict[str, Any]:
+        """``log`` of the run summary: path, rows written and lost, the write error."""
+        return {
+            "path": str(self.path),
+            "rows_written": self.rows_written,
+            "rows_lost": self.rows_lost,
+            "error": None if self.write_error is None else str(self.write_error),
+        }
+
+
+@runtime_checkable
+class RowSink(Protocol):
+    """Where the loop puts its cycle rows: a :class:`CycleLog`, or an in-memory record."""
+
+    def append(self, values: Sequence[Any]) -> None:
+        """One row, in the order of :data:`guidectl.loop.engine.LOG_COLUMNS`."""
+        ...
+
+    def close(self) -> None:
+        """No more rows."""
+        ...
 
 
 def read_cycle_log(path: str | Path) -> tuple[dict[str, Any], list[str], list[list[str]]]:
@@ -150,7 +194,7 @@ class FrameRecorder:
             timestamp=timestamp,
             arbitration_id=arbitration_id,
             data=data,
-            is_extended_id=False,
+            is_extended_id=arbitration_id > 0x7FF,
             is_rx=is_rx,
             channel=1,
         )

@@ -188,6 +188,13 @@ class RealtimeClock:
         self._cycle_start = now
         return late
 
+    def settle(self) -> None:
+        """Real time passes by itself: nothing to do after the last command."""
+
+    def summary(self) -> dict[str, object]:
+        """The ``loop`` object of the run summary."""
+        return {"clock": "realtime", **self.stats().to_dict()}
+
     def stats(self) -> TimingStats:
         """Summary so far."""
         return TimingStats(

@@ -159,6 +159,11 @@ class RigProfile:
         return DoubleSlider(self.guide_pivot_spacing, self.guide_ramp_angle, self.guide_max_stroke)
 
     @property
+    def servo_tau(self) -> float:
+        """Time constant of the servo's first-order model, 1 / (2 pi f_corner), s."""
+        return 1.0 / (2.0 * math.pi * self.servo_corner_frequency)
+
+    @property
     def exit_sensor_fraction(self) -> float:
         """``x_2 / L2`` of the exiting-span sensing head."""
         return self.spans_exit_sensor / self.spans_exiting

@@ -63,9 +63,23 @@ def test_recv_in_order_and_none_on_timeout(pair):
 def test_send_reaches_the_rig(pair):
     link, rig = pair
     assert link.send("ActuatorCommand", COMMAND) is True
-    assert rig.recv(5.0) == ("ActuatorCommand", COMMAND)
+    # the link owns the rolling counter: the caller's 9 is replaced by the link's first, 0
+    assert rig.recv(5.0) == ("ActuatorCommand", {**COMMAND, "Counter": 0})
     assert link.flush(2.0)
     assert link.stats.tx_messages == 1 and link.stats.tx_dropped == 0
+
+
+def test_the_link_steps_each_messages_counter_by_one(pair):
+    link, rig = pair
+    for _ in range(20):
+        assert link.send("ActuatorCommand", COMMAND)
+        assert link.flush(2.0)  # one at a time: a cyclic frame waiting may be superseded
+    assert link.send_numbered("SimControl", {"Command": "clear_faults", "FaultCode": "none",
+                                             "Counter": 77, "AdvanceUs": 0, "FaultChannel": 0,
+                                             "FaultDurationMs": 0}) == 0
+    got = [rig.recv(5.0) for _ in range(21)]
+    assert [s["Counter"] for n, s in got if n == "ActuatorCommand"] == [i % 16 for i in range(20)]
+    assert [s["Counter"] for n, s in got if n == "SimControl"] == [0]
 
 
 def test_rejected_frames_are_counted_by_reason(pair):

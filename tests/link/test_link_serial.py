@@ -39,8 +39,9 @@ def test_loop_url_hears_itself():
     with open_link("serial", url="loop://") as link:
         assert link.send("EdgeSensor1", EDGE)
         got = link.recv(2.0)
-        assert (got.name, got.signals) == ("EdgeSensor1", EDGE)
-        assert link.latest("EdgeSensor1").signals == EDGE
+        # the link stamps its own rolling counter (the first is 0)
+        assert (got.name, got.signals) == ("EdgeSensor1", {**EDGE, "Counter": 0})
+        assert link.latest("EdgeSensor1").signals == {**EDGE, "Counter": 0}
         assert link.age("EdgeSensor1") >= 0
         for counter in range(1, 4):
             link.send("EdgeSensor1", {**EDGE, "Counter": counter})
