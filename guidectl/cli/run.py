@@ -17,10 +17,12 @@ from guidectl.design import design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
-from guidectl.loop.clock import LockstepClock
+from guidectl.loop.clock import Clock, LockstepClock, SampleTriggeredClock
+from guidectl.loop.config import SOURCE_HEADS
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, GuideSource, LoopConfig, Mode
 from guidectl.loop.recorder import CycleLog, FrameRecorder
 from guidectl.loop.timing import MAX_LOOP_RATE, RealtimeClock
+from guidectl.protocol.messages import EDGE_SENSOR_MESSAGES
 from guidectl.rig import DEFAULT_PROFILE, RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
 
@@ -62,7 +64,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "starts, or with --link a `firmware-sim --lockstep` started by you",
     )
     p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
-    p.add_argument("--controller", choices=["pi-lead", "zn-pid"], default="pi-lead")
+    p.add_argument(
+        "--controller",
+        choices=["design", "pi-lead", "zn-pid"],
+        default="design",
+        help="the design (default; pi-lead is its old name) or a baseline",
+    )
+    p.add_argument(
+        "--seed", type=int, help="virtual rig: seed of its noise, disturbance phases and truth draw"
+    )
+    p.add_argument(
+        "--trigger",
+        choices=["clock", "sensor"],
+        default="clock",
+        help="run each cycle on the loop's own clock (default) or on the guiding head's frame",
+    )
     p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
     p.add_argument("--mode", choices=[m.value for m in Mode], default="auto")
     p.add_argument("--source", choices=[s.value for s in GuideSource], default="edge1")
@@ -109,11 +125,13 @@ def _rig_links(
     if args.link is not None:
         yield _real_link_factory(args), {"rig": "real", "link": args.link}
         return
+    extra = [] if args.seed is None else ["--seed", str(args.seed)]
     rig = VirtualRig(
         args.virtual_link,
         rig=args.rig,
         clock="lockstep" if args.lockstep else "realtime",
         fidelity=args.fidelity,
+        extra_args=extra,
     )
     with rig:
         cfg = rig.link_config()
@@ -125,17 +143,8 @@ def _rig_links(
         yield factory, {"rig": "virtual", "link": args.virtual_link, **rig.info}
 
 
-def run_command(args: argparse.Namespace) -> int:
-    """Run the guide loop and print the summary."""
-    profile = load_profile(args.rig)
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration must be > 0 s (got {args.duration!r})")
-    rate = args.rate if args.rate is not None else profile.loop_rate
-    if not (math.isfinite(rate) and 0 < rate <= MAX_LOOP_RATE):
-        raise ConfigError(f"--rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate!r})")
-    design = design_for_profile(profile, loop_rate=rate)
-    controller = design.controller("design" if args.controller == "pi-lead" else "zn-pid")
-    config = LoopConfig(
+def _loop_config(args: argparse.Namespace, profile: RigProfile, rate: float) -> LoopConfig:
+    return LoopConfig(
         rate_hz=rate,
         mode=Mode(args.mode),
         source=GuideSource(args.source),
@@ -145,75 +154,118 @@ def run_command(args: argparse.Namespace) -> int:
         stale_action=args.stale_action,
         sensor_timeout=profile.sensors_timeout,
     )
+
+
+def _header(
+    profile: RigProfile, rig_info: dict[str, Any], controller: Any, design: Any, cfg: LoopConfig
+) -> dict[str, Any]:
+    span = profile.entering_span()
+    return {
+        "kind": "guidectl run",
+        "rig": profile.rig_name,
+        "rig_source": profile.source,
+        "link": rig_info,
+        "controller": controller.name,
+        "speed_m_s": profile.machine_speed,
+        "tension_N": profile.machine_tension,
+        "web": {
+            "modulus_Pa": profile.web_modulus,
+            "thickness_m": profile.web_thickness,
+            "width_m": profile.web_width,
+        },
+        "KL": span.KL,
+        "T1_s": span.T1,
+        "loop_rate_hz": cfg.rate_hz,
+        "mode": str(cfg.mode),
+        "source": str(cfg.source),
+        "guide_point_m": cfg.guide_point,
+        "design": design.design.to_dict(),
+    }
+
+
+def _clock(args: argparse.Namespace, link: RigLink, cfg: LoopConfig) -> Clock:
+    if args.lockstep:
+        return LockstepClock(link, cycle_us=round(1e6 / cfg.rate_hz))
+    if args.trigger == "sensor":
+        head = SOURCE_HEADS[cfg.source][0]
+        return SampleTriggeredClock(link, EDGE_SENSOR_MESSAGES[head - 1], cfg.rate_hz)
+    return RealtimeClock(cfg.rate_hz, sched_fifo=args.sched_fifo, cpu=args.cpu)
+
+
+def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(
+            f"--duration must be a finite number of seconds > 0 (got {args.duration!r})"
+        )
+    if args.seed is not None and args.seed < 0:
+        raise ConfigError(f"--seed must be an integer >= 0 (got {args.seed!r})")
+    rate = args.rate if args.rate is not None else profile.loop_rate
+    if not (math.isfinite(rate) and 0 < rate <= MAX_LOOP_RATE):
+        raise ConfigError(f"--rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate!r})")
+    if args.trigger == "sensor" and args.lockstep:
+        raise ConfigError(
+            "--trigger sensor runs on the sensor's frames in real time, not --lockstep"
+        )
+    return float(rate)
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run the guide loop and print the summary."""
+    profile = load_profile(args.rig)
+    rate = _check_args(args, profile)
+    design = design_for_profile(profile, loop_rate=rate)
+    controller = design.controller("design" if args.controller == "pi-lead" else args.controller)
+    config = _loop_config(args, profile, rate)
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     out = Path(args.log_dir) / f"run-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
-    duration = args.duration if args.duration is not None else float("inf")
     with _rig_links(args, profile) as (factory, rig_info):
         link = factory()
-        span = profile.entering_span()
-        header = {
-            "kind": "guidectl run",
-            "rig": profile.rig_name,
-            "rig_source": profile.source,
-            "link": rig_info,
-            "controller": controller.name,
-            "speed_m_s": profile.machine_speed,
-            "tension_N": profile.machine_tension,
-            "web": {
-                "modulus_Pa": profile.web_modulus,
-                "thickness_m": profile.web_thickness,
-                "width_m": profile.web_width,
-            },
-            "KL": span.KL,
-            "T1_s": span.T1,
-            "loop_rate_hz": rate,
-            "mode": args.mode,
-            "source": args.source,
-            "guide_point_m": config.guide_point,
-            "design": design.design.to_dict(),
-        }
+        header = _header(profile, rig_info, controller, design, config)
         cycle_log = CycleLog(out / "cycles.csv", LOG_COLUMNS, header)
         frame_log = None if args.can_log == "none" else FrameRecorder(out / f"can.{args.can_log}")
-        clock: RealtimeClock | LockstepClock = (
-            LockstepClock(link, cycle_us=round(1e6 / rate))
-            if args.lockstep
-            else RealtimeClock(rate, sched_fifo=args.sched_fifo, cpu=args.cpu)
-        )
         loop = GuideLoop(
             link,
             profile,
             controller,
             config,
-            clock=clock,
+            clock=_clock(args, link, config),
             cycle_log=cycle_log,
             frame_log=frame_log,
             link_factory=None if args.lockstep else factory,
         )
-
-        def _stop(_signum: int, _frame: object) -> None:
-            loop.stop()
-
-        old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
-            loop.run(duration, status=None if args.json else _status_line)
-        finally:
-            for s, h in old.items():
-                signal.signal(s, h)
-            loop.link.shutdown()
-        if not args.json:
-            print(file=sys.stderr)
+        _run(loop, args)
         summary = loop.summary(out / "cycles.csv")
         summary["can_log"] = None if frame_log is None else str(frame_log.path)
         summary["rig"] = rig_info
-    no_data = config.mode == Mode.AUTO and summary["error_mm"]["samples"] == 0
+    return _report(summary, args, config, out)
+
+
+def _run(loop: GuideLoop, args: argparse.Namespace) -> None:
+    def _stop(_signum: int, _frame: object) -> None:
+        loop.stop()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        loop.run(args.duration, status=None if args.json else _status_line)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        loop.link.shutdown()
+    if not args.json:
+        print(file=sys.stderr)
+
+
+def _report(summary: dict[str, Any], args: argparse.Namespace, cfg: LoopConfig, out: Path) -> int:
+    no_data = cfg.mode == Mode.AUTO and summary["error_mm"]["samples"] == 0
     if args.json:
         emit_json(summary)
     else:
-        e = summary["error_mm"]
+        e, te = summary["error_mm"], summary["true_error_mm"]
+        true = "" if te is None else f" (true: rms {te['rms']:.4f} mm, p99 {te['p99']:.4f} mm)"
         print(
             f"{summary['controller']}: {summary['duration_s']:.1f} s, error rms "
-            f"{e['rms']:.4f} mm, p99 {e['p99']:.4f} mm, max {e['max']:.4f} mm; "
+            f"{e['rms']:.4f} mm, p99 {e['p99']:.4f} mm, max {e['max']:.4f} mm{true}; "
             f"loop p99 lateness {summary['loop']['p99_us']:.0f} us, overruns "
             f"{summary['loop']['overruns']}; faults {len(summary['faults'])}; log {out}"
         )

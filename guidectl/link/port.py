@@ -153,6 +153,7 @@ class LinkPort:
         self._worker: threading.Thread | None = None
         self._new_link: RigLink | None = None
         self._taps: list[Any] = []
+        self._swap_listeners: list[Callable[[RigLink], None]] = []
         self._hb_period = link.codec.info("CtrlHeartbeat").cycle_time_s or 0.1
         self._hb_next = 0.0
         self._t0 = time.monotonic()
@@ -176,6 +177,11 @@ class LinkPort:
         for tap in self._taps:
             link.add_frame_tap(tap)
         link.add_listener(self._on_message)
+
+    def on_swap(self, listener: Callable[[RigLink], None]) -> None:
+        """Call ``listener(new_link)`` when a reconnect swaps the link in (a clock that
+        talks to the rig, e.g. the lockstep stepper, follows it)."""
+        self._swap_listeners.append(listener)
 
     def add_frame_tap(self, tap: Any) -> None:
         """Log every frame of this port's links (kept across reconnects)."""
@@ -338,6 +344,8 @@ class LinkPort:
             self.link.shutdown()
         self._attach(new)
         self._owns_link = True
+        for listener in self._swap_listeners:
+            listener(new)
         log.warning("link reconnected: %s", new.describe())
 
     def describe(self) -> str:

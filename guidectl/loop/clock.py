@@ -23,7 +23,14 @@ from guidectl.link.base import Received, RigLink
 from guidectl.loop.timing import LatencyHistogram, RealtimeClock
 from guidectl.protocol.messages import SimControl
 
-__all__ = ["RIG_CYCLE_US", "Clock", "LockstepClock", "LockstepStepper", "RealtimeClock"]
+__all__ = [
+    "RIG_CYCLE_US",
+    "Clock",
+    "LockstepClock",
+    "LockstepStepper",
+    "RealtimeClock",
+    "SampleTriggeredClock",
+]
 
 log = logging.getLogger(__name__)
 
@@ -210,4 +217,78 @@ class LockstepClock:
             "compute_p99_us": self.compute.percentile_us(99),
             "wall_s": wall,
             "realtime_factor": sim / wall if wall > 0 else 0.0,
+        }
+
+
+class SampleTriggeredClock:
+    """Run each cycle on the arrival of the guiding head's frame (as a SYNC-driven
+    CANopen loop runs on its SYNC): the command follows the sample by the cycle's
+    compute time only, instead of up to a period on a free-running clock.
+
+    Parameters
+    ----------
+    link : RigLink
+        The link the guiding head's frames arrive on.
+    message : str
+        The guiding head's message (e.g. ``EdgeSensor3``).
+    rate_hz : float
+        The head's nominal rate; a frame missing for ``3 / rate_hz`` lets the cycle run
+        anyway (the loop's monitors then see the head stale).
+    """
+
+    def __init__(self, link: RigLink, message: str, rate_hz: float = 1000.0) -> None:
+        self.link = link
+        self.message = message
+        self.rate_hz = float(rate_hz)
+        self.timeout = 3.0 / self.rate_hz
+        self.lateness = LatencyHistogram()
+        self.compute = LatencyHistogram()
+        self.missed = 0
+        self._t0 = 0.0
+        self._last_rx = 0.0
+        self._cycle_start = 0
+        self._k = 0
+
+    def start(self) -> None:
+        self._t0 = time.monotonic()
+        self._last_rx = self._t0
+        self._cycle_start = time.perf_counter_ns()
+        self._k = 0
+
+    def now_s(self) -> float:
+        return time.monotonic() - self._t0
+
+    def wait(self) -> int:
+        """Wait for the next frame of the guiding head; lateness = wake-up minus its
+        arrival, ns (0 when it timed out: counted in :attr:`missed`)."""
+        self.compute.add(time.perf_counter_ns() - self._cycle_start)
+        self._k += 1
+        try:
+            got = self.link.wait_for(self.message, self.timeout, since=self._last_rx + 1e-9)
+        except LinkTimeoutError:
+            self.missed += 1
+            self._last_rx = time.monotonic()
+            self._cycle_start = time.perf_counter_ns()
+            return 0
+        self._last_rx = got.t_rx
+        late = max(0, int((time.monotonic() - got.t_rx) * 1e9))
+        self.lateness.add(late)
+        self._cycle_start = time.perf_counter_ns()
+        return late
+
+    def settle(self) -> None:
+        """Real time passes by itself."""
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "clock": "sample-triggered",
+            "trigger": self.message,
+            "rate_hz": self.rate_hz,
+            "cycles": self._k,
+            "p50_us": self.lateness.percentile_us(50),
+            "p99_us": self.lateness.percentile_us(99),
+            "max_us": self.lateness.max_ns / 1000.0,
+            "overruns": self.missed,
+            "compute_p50_us": self.compute.percentile_us(50),
+            "compute_p99_us": self.compute.percentile_us(99),
         }

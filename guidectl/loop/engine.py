@@ -143,8 +143,11 @@ class GuideLoop:
         self.clock: Clock = clock or RealtimeClock(cfg.rate_hz)
         self.cycle_log = cycle_log
         self.frame_log = frame_log
-        if frame_log is not None and isinstance(port, LinkPort):
-            port.add_frame_tap(frame_log.record)
+        if isinstance(port, LinkPort):
+            if frame_log is not None:
+                port.add_frame_tap(frame_log.record)
+            if hasattr(self.clock, "link"):  # a clock that talks to the rig follows the link
+                port.on_swap(lambda new: setattr(self.clock, "link", new))
         self.dt = 1.0 / cfg.rate_hz
         self.mode = cfg.mode
         self.events: list[LoopEvent] = []
