@@ -153,8 +153,14 @@ class DoubleSlider:
         StrokeRangeError
             If the stroke is beyond the mechanism's reach.
         """
-        d = self._check_stroke(stroke)
         L, phi = self.pivot_spacing, self.ramp_angle
+        if type(stroke) is float:  # the loop's per-cycle call: plain floats, same checks
+            lo, hi = self.stroke_limits
+            inside = lo < stroke < hi if self.max_stroke is None else lo <= stroke <= hi
+            if not inside:  # also nan
+                self._check_stroke(stroke)  # raises with the message
+            return phi - math.asin(math.sin(phi) * (1.0 - 2.0 * stroke / L * math.cos(phi)))
+        d = self._check_stroke(stroke)
         return as_result(phi - np.arcsin(math.sin(phi) * (1.0 - 2.0 * d / L * math.cos(phi))))
 
     def stroke(self, roller_angle: ArrayLike) -> Result:

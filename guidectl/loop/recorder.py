@@ -16,6 +16,7 @@ import io
 import json
 import logging
 import threading
+from collections import deque
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -28,13 +29,19 @@ log = logging.getLogger(__name__)
 
 
 def _fmt(v: Any) -> str:
-    if isinstance(v, float):
+    if type(v) is float:
         return f"{v:.9g}"
     return str(v)
 
 
 class CycleLog:
     """Block-flushed CSV of loop cycles with a self-describing header.
+
+    The loop's thread only keeps each row (a tuple, no formatting); every ``block`` rows
+    are handed to a writer thread that formats, writes and flushes them, so neither
+    formatting nor the disk ever delays a cycle. When the disk fails (full, I/O error)
+    or stalls more than ``max_pending`` blocks behind, rows are dropped and counted
+    (:attr:`rows_lost`, :meth:`report`) and the loop keeps guiding.
 
     Parameters
     ----------
@@ -46,6 +53,8 @@ class CycleLog:
         Run description; values are written as JSON.
     block : int
         Rows per write + flush.
+    max_pending : int
+        Blocks that may wait for the writer before new ones are dropped.
     """
 
     def __init__(
@@ -54,13 +63,18 @@ class CycleLog:
         columns: Sequence[str],
         header: Mapping[str, Any],
         block: int = 250,
+        max_pending: int = 64,
     ) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.columns = tuple(columns)
         self.block = int(block)
-        self._rows: list[str] = []
-        self._lock = threading.Lock()
+        self.max_pending = int(max_pending)
+        self._rows: list[Sequence[Any]] = []
+        self._pending: deque[list[Sequence[Any]]] = deque()
+        self._cond = threading.Condition(threading.Lock())
+        self._busy = False
+        self._closing = False
         self.rows_written = 0
         self.rows_lost = 0
         """Rows dropped because the file could not be written (disk full, I/O error)."""
@@ -70,65 +84,93 @@ class CycleLog:
             self._f.write(f"# {key}: {json.dumps(value, default=str)}\n")
         self._f.write(",".join(self.columns) + "\n")
         self._f.flush()
+        self._writer = threading.Thread(target=self._write_loop, name="cycle-log", daemon=True)
+        self._writer.start()
 
     def append(self, values: Sequence[Any]) -> None:
         """Add one row (same order as :attr:`columns`)."""
         if len(values) != len(self.columns):
             raise ValueError(f"row has {len(values)} values, log has {len(self.columns)} columns")
-        row = ",".join(_fmt(v) for v in values)
-        with self._lock:
-            self._rows.append(row)
-            if len(self._rows) >= self.block:
-                self._write_locked()
+        rows = self._rows
+        rows.append(values)
+        if len(rows) >= self.block:
+            self._rows = []
+            self._hand_over(rows)
 
-    def _write_locked(self) -> None:
-        if self._f is None or not self._rows:
+    def _hand_over(self, rows: list[Sequence[Any]]) -> None:
+        with self._cond:
+            if len(self._pending) >= self.max_pending or self.write_error is not None:
+                self.rows_lost += len(rows)
+                return
+            self._pending.append(rows)
+            self._cond.notify_all()
+
+    def _write_loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._closing:
+                    self._cond.wait()
+                if not self._pending:
+                    return
+                rows = self._pending.popleft()
+                self._busy = True
+            self._write(rows)
+            with self._cond:
+                self._busy = False
+                self._cond.notify_all()
+
+    def _write(self, rows: list[Sequence[Any]]) -> None:
+        f = self._f
+        if f is None:
             return
-        if self.write_error is not None:  # the disk failed once: count, never retry
-            self.rows_lost += len(self._rows)
-            self._rows.clear()
-            return
+        text = "".join(",".join(_fmt(v) for v in row) + "\n" for row in rows)
         try:
-            self._f.write("\n".join(self._rows) + "\n")
-            self._f.flush()
+            f.write(text)
+            f.flush()
         except OSError as exc:
             # a full disk must not stop the guide: say so once, count what is lost
-            self.write_error = exc
-            self.rows_lost += len(self._rows)
-            self._rows.clear()
-            log.error(
-                "cycle log %s can no longer be written (%s): rows are dropped", self.path, exc
-            )
+            with self._cond:
+                self.write_error = exc
+                self.rows_lost += len(rows)
+            log.error("cycle log %s can no longer be written (%s): rows dropped", self.path, exc)
             return
-        self.rows_written += len(self._rows)
-        self._rows.clear()
+        with self._cond:
+            self.rows_written += len(rows)
 
-    def flush(self) -> None:
-        """Write buffered rows now."""
-        with self._lock:
-            self._write_locked()
+    def flush(self, timeout: float = 5.0) -> None:
+        """Hand buffered rows over and wait until the writer has written them."""
+        rows, self._rows = self._rows, []
+        if rows:
+            self._hand_over(rows)
+        with self._cond:
+            self._cond.wait_for(lambda: not self._pending and not self._busy, timeout)
 
     def close(self) -> None:
-        """Flush and close (idempotent)."""
-        with self._lock:
-            self._write_locked()
-            if self._f is not None:
-                try:
-                    self._f.close()
-                except OSError as exc:  # the last buffered bytes did not fit
-                    if self.write_error is None:
-                        self.write_error = exc
-                        log.error("cycle log %s: closing failed: %s", self.path, exc)
-                self._f = None
+        """Write what is buffered and close (idempotent)."""
+        if self._f is None:
+            return
+        self.flush()
+        with self._cond:
+            self._closing = True
+            self._cond.notify_all()
+        self._writer.join(5.0)
+        f, self._f = self._f, None
+        try:
+            f.close()
+        except OSError as exc:  # the last buffered bytes did not fit
+            if self.write_error is None:
+                self.write_error = exc
+                log.error("cycle log %s: closing failed: %s", self.path, exc)
 
     def report(self) -> dict[str, Any]:
-        """``log`` of the run summary: path, rows written and lost, the write error."""
-        return {
-            "path": str(self.path),
-            "rows_written": self.rows_written,
-            "rows_lost": self.rows_lost,
-            "error": None if self.write_error is None else str(self.write_error),
-        }
+        """``log_rows`` of the run summary: path, rows written and lost, the error."""
+        with self._cond:
+            return {
+                "path": str(self.path),
+                "rows_written": self.rows_written,
+                "rows_lost": self.rows_lost,
+                "error": None if self.write_error is None else str(self.write_error),
+            }
 
 
 @runtime_checkable
