@@ -478,38 +478,41 @@ class RigLink(abc.ABC):
         if hasattr(signals, "to_signals"):
             signals = signals.to_signals()
         gen = self._tx_counters.get(name)
-        if gen is None:
-            arbitration_id, data = self.codec.encode(name, signals)  # validates the name
+        peeked = -1 if gen is None else gen.peek()
+        # encoding validates the name and every value before anything is queued
+        arbitration_id, data = self.codec.encode(
+            name, signals if gen is None else {**signals, COUNTER_SIGNAL: peeked}
+        )
         with self._cond:
             self._raise_if_unusable()
         with self._tx_cond:
             if self._tx_stop:
                 raise LinkError(f"{self} is shut down")
-            counter = -1
-            if gen is not None:
-                # the link is the one owner of each message's transmit counter: stamped
-                # here, in queue order, whoever sends (loop, runner, bench, plans)
-                counter = gen.peek()
-                arbitration_id, data = self.codec.encode(
-                    name, {**signals, COUNTER_SIGNAL: counter}
-                )
             now = time.monotonic()
             waiting = self._tx_waiting.get(arbitration_id)
             if waiting is not None and now - waiting[2] >= self._tx_cycle[arbitration_id]:
+                # the transport stalled: the newest set-point replaces the one waiting,
+                # and takes its counter (the replaced frame never reaches the wire)
+                counter = waiting[3]
+                if counter != peeked:
+                    _, data = self.codec.encode(name, {**signals, COUNTER_SIGNAL: counter})
                 waiting[1], waiting[2] = data, now
                 self._tx_superseded += 1
-                if gen is not None:
-                    next(gen)
                 return counter
             if len(self._txq) >= self._tx_queue_size:
                 self._tx_dropped += 1  # not sent: the counter is not used up
                 return None
-            slot = [arbitration_id, data, now]
+            counter = -1
+            if gen is not None:
+                # the link is the one owner of each message's transmit counter: stamped
+                # here, in queue order, whoever sends (loop, runner, bench, plans)
+                counter = next(gen)
+                if counter != peeked:  # another thread sent this message meanwhile
+                    _, data = self.codec.encode(name, {**signals, COUNTER_SIGNAL: counter})
+            slot = [arbitration_id, data, now, counter]
             self._txq.append(slot)
             if arbitration_id in self._tx_cycle:
                 self._tx_waiting[arbitration_id] = slot
-            if gen is not None:
-                next(gen)
             self._tx_cond.notify_all()
         return counter
 

@@ -130,7 +130,8 @@ class LinkPort:
     reconnect_backoff : (float, float)
         First and largest delay between reconnect attempts, s (doubling).
     owns_link : bool
-        Shut ``link`` down on :meth:`close` (links opened by :meth:`reconnect` always are).
+        Shut the link in use down on :meth:`close` (links replaced by :meth:`reconnect`
+        are always shut down).
     """
 
     def __init__(
@@ -343,7 +344,6 @@ class LinkPort:
         with contextlib.suppress(GuidectlError):
             self.link.shutdown()
         self._attach(new)
-        self._owns_link = True
         for listener in self._swap_listeners:
             listener(new)
         log.warning("link reconnected: %s", new.describe())
@@ -352,8 +352,10 @@ class LinkPort:
         return self.link.describe()
 
     def close(self, command: RigCommand | None = None) -> None:
-        """Send ``command`` (the stop) and flush; shut down the links this port opened
-        (and the first one if it was given with ``owns_link``). Idempotent."""
+        """Send ``command`` (the stop) and flush; shut down a reconnected link not yet in
+        use. The link in use (:attr:`link`, perhaps a reconnected one) stays open for the
+        caller, who may go on with it (the hil runner) or shut it down (``guidectl
+        run``); ``owns_link`` makes the port shut it down too. Idempotent."""
         if self._closed:
             return
         try:
