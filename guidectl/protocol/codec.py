@@ -55,6 +55,9 @@ COUNTER_SIGNAL = "Counter"
 
 MAX_STANDARD_ID = 0x7FF
 
+_MISSING = object()
+_REAL = (int, float)  # numpy's float64 is a float
+
 
 def default_dbc_path() -> str:
     """Path of the packaged ``rig.dbc``."""
@@ -138,20 +141,43 @@ def _message_info(msg: Message) -> MessageInfo:
 
 
 class _Entry:
-    """Per-message data prepared once at load (the hot paths use only this)."""
+    """Per-message data prepared once at load (the hot paths use only this).
 
-    __slots__ = ("message", "info", "signals", "choice_names", "limits")
+    The strict checks of cantools' ``encode(strict=True)`` (every signal given, none
+    unknown, each within its DBC range, choice names known) are done here against
+    tables built once, then cantools packs the frame (``strict=False``): the same
+    checks, the same tolerance, without cantools re-deriving them per call. Decoding
+    asks cantools for raw choice values (``decode_choices=False``) and maps them with a
+    table, instead of building a ``NamedSignalValue`` per signal.
+    """
+
+    __slots__ = (
+        "message",
+        "info",
+        "signals",
+        "choice_names",
+        "limits",
+        "frame_id",
+        "length",
+        "is_extended",
+        "plain_keys",
+        "choice_by_raw",
+        "checks",
+    )
 
     def __init__(self, message: Message) -> None:
         self.message = message
         self.info = _message_info(message)
+        self.frame_id = message.frame_id
+        self.length = message.length
+        self.is_extended = bool(message.is_extended_frame)
         self.signals = {s.name: s for s in message.signals}
         self.choice_names = {
             s.name: frozenset(str(v) for v in s.choices.values())
             for s in message.signals
             if s.choices
         }
-        # Range check on decode: tolerance as cantools' own encode check.
+        # Range check, on decode and encode: tolerance as cantools' own encode check.
         self.limits = {
             s.name: (
                 -math.inf if s.minimum is None else s.minimum - abs(s.scale) * 1e-6,
@@ -159,6 +185,21 @@ class _Entry:
             )
             for s in message.signals
         }
+        # The exact key set of a non-multiplexed message (None: multiplexed, the set
+        # depends on the multiplexer's value -- cantools' strict check decides).
+        self.plain_keys = (
+            None if message.is_multiplexed() else frozenset(s.name for s in message.signals)
+        )
+        self.choice_by_raw = {
+            s.name: {int(k): str(v) for k, v in s.choices.items()}
+            for s in message.signals
+            if s.choices
+        }
+        # (name, low, high, choice names or None) per signal, for the encode fast path
+        self.checks = tuple(
+            (s.name, *self.limits[s.name], self.choice_names.get(s.name))
+            for s in message.signals
+        )
 
 
 class Codec:
@@ -227,12 +268,42 @@ class Codec:
 
         Returns ``(arbitration_id, payload)``. Raises :class:`ProtocolError` with reason
         ``unknown_message``, ``unknown_signal``, ``missing_signal``, ``bad_type``,
-        ``bad_enum`` or ``out_of_range``; nothing is encoded unless cantools' strict
-        check passes.
+        ``bad_enum`` or ``out_of_range``; nothing is encoded unless every check of
+        cantools' ``strict=True`` passes.
         """
         entry = self._by_name.get(name)
         if entry is None:
             raise ProtocolError(f"no message named {name!r}", "unknown_message")
+        if entry.plain_keys is not None and self._checked(entry, signals):
+            try:
+                data = entry.message.encode(signals, scaling=True, padding=False, strict=False)
+            except (EncodeError, ValueError, OverflowError, KeyError) as exc:
+                raise ProtocolError(f"{name}: {exc}", "out_of_range") from exc
+            return entry.frame_id, data
+        return self._encode_strict(entry, signals)
+
+    @staticmethod
+    def _checked(entry: _Entry, signals: Mapping[str, Any]) -> bool:
+        """The fast path's checks: ``True`` if ``signals`` is plainly valid, ``False`` to
+        let the general path decide (and classify the error)."""
+        if len(signals) != len(entry.checks):
+            return False
+        for key, low, high, choices in entry.checks:
+            value = signals.get(key, _MISSING)
+            vt = type(value)
+            if vt is str:
+                if choices is None or value not in choices:
+                    return False
+            elif vt is float or vt is int or (vt is not bool and isinstance(value, _REAL)):
+                if choices is not None or not low <= value <= high:  # NaN fails too
+                    return False
+            else:  # missing, bool, NamedSignalValue, wrong type
+                return False
+        return True
+
+    def _encode_strict(self, entry: _Entry, signals: Mapping[str, Any]) -> tuple[int, bytes]:
+        """The general path: multiplexed messages, unusual types, and every error."""
+        name = entry.info.name
         values = dict(signals)
         for key, value in values.items():
             if key not in entry.signals:
@@ -253,7 +324,7 @@ class Codec:
             data = entry.message.encode(values, scaling=True, padding=False, strict=True)
         except (EncodeError, ValueError, OverflowError, KeyError) as exc:
             raise ProtocolError(f"{name}: {exc}", self._encode_reason(entry, values)) from exc
-        return entry.info.frame_id, data
+        return entry.frame_id, data
 
     @staticmethod
     def _encode_reason(entry: _Entry, values: dict[str, Any]) -> str:
@@ -274,45 +345,51 @@ class Codec:
     ) -> tuple[str, dict[str, SignalValue]]:
         """Decode one frame; returns ``(name, signals)`` in DBC units.
 
-        Raises :class:`ProtocolError` with reason ``unknown_id`` (not in rig.dbc, or an
-        extended ID), ``bad_dlc`` (payload length differs from the DBC's), ``undecodable``
-        (cantools cannot decode it, e.g. an undefined multiplexer value), ``bad_enum``
-        (raw value not in the signal's value table) or ``out_of_range`` (outside the
-        DBC's [min, max]).
+        Raises :class:`ProtocolError` with reason ``unknown_id`` (not in rig.dbc with
+        this ID and ID format), ``bad_dlc`` (payload length differs from the DBC's),
+        ``undecodable`` (cantools cannot decode it, e.g. an undefined multiplexer
+        value), ``bad_enum`` (raw value not in the signal's value table) or
+        ``out_of_range`` (outside the DBC's [min, max]).
         """
-        entry = None if is_extended_id else self._by_id.get(arbitration_id)
-        if entry is None:
+        entry = self._by_id.get(arbitration_id)
+        if entry is None or entry.is_extended != bool(is_extended_id):
             kind = "extended" if is_extended_id else "standard"
             raise ProtocolError(f"unknown {kind} frame ID 0x{arbitration_id:X}", "unknown_id")
-        info = entry.info
-        if len(data) != info.length:
+        if len(data) != entry.length:
             raise ProtocolError(
-                f"{info.name}: {len(data)} data bytes, DBC says {info.length}", "bad_dlc"
+                f"{entry.info.name}: {len(data)} data bytes, DBC says {entry.length}", "bad_dlc"
             )
         try:
-            decoded = entry.message.decode(
-                bytes(data), decode_choices=True, scaling=True, allow_truncated=False
+            decoded = entry.message.decode_simple(
+                data if type(data) is bytes else bytes(data),
+                decode_choices=False,
+                scaling=True,
+                allow_truncated=False,
+                allow_excess=False,
             )
         except (DecodeError, ValueError) as exc:
-            raise ProtocolError(f"{info.name}: {exc}", "undecodable") from exc
-        out: dict[str, SignalValue] = {}
-        for key, value in decoded.items():  # type: ignore[union-attr]
-            if key in entry.choice_names:
-                if not isinstance(value, NamedSignalValue):
+            raise ProtocolError(f"{entry.info.name}: {exc}", "undecodable") from exc
+        limits = entry.limits
+        choice_by_raw = entry.choice_by_raw
+        for key, value in decoded.items():
+            names = choice_by_raw.get(key)
+            if names is not None:
+                choice = names.get(value)  # type: ignore[call-overload]
+                if choice is None:
                     raise ProtocolError(
-                        f"{info.name}.{key}: raw {value!r} is not in the value table", "bad_enum"
+                        f"{entry.info.name}.{key}: raw {value!r} is not in the value table",
+                        "bad_enum",
                     )
-                out[key] = value.name
+                decoded[key] = choice
                 continue
-            low, high = entry.limits[key]
+            low, high = limits[key]
             if not low <= value <= high:  # type: ignore[operator]
                 raise ProtocolError(
-                    f"{info.name}.{key}: {value!r} outside "
+                    f"{entry.info.name}.{key}: {value!r} outside "
                     f"[{entry.signals[key].minimum}, {entry.signals[key].maximum}]",
                     "out_of_range",
                 )
-            out[key] = value  # type: ignore[assignment]
-        return info.name, out
+        return entry.info.name, decoded  # type: ignore[return-value]
 
 
 @cache

@@ -1,0 +1,361 @@
+"""The virtual rig in the controller's own process: lockstep without socket, thread or subprocess.
+
+The cross-process lockstep (``guidectl run --lockstep``, ``hil``) sends every 1 ms
+``SimControl advance`` over a socket to the rig process and waits for its
+acknowledgement: a round trip per cycle, slower than real time. Here the very same
+:class:`~firmware_sim.node.RigNode` and :class:`~firmware_sim.plant.Plant` are driven
+directly, and every frame still goes through the one codec (``rig.dbc`` via cantools),
+strictly, in both directions:
+
+* :class:`InprocLink` -- a :class:`~guidectl.link.base.RigLink` whose :meth:`send`
+  encodes the frame and hands it at once (synchronously, no transmit thread) to
+  :meth:`RigNode.handle <firmware_sim.node.RigNode.handle>`;
+* :class:`NodeBus` -- the python-can bus the node is given: its :meth:`NodeBus.send`
+  delivers the node's frames straight into the link's decode path
+  (:meth:`RigLink._on_frame`), so ``latest()``, ``recv()``, counters and statistics
+  behave as on any link;
+* :class:`InprocClock` -- the controller's lockstep clock (``step(advance_us)``,
+  ``steps``, ``sim_time``, as :class:`guidectl.loop.clock.LockstepClock`) advancing the
+  node directly (:meth:`RigNode.advance_us <firmware_sim.node.RigNode.advance_us>`)
+  instead of round-tripping ``SimControl`` / ``SimStatus``.
+
+Order of events per cycle is the cross-process one (the command sent in a cycle reaches
+the rig before the advance that follows it; the rig's frames of that step are decoded
+before ``step`` returns), so for one seed the cycle log equals the socketcand lockstep
+run's to the last bit (``tests/firmware_sim/test_inproc.py``).
+
+One difference is kept on purpose and stated: the rig's wall-time silences in lockstep
+(``link_drop`` and ``rig_restart`` faults, which a silent rig cannot measure in sim
+time) make :meth:`InprocClock.step` wait its ``timeout`` and raise
+:class:`~guidectl.errors.LinkTimeoutError`, as an unacknowledged step does across
+processes; a link drop does not close the link (there is no connection to drop).
+
+Examples
+--------
+>>> from guidectl.rig import load_profile
+>>> rig = open_inproc_rig(load_profile(), seed=1)
+>>> rig.clock.step(1000)
+1000
+>>> rig.link.latest("EdgeSensor1") is not None
+True
+>>> rig.close()
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any, Self
+
+import can
+
+from firmware_sim.node import RigNode
+from firmware_sim.plant import Plant
+from guidectl.errors import ConfigError, LinkError, LinkTimeoutError
+from guidectl.link.base import RigLink
+from guidectl.loop.clock import LockstepClock
+from guidectl.protocol.codec import Codec, get_codec
+from guidectl.protocol.messages import NodeState
+from guidectl.rig.profile import RigProfile
+
+__all__ = ["InprocClock", "InprocLink", "InprocRig", "NodeBus", "open_inproc_rig"]
+
+log = logging.getLogger(__name__)
+
+
+class NodeBus(can.BusABC):
+    """The rig node's python-can bus: every frame it sends is received by ``link`` at once.
+
+    Nothing is ever queued for :meth:`recv` (the link calls the node directly), so
+    ``recv`` returns ``None``.
+    """
+
+    def __init__(self, link: InprocLink, channel: str = "inproc", **kwargs: Any) -> None:
+        super().__init__(channel=channel, **kwargs)
+        self.channel_info = f"in-process rig bus {channel!r}"
+        self._deliver = link._from_rig
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Deliver ``msg`` to the link's decode path (raises ``can.CanError`` once shut down)."""
+        if self._is_shutdown:
+            raise can.CanOperationError("in-process bus is shut down")
+        self._deliver(msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        return None, False
+
+
+class InprocLink(RigLink):
+    """A rig link to a :class:`RigNode` in this process (see the module docstring).
+
+    Parameters
+    ----------
+    codec : Codec, optional
+        The protocol; the packaged rig.dbc by default.
+    **kwargs
+        Further :class:`RigLink` options (``rx_buffer_size``, ...).
+
+    Notes
+    -----
+    :meth:`attach` connects the node; until then frames sent go nowhere (counted as
+    transmit errors). :meth:`send` never queues: it returns once the node has handled
+    the frame, so :meth:`flush` is always immediate.
+    """
+
+    kind = "inproc"
+
+    def __init__(self, *, codec: Codec | None = None, **kwargs: Any) -> None:
+        super().__init__(codec=codec, **kwargs)
+        self._node: RigNode | None = None
+        self._monotonic = time.monotonic
+        self._extended = {m.frame_id: bool(m.is_extended_frame) for m in self.codec.database.messages}
+
+    def attach(self, node: RigNode) -> None:
+        """Connect ``node``: frames sent on this link go to ``node.handle``."""
+        self._node = node
+
+    # -- rig -> controller ---------------------------------------------------------------
+    def _from_rig(self, msg: can.Message) -> None:
+        if self._closed:
+            raise can.CanOperationError("in-process link is shut down")
+        self._on_frame(
+            msg.arbitration_id,
+            msg.data,
+            self._monotonic(),
+            is_extended_id=msg.is_extended_id,
+            is_remote_frame=msg.is_remote_frame,
+            is_error_frame=msg.is_error_frame,
+            is_fd=msg.is_fd,
+        )
+
+    # -- controller -> rig ---------------------------------------------------------------
+    def send(self, name: str, signals: Mapping[str, Any] | Any) -> bool:
+        """Encode (strictly) and deliver one message to the node now; always ``True``.
+
+        Raises :class:`~guidectl.errors.ProtocolError` for a bad value and
+        :class:`~guidectl.errors.LinkError` once the link is shut down.
+        """
+        if hasattr(signals, "to_signals"):
+            signals = signals.to_signals()
+        arbitration_id, data = self.codec.encode(name, signals)
+        if self._closed or self._link_error is not None:
+            with self._cond:
+                self._raise_if_unusable()
+        self._send_internal(arbitration_id, data)
+        return True
+
+    def _send_internal(self, arbitration_id: int, data: bytes) -> None:
+        node = self._node
+        if node is None:
+            self._tx_errors += 1
+            self._tx_failing = True
+            return
+        if self._taps:
+            self._tap(arbitration_id, data, False)
+        node.handle(
+            can.Message(
+                arbitration_id=arbitration_id,
+                data=data,
+                is_extended_id=self._extended[arbitration_id],
+                timestamp=0.0,
+                check=False,
+            )
+        )
+        self._tx_messages += 1
+        self._tx_failing = False
+
+    def flush(self, timeout: float = 1.0) -> bool:
+        """Nothing is ever queued: ``True``."""
+        return True
+
+    def _shutdown_internal(self) -> None:
+        self._node = None
+
+    def describe(self) -> str:
+        return "in-process virtual rig"
+
+
+class InprocClock(LockstepClock):
+    """Lockstep clock advancing an in-process :class:`RigNode` directly.
+
+    Compatible with :class:`guidectl.loop.clock.LockstepClock` (it is one, for code that
+    checks the type): :meth:`step`, :attr:`steps`, :attr:`sim_time_us`,
+    :attr:`sim_time`, :attr:`cycle_us`.
+
+    Parameters
+    ----------
+    link : InprocLink
+        The link the node's frames arrive on (kept for ``LockstepClock`` users).
+    node : RigNode
+        The node to advance.
+    cycle_us : int
+        Default advance per :meth:`step`, µs.
+    timeout : float
+        Seconds an unacknowledged step waits (the rig silent in wall time, as after a
+        ``link_drop`` or ``rig_restart`` in lockstep) before raising.
+    """
+
+    def __init__(
+        self, link: RigLink, node: RigNode, cycle_us: int = 1000, timeout: float = 0.5
+    ) -> None:
+        self.link = link
+        self.node = node
+        self.cycle_us = int(cycle_us)
+        self.timeout = float(timeout)
+        self.first_timeout = self.timeout
+        self._counter = 0
+        self.sim_time_us = node.sim_us
+        self.steps = 0
+
+    def step(self, advance_us: int | None = None) -> int:
+        """Advance the rig ``advance_us`` µs (default :attr:`cycle_us`); return its sim time.
+
+        Raises
+        ------
+        LinkTimeoutError
+            The rig is silent (a lockstep link drop or restart): after :attr:`timeout`.
+        LinkError
+            The link is shut down.
+        """
+        n = self.cycle_us if advance_us is None else int(advance_us)
+        if self.link.closed:
+            raise LinkError(f"{self.link} is shut down")
+        node = self.node
+        if node._link_down():  # the SimControl would be dropped: no acknowledgement
+            time.sleep(self.timeout)
+            log.warning("lockstep: no acknowledgement (the in-process rig is silent)")
+            raise LinkTimeoutError("in-process rig silent: step not acknowledged")
+        self._counter = (self._counter + 1) % 256
+        node.advance_us(n)
+        self.sim_time_us = node.sim_us
+        self.steps += 1
+        return self.sim_time_us
+
+
+@dataclass
+class InprocRig:
+    """The in-process virtual rig: what :func:`open_inproc_rig` returns.
+
+    Attributes
+    ----------
+    link : InprocLink
+        The controller's link (hand it to ``GuideLoop`` or ``hil.runner.Runner``).
+    clock : InprocClock
+        The lockstep clock for ``GuideLoop(..., clock=rig.clock)``.
+    node : RigNode
+        The rig's firmware logic (faults: ``node.inject(...)``; statistics).
+    plant : Plant
+        The simulated machine (true values: ``plant.y0``, ``plant.yL``, ``plant.y2``).
+    bus : NodeBus
+        The node's python-can bus.
+    """
+
+    link: InprocLink
+    clock: InprocClock
+    node: RigNode
+    plant: Plant
+    bus: NodeBus
+
+    @property
+    def info(self) -> dict[str, Any]:
+        """What a ``firmware-sim`` ready line says about the rig, for run headers."""
+        p = self.plant.profile
+        span = p.entering_span()
+        return {
+            "link": "inproc",
+            "clock": "lockstep",
+            "rig": p.rig_name,
+            "fidelity": self.plant.fidelity,
+            "truth": {
+                "KL": span.KL,
+                "T1_s": span.T1,
+                "L_over_L1": p.spans_entering / p.guide().L1,
+                "speed_m_s": p.machine_speed,
+                "tension_N": p.machine_tension,
+            },
+        }
+
+    def close(self) -> None:
+        """Shut the link and the bus down (idempotent)."""
+        self.link.shutdown()
+        self.bus.shutdown()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def open_inproc_rig(
+    profile: RigProfile,
+    *,
+    seed: int = 0,
+    fidelity: str = "second",
+    noise: bool = True,
+    disturbances: bool | Iterable[str] = True,
+    dt: float = 5e-4,
+    cycle_us: int | None = None,
+    codec: Codec | None = None,
+    step_timeout: float = 0.5,
+) -> InprocRig:
+    """Build the virtual rig in this process, in lockstep, and a link and clock to it.
+
+    The arguments are those of ``firmware-sim --lockstep``: ``seed`` seeds both the plant
+    (sensor noise) and the node (frame corruption), as ``--seed`` does, so a run equals
+    the cross-process run with the same options.
+
+    Parameters
+    ----------
+    profile : RigProfile
+        The rig (``firmware-sim --rig``).
+    seed : int
+        ``--seed``.
+    fidelity : {"first", "second", "numeric"}
+        ``--fidelity``.
+    noise : bool
+        ``not --no-noise``.
+    disturbances : bool or iterable of str
+        ``True`` (the profile's program), ``False`` (``--no-disturbance``) or the parts
+        (``--disturbances steps,sine``).
+    dt : float
+        Plant step, s (``--dt``).
+    cycle_us : int, optional
+        The clock's default advance; one loop period of the profile's rate by default.
+    codec : Codec, optional
+        The protocol (packaged rig.dbc by default), shared by link and node.
+    step_timeout : float
+        See :class:`InprocClock`.
+
+    Returns
+    -------
+    InprocRig
+
+    Raises
+    ------
+    ConfigError
+        For bad plant options (named).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"seed must be an int >= 0 (got {seed!r})")
+    codec = codec if codec is not None else get_codec()
+    plant = Plant(
+        profile, fidelity=fidelity, dt=dt, seed=seed, disturbances=disturbances, noise=noise
+    )
+    link = InprocLink(codec=codec)
+    bus = NodeBus(link)
+    node = RigNode(bus, plant, clock="lockstep", codec=codec, seed=seed)
+    node.state = NodeState.RUNNING  # what RigNode.run() does when the process serves
+    link.attach(node)
+    if cycle_us is None:
+        cycle_us = round(1e6 / profile.loop_rate)
+    clock = InprocClock(link, node, cycle_us=cycle_us, timeout=step_timeout)
+    return InprocRig(link=link, clock=clock, node=node, plant=plant, bus=bus)
