@@ -111,7 +111,9 @@ class InprocLink(RigLink):
         super().__init__(codec=codec, **kwargs)
         self._node: RigNode | None = None
         self._monotonic = time.monotonic
-        self._extended = {m.frame_id: bool(m.is_extended_frame) for m in self.codec.database.messages}
+        self._extended = {
+            m.frame_id: bool(m.is_extended_frame) for m in self.codec.database.messages
+        }
 
     def attach(self, node: RigNode) -> None:
         """Connect ``node``: frames sent on this link go to ``node.handle``."""

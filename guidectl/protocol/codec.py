@@ -197,8 +197,7 @@ class _Entry:
         }
         # (name, low, high, choice names or None) per signal, for the encode fast path
         self.checks = tuple(
-            (s.name, *self.limits[s.name], self.choice_names.get(s.name))
-            for s in message.signals
+            (s.name, *self.limits[s.name], self.choice_names.get(s.name)) for s in message.signals
         )
 
 

@@ -132,8 +132,16 @@ def test_frames_go_through_the_codec_both_ways() -> None:
     with open_inproc_rig(PROFILE, seed=0, noise=False, disturbances=False) as ip:
         seen: list[tuple[int, bool]] = []
         ip.link.add_frame_tap(lambda fid, data, ts, rx: seen.append((fid, rx)))
-        assert ip.link.send("ActuatorCommand", {"StrokeSetpoint": 500, "VelocityCommand": 0,
-                                                "Enable": 1, "Mode": "position", "Counter": 1})
+        assert ip.link.send(
+            "ActuatorCommand",
+            {
+                "StrokeSetpoint": 500,
+                "VelocityCommand": 0,
+                "Enable": 1,
+                "Mode": "position",
+                "Counter": 1,
+            },
+        )
         assert ip.clock.step(1000) == 1000 and ip.clock.steps == 1
         assert ip.clock.sim_time == pytest.approx(1e-3)
         # the node decoded and applied the command (latched at the next cycle)
@@ -178,7 +186,11 @@ def test_corrupt_frames_are_refused_and_counted_by_the_link() -> None:
         rejected = ip.link.stats.rx_rejected
         assert ip.node.stats.corrupted_sent > 0
         assert sum(rejected.values()) > 0 and set(rejected) <= {
-            "bad_dlc", "unknown_id", "bad_enum", "out_of_range", "undecodable"
+            "bad_dlc",
+            "unknown_id",
+            "bad_enum",
+            "out_of_range",
+            "undecodable",
         }
 
 
