@@ -21,6 +21,7 @@ from typing import Any
 from guidectl.cli.common import add_common_options, emit_json, run_main
 from guidectl.errors import ConfigError
 from guidectl.rig import list_profiles
+from hil.campaign import add_campaign_parser
 from hil.experiments import DEFAULT_PROFILES, sweep
 from hil.fit import fit_sweep
 from hil.plans import SweepSettings
@@ -447,6 +448,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true", help="end with one JSON line")
     add_common_options(b)
     b.set_defaults(func=bench_command)
+    add_campaign_parser(sub)
     return parser
 
 
