@@ -706,8 +706,18 @@ def _run_scenario(
     return out
 
 
-def execute(task: RunTask) -> dict[str, Any]:
-    """Run one task; return its result row. Never raises: a failure is the row's error."""
+def design_key(task: RunTask) -> RigProfile:
+    """The profile the run's controller is designed for (runs sharing it share a design)."""
+    base = _base_profile(task.rig_text, task.rig_name)
+    return _design_profile(_with(base, task.known), base)
+
+
+def execute(task: RunTask, design: Any = None) -> dict[str, Any]:
+    """Run one task; return its result row. Never raises: a failure is the row's error.
+
+    ``design`` is the :class:`~guidectl.design.Design` of :func:`design_key` if the
+    caller has it (a Dask future's result); otherwise it is made here (cached).
+    """
     t0 = time.perf_counter()
     row: dict[str, Any] = {"run": task.index, "seed": task.seed, **task.parameters()}
     row.update({m: math.nan for m in METRICS})
@@ -715,7 +725,8 @@ def execute(task: RunTask) -> dict[str, Any]:
         base = _base_profile(task.rig_text, task.rig_name)
         known = _with(base, task.known)
         truth = _with(known, task.drawn)
-        design = _design(_design_profile(known, base))
+        if design is None:
+            design = _design(_design_profile(known, base))
         controller = design.controller(dict(task.known).get("controller", "design"))
         d = design.design.to_dict()
         ks, ts = known.entering_span(), truth.entering_span()
@@ -875,6 +886,8 @@ def _cluster(scheduler: str | None, workers: int | None) -> tuple[Any, Any, int]
     if scheduler:
         client = Client(scheduler, timeout="20s")
         return client, None, len(client.scheduler_info().get("workers", {}))
+    if not log.isEnabledFor(logging.INFO):  # distributed logs its life cycle at INFO
+        logging.getLogger("distributed").setLevel(logging.WARNING)
     n = workers if workers else (os.cpu_count() or 1)
     cluster = LocalCluster(
         n_workers=n,
@@ -898,12 +911,25 @@ def _results(
 
     client, cluster, n = _cluster(scheduler, workers)
     try:
-        futures = {client.submit(execute, t, pure=False): t for t in tasks}
+        # one design per distinct design profile, made once on the cluster (designing
+        # takes seconds) and moved to the workers that need it
+        designs: dict[RigProfile, Any] = {}
+        futures = {}
+        for t in tasks:
+            try:
+                key = design_key(t)
+            except Exception:  # a bad profile: the run itself records the error
+                fut = client.submit(execute, t, pure=False)
+            else:
+                if key not in designs:
+                    designs[key] = client.submit(_design, key, pure=False, priority=1)
+                fut = client.submit(execute, t, designs[key], pure=False)
+            futures[fut] = t
         for fut in as_completed(futures):
             task = futures[fut]
             try:
                 row = fut.result()
-            except Exception as exc:  # the worker died (or the scheduler lost it)
+            except Exception as exc:  # its design failed, or its worker died
                 row = {"run": task.index, "seed": task.seed, **task.parameters()}
                 row.update(status="error", error=f"{type(exc).__name__}: {exc}", passed=False)
             yield row, n
