@@ -746,11 +746,16 @@ def execute(task: RunTask, design: Any = None) -> dict[str, Any]:
         tb = traceback.format_exception(exc)
         row.update(
             status="error",
-            error=f"{type(exc).__name__}: {exc} | {''.join(tb[-3:]).strip()}"[:2000],
+            error=_one_line(f"{type(exc).__name__}: {exc} | {''.join(tb[-3:])}")[:2000],
             passed=False,
         )
     row["wall_s"] = time.perf_counter() - t0
     return row
+
+
+def _one_line(text: str) -> str:
+    """``text`` on one line (one CSV line per run, whatever the error says)."""
+    return " ".join(text.split())
 
 
 def _no_nan(v: Any) -> Any:
@@ -931,7 +936,9 @@ def _results(
                 row = fut.result()
             except Exception as exc:  # its design failed, or its worker died
                 row = {"run": task.index, "seed": task.seed, **task.parameters()}
-                row.update(status="error", error=f"{type(exc).__name__}: {exc}", passed=False)
+                row.update(
+                    status="error", error=_one_line(f"{type(exc).__name__}: {exc}"), passed=False
+                )
             yield row, n
             fut.release()
     finally:
