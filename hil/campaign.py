@@ -111,7 +111,9 @@ run: run, seed, every parameter (SI: m, m/s, N, Pa, Hz, s), KL and T1 of the rig
 the design, the design's margins, true_* (error of the real web edge, noise-free) and
 meas_* (the controller's measured error) p99 / max / rms (m) and IAE (m s), faults (loop
 fault events) and their names, passed and failed checks (scenarios; runs: no fault),
-status ("ok" / "error"), error (the exception), sim_s, wall_s.
+status ("ok" / "error"), error (the exception), sim_s, wall_s and cpu_s (the run's
+simulated, wall and CPU seconds; on a cluster the design is made once, apart, and is
+not included).
 """
 
 _ALIASES: dict[str, str] = {
@@ -164,6 +166,7 @@ METRICS = (
     "error",
     "sim_s",
     "wall_s",
+    "cpu_s",
 )
 """Result columns after ``run``, ``seed`` and the parameters."""
 
@@ -362,6 +365,71 @@ def _scenario_text(name: str, base: Path) -> tuple[str, str]:
     return path.read_text(encoding="utf-8"), sc.name
 
 
+def _read_toml(p: Path) -> tuple[str, dict[str, Any]]:
+    try:
+        text = p.read_text(encoding="utf-8")
+        return text, tomllib.loads(text)
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+
+
+def _campaign_section(camp: dict[str, Any], where: str, base_dir: Path) -> dict[str, Any]:
+    """The ``[campaign]`` settings (scenario text, duration, seeds, ...) and its fixed values."""
+    fixed = {
+        key: _parse_value(key, camp[key], f"{where}.campaign.{key}")
+        for key in camp
+        if key not in _CAMPAIGN_KEYS
+    }
+    scenario = camp.get("scenario", "run")
+    if not isinstance(scenario, str) or not scenario:
+        raise ConfigError(f"{where}.campaign.scenario must be 'run' or a scenario name/path")
+    if scenario == "run":
+        if "duration" not in camp:
+            raise ConfigError(f"{where}.campaign: scenario 'run' needs a duration")
+        sc_text, sc_name = "run", "run"
+    else:
+        sc_text, sc_name = _scenario_text(scenario, base_dir)
+    times = {
+        key: parse_quantity(camp[key], "time", f"{where}.campaign.{key}") if key in camp else 0.0
+        for key in ("duration", "metrics_from")
+    }
+    if scenario == "run" and not 0 < times["duration"] <= 3600:
+        raise ConfigError(f"{where}.campaign.duration must lie in (0, 3600] s")
+    seed, seeds = camp.get("seed", 0), camp.get("seeds", 1)
+    for key, v, lo in (("seed", seed, 0), ("seeds", seeds, 1)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise ConfigError(f"{where}.campaign.{key} must be an int >= {lo} (got {v!r})")
+    rig_text, rig_name = _profile_text(str(camp.get("rig", "shelton1968")))
+    return {
+        "fixed": fixed,
+        "scenario": sc_text,
+        "scenario_name": sc_name,
+        **times,
+        "seed": seed,
+        "seeds": seeds,
+        "rig_text": rig_text,
+        "rig_name": rig_name,
+    }
+
+
+def _check_speeds(
+    where: str, base: RigProfile, fixed: Mapping[str, Any], grid: Mapping[str, tuple[Any, ...]]
+) -> None:
+    limit = max(
+        [base.machine_max_speed, fixed.get("machine.max_speed", 0.0)]
+        + list(grid.get("machine.max_speed", ()))
+    )
+    speeds = [fixed["speed"]] if "speed" in fixed else []
+    for v in [*speeds, *grid.get("speed", ())]:
+        if v > limit * (1 + 1e-9):
+            raise ConfigError(
+                f"{where}: speed {v:.4g} m/s exceeds machine.max_speed ({limit:.4g} m/s); "
+                "give a larger machine.max_speed too"
+            )
+
+
 def load_spec(path: str | Path) -> CampaignSpec:
     """Parse a campaign spec; errors name the file and the key.
 
@@ -371,49 +439,14 @@ def load_spec(path: str | Path) -> CampaignSpec:
         Bad TOML, unknown sections, keys, parameters or units, bad draws.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-        data = tomllib.loads(text)
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    text, data = _read_toml(p)
     where = p.name
     for section in data:
         if section not in ("campaign", "grid", "random"):
-            raise ConfigError(f"{where}: unknown section [{section}]; expected campaign, grid, random")
-    camp = dict(data.get("campaign", {}))
-    fixed: dict[str, Any] = {}
-    for key in list(camp):
-        if key not in _CAMPAIGN_KEYS:
-            fixed[key] = _parse_value(key, camp.pop(key), f"{where}.campaign.{key}")
-    scenario = camp.get("scenario", "run")
-    if not isinstance(scenario, str) or not scenario:
-        raise ConfigError(f"{where}.campaign.scenario must be 'run' or a scenario name/path")
-    if scenario == "run":
-        if "duration" not in camp:
-            raise ConfigError(f"{where}.campaign: scenario 'run' needs a duration")
-        sc_text, sc_name = "run", "run"
-    else:
-        sc_text, sc_name = _scenario_text(scenario, p.parent)
-    duration = (
-        parse_quantity(camp["duration"], "time", f"{where}.campaign.duration")
-        if "duration" in camp
-        else 0.0
-    )
-    if scenario == "run" and not 0 < duration <= 3600:
-        raise ConfigError(f"{where}.campaign.duration must lie in (0, 3600] s")
-    seed, seeds = camp.get("seed", 0), camp.get("seeds", 1)
-    for key, v, lo in (("seed", seed, 0), ("seeds", seeds, 1)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
-            raise ConfigError(f"{where}.campaign.{key} must be an int >= {lo} (got {v!r})")
-    metrics_from = (
-        parse_quantity(camp["metrics_from"], "time", f"{where}.campaign.metrics_from")
-        if "metrics_from" in camp
-        else 0.0
-    )
-    rig_text, rig_name = _profile_text(str(camp.get("rig", "shelton1968")))
-    base = parse_profile(rig_text, rig_name)
+            raise ConfigError(
+                f"{where}: unknown section [{section}]; expected campaign, grid, random"
+            )
+    c = _campaign_section(dict(data.get("campaign", {})), where, p.parent)
     grid: dict[str, tuple[Any, ...]] = {}
     for key, values in data.get("grid", {}).items():
         w = f"{where}.grid.{key}"
@@ -427,30 +460,17 @@ def load_spec(path: str | Path) -> CampaignSpec:
     both = set(grid) & set(random)
     if both:
         raise ConfigError(f"{where}: {sorted(both)} both in [grid] and [random]")
-    for key, v in [*fixed.items(), *((k, x) for k, vs in grid.items() for x in vs)]:
-        if key == "speed" and v > base.machine_max_speed * (1 + 1e-9):
-            raise ConfigError(
-                f"{where}: speed {v:.4g} m/s exceeds the profile's machine.max_speed "
-                f"({base.machine_max_speed:.4g} m/s); give machine.max_speed too"
-            )
+    _check_speeds(where, parse_profile(c["rig_text"], c["rig_name"]), c["fixed"], grid)
     digest = hashlib.sha256(
-        json.dumps([text, rig_text, sc_text], sort_keys=True).encode()
+        json.dumps([text, c["rig_text"], c["scenario"]], sort_keys=True).encode()
     ).hexdigest()
     return CampaignSpec(
-        name=str(camp.get("name", p.stem)),
-        scenario=sc_text,
-        scenario_name=sc_name,
-        duration=duration,
-        seed=seed,
-        seeds=seeds,
-        metrics_from=metrics_from,
-        rig_text=rig_text,
-        rig_name=rig_name,
-        fixed=fixed,
+        name=str(data.get("campaign", {}).get("name", p.stem)),
         grid=grid,
         random=random,
         digest=digest,
         source=str(p),
+        **c,
     )
 
 
@@ -547,7 +567,9 @@ def _design(profile: RigProfile) -> Any:
 def _design_profile(profile: RigProfile, base: RigProfile) -> RigProfile:
     """The design does not depend on machine.speed (the schedule spans every speed; the
     speed only picks where margins are reported): share one design across speeds."""
-    return dataclasses.replace(profile, machine_speed=min(base.machine_speed, profile.machine_max_speed))
+    return dataclasses.replace(
+        profile, machine_speed=min(base.machine_speed, profile.machine_max_speed)
+    )
 
 
 _TRUE_ATTR = {"EdgeSensor1": "y0", "EdgeSensor2": "yL", "EdgeSensor3": "y2", "EdgeSensor4": "y2"}
@@ -606,7 +628,9 @@ def _error_metrics(
     }
 
 
-def _run_loop(task: RunTask, known: RigProfile, truth: RigProfile, controller: Any) -> dict[str, Any]:
+def _run_loop(
+    task: RunTask, known: RigProfile, truth: RigProfile, controller: Any
+) -> dict[str, Any]:
     from firmware_sim.inproc import open_inproc_rig
     from guidectl.loop.engine import LOG_COLUMNS, SOURCE_MESSAGES, GuideLoop, LoopConfig
 
@@ -628,7 +652,12 @@ def _run_loop(task: RunTask, known: RigProfile, truth: RigProfile, controller: A
         arr = arr.reshape(-1, 3)
         faults = [e.name for e in loop.events if e.name != "mode"]
     out = _error_metrics(
-        arr[:, 0], arr[:, 1], arr[:, 2], np.array(sampler.errors), 1 / cfg.rate_hz, task.metrics_from
+        arr[:, 0],
+        arr[:, 1],
+        arr[:, 2],
+        np.array(sampler.errors),
+        1 / cfg.rate_hz,
+        task.metrics_from,
     )
     out.update(
         faults=len(faults),
@@ -718,7 +747,7 @@ def execute(task: RunTask, design: Any = None) -> dict[str, Any]:
     ``design`` is the :class:`~guidectl.design.Design` of :func:`design_key` if the
     caller has it (a Dask future's result); otherwise it is made here (cached).
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     row: dict[str, Any] = {"run": task.index, "seed": task.seed, **task.parameters()}
     row.update({m: math.nan for m in METRICS})
     try:
@@ -727,8 +756,9 @@ def execute(task: RunTask, design: Any = None) -> dict[str, Any]:
         truth = _with(known, task.drawn)
         if design is None:
             design = _design(_design_profile(known, base))
-        controller = design.controller(dict(task.known).get("controller", "design"))
-        d = design.design.to_dict()
+        which = dict(task.known).get("controller", "design")
+        controller = design.controller(which)
+        d = (design.zn if which == "zn-pid" else design.design).to_dict()
         ks, ts = known.entering_span(), truth.entering_span()
         row.update(
             KL=ts.KL,
@@ -750,6 +780,7 @@ def execute(task: RunTask, design: Any = None) -> dict[str, Any]:
             passed=False,
         )
     row["wall_s"] = time.perf_counter() - t0
+    row["cpu_s"] = time.process_time() - c0
     return row
 
 
@@ -814,7 +845,9 @@ class ResultsFile:
         reader = csv.reader(lines)
         header = next(reader, None)
         if header != self.columns:
-            raise ConfigError(f"{self.path}: columns differ from this campaign's; use another --out")
+            raise ConfigError(
+                f"{self.path}: columns differ from this campaign's; use another --out"
+            )
         for rec in reader:
             if len(rec) == len(self.columns):
                 row = dict(zip(self.columns, rec, strict=True))
@@ -947,6 +980,28 @@ def _results(
             cluster.close()
 
 
+def _claim(out_dir: Path, spec: CampaignSpec, columns: Sequence[str], runs: int) -> None:
+    """Write ``campaign.json``, or check that ``out_dir`` holds this very campaign."""
+    manifest = out_dir / "campaign.json"
+    if manifest.exists():
+        old = json.loads(manifest.read_text())
+        if old.get("digest") != spec.digest:
+            raise ConfigError(
+                f"{out_dir} holds another campaign ({old.get('name')!r}); use another --out"
+            )
+        return
+    meta = {
+        "name": spec.name,
+        "digest": spec.digest,
+        "source": spec.source,
+        "runs": runs,
+        "scenario": spec.scenario_name,
+        "columns": list(columns),
+        "units": spec.units(),
+    }
+    manifest.write_text(json.dumps(meta, indent=2))
+
+
 def run_campaign(
     spec: CampaignSpec | str | Path,
     out: str | Path,
@@ -989,22 +1044,7 @@ def run_campaign(
     out_dir.mkdir(parents=True, exist_ok=True)
     tasks = expand(spec)
     columns = ["run", "seed", *(_column(k) for k in spec.parameters), *METRICS]
-    manifest = out_dir / "campaign.json"
-    meta = {
-        "name": spec.name,
-        "digest": spec.digest,
-        "source": spec.source,
-        "runs": len(tasks),
-        "scenario": spec.scenario_name,
-        "columns": columns,
-        "units": spec.units(),
-    }
-    if manifest.exists():
-        old = json.loads(manifest.read_text())
-        if old.get("digest") != spec.digest:
-            raise ConfigError(f"{out_dir} holds another campaign ({old.get('name')!r}); use another --out")
-    else:
-        manifest.write_text(json.dumps(meta, indent=2))
+    _claim(out_dir, spec, columns, len(tasks))
     results = ResultsFile(out_dir / "results.csv", columns)
     todo = [t for t in tasks if t.index not in results.done]
     skipped = len(tasks) - len(todo)
@@ -1013,7 +1053,7 @@ def run_campaign(
     n_workers = workers or 0
     errors = 0
     try:
-        for row, n_workers in _results(todo, scheduler, workers):
+        for row, n_workers in _results(todo, scheduler, workers) if todo else ():  # noqa: B007
             results.write(row)
             errors += row.get("status") != "ok"
             bar.update(row.get("status") != "ok")
@@ -1050,6 +1090,7 @@ def _summary(
 ) -> dict[str, Any]:
     ok = [r for r in rows if r["status"] == "ok"]
     sim = sum(_f(r["sim_s"]) for r in rows if r["status"] == "ok")
+    cpu = sum(_f(r["cpu_s"]) for r in rows if r["status"] == "ok")
     new_sim = sim * ran / max(len(rows), 1)
     by: dict[str, dict[str, Any]] = {}
     for ctrl in sorted({r.get("controller", "design") or "design" for r in ok}):
@@ -1077,6 +1118,7 @@ def _summary(
         "runs_per_s": ran / wall if wall > 0 else None,
         "simulated_s": sim,
         "realtime_factor_per_core": (new_sim / wall / max(workers, 1)) if wall > 0 else None,
+        "realtime_factor_per_cpu_s": sim / cpu if cpu > 0 else None,
         "by_controller": by,
         "results": "results.csv",
         "units": spec.units(),
@@ -1156,8 +1198,12 @@ def add_campaign_parser(sub: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("spec", type=Path, metavar="SPEC.toml", help="the campaign spec")
-    p.add_argument("--out", type=Path, required=True, help="output directory (resumed if it exists)")
-    p.add_argument("--workers", type=int, help="LocalCluster workers (default: cores; 0: no cluster)")
+    p.add_argument(
+        "--out", type=Path, required=True, help="output directory (resumed if it exists)"
+    )
+    p.add_argument(
+        "--workers", type=int, help="LocalCluster workers (default: cores; 0: no cluster)"
+    )
     p.add_argument("--scheduler", help="use a running Dask scheduler, tcp://HOST:PORT")
     p.add_argument("--no-plot", action="store_true", help="skip p99.png")
     p.add_argument("--json", action="store_true", help="end with the summary as one JSON line")

@@ -373,7 +373,7 @@ class Codec:
         for key, value in decoded.items():
             names = choice_by_raw.get(key)
             if names is not None:
-                choice = names.get(value)  # type: ignore[call-overload]
+                choice = names.get(value)  # type: ignore[arg-type]
                 if choice is None:
                     raise ProtocolError(
                         f"{entry.info.name}.{key}: raw {value!r} is not in the value table",

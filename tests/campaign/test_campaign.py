@@ -46,7 +46,9 @@ def _rows(path: Path) -> dict[int, dict[str, str]]:
 
 
 def _comparable(rows: dict[int, dict[str, str]]) -> dict[int, dict[str, str]]:
-    return {i: {k: v for k, v in r.items() if k != "wall_s"} for i, r in rows.items()}
+    return {
+        i: {k: v for k, v in r.items() if k not in ("wall_s", "cpu_s")} for i, r in rows.items()
+    }
 
 
 # -- the spec ---------------------------------------------------------------------------------
@@ -142,7 +144,10 @@ def test_two_worker_cluster_equals_one_worker_and_records_failures(tmp_path: Pat
     assert all("exit_sensor" in r["error"] for r in failed)
     assert all(float(r["true_p99_m"]) > 0 and float(r["meas_p99_m"]) > 0 for r in ok)
     # the design guides better than the ZN baseline on the same rigs
-    by = {c: [float(r["true_p99_m"]) for r in ok if r["controller"] == c] for c in ("design", "zn-pid")}
+    by = {
+        c: [float(r["true_p99_m"]) for r in ok if r["controller"] == c]
+        for c in ("design", "zn-pid")
+    }
     assert max(by["design"]) < min(by["zn-pid"])
     summary = json.loads((tmp_path / "two" / "summary.json").read_text())
     assert summary["runs"] == 8 and summary["errors"] == 4 and summary["workers"] == 2
