@@ -5,10 +5,12 @@ Prints, on this machine, in one run:
 1. the codec per frame (encode, decode; µs): the codec **before** (``guidectl/protocol/
    codec.py`` as of commit ``BEFORE``, loaded from git) and **now**;
 2. the closed loop (``GuideLoop`` + ``InprocRig``, shelton1968, design controller, noise
-   and disturbance on, ``--seconds`` simulated): µs per 1 ms cycle and the real-time
-   factor, with the old codec and with the new one -- same seed, and the two cycle logs
-   must agree (the codecs are equivalent);
-3. the hot spots: a cProfile of the closed loop, own time per part (loop, rig node,
+   and disturbance on, ``--seconds`` simulated): CPU µs per 1 ms cycle and the real-time
+   factor per CPU second (and wall), with the old codec and with the new one -- same
+   seed, and the two cycle logs must agree (the codecs are equivalent). CPU time, not
+   wall time, is the figure on a shared machine;
+3. the cycle split, timed without a profiler: the loop's cycle, the rig's step, the plant;
+4. the hot spots: a cProfile of the closed loop, own time per part (loop, rig node,
    plant, link, codec, cantools, python-can, rest) in µs per cycle.
 
 The target of issue 12 is >= 100x real time (10 µs per cycle for everything).
@@ -32,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from firmware_sim.inproc import open_inproc_rig
+from firmware_sim.plant import Plant
 from guidectl.design import design_for_profile
 from guidectl.loop.engine import GuideLoop, LoopConfig
 from guidectl.protocol.codec import Codec
@@ -107,10 +110,7 @@ def per_frame(codec: Codec) -> dict[str, float]:
     return out
 
 
-def closed_loop(
-    codec: Codec | None, seconds: float, fidelity: str, profile_run: bool = False
-) -> tuple[float, list[tuple[Any, ...]], pstats.Stats | None]:
-    """Wall s of ``seconds`` of closed loop; the error column; the profile if asked."""
+def _rig_and_loop(codec: Codec | None, fidelity: str) -> tuple[Any, GuideLoop, list[Any]]:
     prof = load_profile()
     design = design_for_profile(prof)
     rows: list[tuple[Any, ...]] = []
@@ -122,24 +122,67 @@ def closed_loop(
         def close(self) -> None:
             pass
 
-    with open_inproc_rig(prof, seed=1, fidelity=fidelity, codec=codec) as rig:
-        loop = GuideLoop(
-            rig.link,
-            prof,
-            design.controller(),
-            LoopConfig(sensor_timeout=prof.sensors_timeout),
-            clock=rig.clock,
-            cycle_log=Rows(),  # type: ignore[arg-type]
-        )
+    rig = open_inproc_rig(prof, seed=1, fidelity=fidelity, codec=codec)
+    loop = GuideLoop(
+        rig.link,
+        prof,
+        design.controller(),
+        LoopConfig(sensor_timeout=prof.sensors_timeout),
+        clock=rig.clock,
+        cycle_log=Rows(),  # type: ignore[arg-type]
+    )
+    return rig, loop, rows
+
+
+def closed_loop(
+    codec: Codec | None, seconds: float, fidelity: str, profile_run: bool = False
+) -> tuple[float, float, list[tuple[Any, ...]], pstats.Stats | None]:
+    """Wall and CPU s of ``seconds`` of closed loop; its cycle log; the profile if asked."""
+    rig, loop, rows = _rig_and_loop(codec, fidelity)
+    with rig:
         profiler = cProfile.Profile() if profile_run else None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         if profiler is not None:
             profiler.runcall(loop.run, seconds)
         else:
             loop.run(seconds)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     stats = pstats.Stats(profiler) if profiler is not None else None
-    return wall, rows, stats
+    return wall, cpu, rows, stats
+
+
+def breakdown(seconds: float, fidelity: str) -> dict[str, float]:
+    """CPU µs per cycle of: the loop's cycle (with its command through the codec to the
+    node), the rig's step (plant + the node's frames through the codec into the link),
+    and the plant alone (same options, no protocol). Drives ``cycle(t)`` then
+    ``clock.step()`` as ``GuideLoop.run`` does in lockstep."""
+    rig, loop, _ = _rig_and_loop(None, fidelity)
+    n = round(seconds * 1000)
+    ct = time.process_time
+    t_cycle = t_step = 0.0
+    with rig:
+        for k in range(n):
+            a = ct()
+            loop.cycle(k * 1e-3)
+            b = ct()
+            rig.clock.step(1000)
+            t_cycle += b - a
+            t_step += ct() - b
+        loop.shutdown()
+    prof = load_profile()
+    plant = Plant(prof, fidelity=fidelity, seed=1)
+    plant.command_actuator("position", 0.0)
+    a = ct()
+    for _ in range(n):
+        plant.advance(1e-3)
+        plant.outputs()
+    t_plant = ct() - a
+    return {
+        "loop cycle (+ command encode/decode)": t_cycle / n * 1e6,
+        "rig step (plant + 5-6 frames encode/decode)": t_step / n * 1e6,
+        "  of which plant advance + outputs": t_plant / n * 1e6,
+        "  of which protocol (node, codec, link)": (t_step - t_plant) / n * 1e6,
+    }
 
 
 def hot_spots(stats: pstats.Stats, cycles: int) -> dict[str, float]:
@@ -191,13 +234,19 @@ def main(argv: list[str] | None = None) -> int:
     for label, codec in (("before", before), ("now", now)):
         if codec is None:
             continue
-        wall, rows, _ = closed_loop(codec, args.seconds, args.fidelity)
-        us = wall / cycles * 1e6
-        runs[label] = {"wall_s": wall, "us_per_cycle": us, "realtime_factor": args.seconds / wall}
+        wall, cpu, rows, _ = closed_loop(codec, args.seconds, args.fidelity)
+        us = cpu / cycles * 1e6
+        runs[label] = {
+            "wall_s": wall,
+            "cpu_s": cpu,
+            "cpu_us_per_cycle": us,
+            "realtime_factor_cpu": args.seconds / cpu,
+            "realtime_factor_wall": args.seconds / wall,
+        }
         logs[label] = rows
         print(
-            f"  codec {label:<7} {wall:6.2f} s wall  {us:7.1f} µs/cycle  "
-            f"{args.seconds / wall:6.1f}x real time"
+            f"  codec {label:<7} {cpu:6.2f} s CPU ({wall:6.2f} s wall)  {us:7.1f} µs CPU/cycle"
+            f"  {args.seconds / cpu:6.1f}x real time per CPU s ({args.seconds / wall:.1f}x wall)"
         )
     if "before" in logs:
         same = logs["before"] == logs["now"]
@@ -205,7 +254,13 @@ def main(argv: list[str] | None = None) -> int:
         runs["identical_logs"] = same
     result["closed_loop"] = runs
 
-    _, _, stats = closed_loop(now, min(args.seconds, 2.0), args.fidelity, profile_run=True)
+    parts = breakdown(min(args.seconds, 3.0), args.fidelity)
+    print("\nper cycle, CPU µs (timed, no profiler)")
+    for name, v in parts.items():
+        print(f"  {name:<46} {v:7.1f}")
+    result["breakdown_cpu_us"] = parts
+
+    _, _, _, stats = closed_loop(now, min(args.seconds, 2.0), args.fidelity, profile_run=True)
     assert stats is not None
     pcycles = round(min(args.seconds, 2.0) * 1000)
     spots = hot_spots(stats, pcycles)
@@ -217,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     for where, us, calls in top_functions(stats, pcycles):
         print(f"  {us:6.2f}  {calls:5.1f}  {where}")
     result["hot_spots_us_per_cycle"] = spots
-    us_now = runs["now"]["us_per_cycle"]
+    us_now = runs["now"]["cpu_us_per_cycle"]
     print(
         f"\ntarget {TARGET_US:g} µs per cycle (100x real time): "
         f"{'reached' if us_now <= TARGET_US else f'not reached ({us_now:.0f} µs)'}"
