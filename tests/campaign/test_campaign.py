@@ -127,12 +127,20 @@ def test_a_failing_run_is_a_row_with_its_error(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_two_worker_cluster_equals_one_worker_and_records_failures(tmp_path: Path) -> None:
+def test_two_worker_cluster_equals_an_existing_one_worker_cluster_and_records_failures(
+    tmp_path: Path,
+) -> None:
     spec = _spec(tmp_path)
     t0 = time.monotonic()
     two = run_campaign(spec, tmp_path / "two", workers=2)
     wall_two = time.monotonic() - t0
-    one = run_campaign(spec, tmp_path / "one", workers=1)
+    # the same campaign on an existing one-worker cluster, reached by its address
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
+    ) as cluster:
+        one = run_campaign(spec, tmp_path / "one", scheduler=cluster.scheduler_address)
     assert (two.runs, two.ran, two.skipped, two.errors) == (8, 8, 0, 4)
     assert one.workers == 1 and two.workers == 2
     r1, r2 = _rows(one.results_csv), _rows(two.results_csv)
