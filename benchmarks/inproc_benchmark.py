@@ -24,6 +24,7 @@ import argparse
 import cProfile
 import importlib.util
 import json
+import math
 import pstats
 import subprocess
 import sys
@@ -90,8 +91,9 @@ def old_codec() -> Codec | None:
     return mod.Codec()  # type: ignore[no-any-return]
 
 
-def per_frame(codec: Codec) -> dict[str, float]:
-    """Best-of-5 µs per encode / decode of the frames of one cycle."""
+def per_frame(codecs: dict[str, Codec], repeat: int = 9) -> dict[str, dict[str, float]]:
+    """Best-of-``repeat`` µs per encode / decode of the frames of one cycle, the codecs
+    measured alternately (a shared machine's load then hits both alike)."""
     frames = {
         "EdgeSensor3": EdgeReading(1.2e-3, EdgeStatus.VALID).to_signals(),
         "SliderFeedback": SliderFeedback(-0.4e-3, SliderStatus.OK).to_signals(),
@@ -99,14 +101,21 @@ def per_frame(codec: Codec) -> dict[str, float]:
             0.7e-3, 0.0, enable=True, mode=ActuatorMode.POSITION
         ).to_signals(),
     }
-    out = {}
-    n = 3000
+    out: dict[str, dict[str, float]] = {label: {} for label in codecs}
+    n = 2000
     for name, sig in frames.items():
-        fid, data = codec.encode(name, sig)
-        enc = min(timeit.repeat(lambda: codec.encode(name, sig), number=n, repeat=5)) / n  # noqa: B023
-        dec = min(timeit.repeat(lambda: codec.decode(fid, data), number=n, repeat=5)) / n  # noqa: B023
-        out[f"{name} encode"] = enc * 1e6
-        out[f"{name} decode"] = dec * 1e6
+        best: dict[tuple[str, str], float] = {}
+        for _ in range(repeat):
+            for label, codec in codecs.items():
+                fid, data = codec.encode(name, sig)
+                for op, fn in (
+                    ("encode", lambda c=codec, s=sig, m=name: c.encode(m, s)),
+                    ("decode", lambda c=codec, f=fid, d=data: c.decode(f, d)),
+                ):
+                    t = timeit.timeit(fn, number=n) / n * 1e6
+                    best[label, op] = min(best.get((label, op), math.inf), t)
+        for (label, op), t in best.items():
+            out[label][f"{name} {op}"] = t
     return out
 
 
@@ -220,9 +229,9 @@ def main(argv: list[str] | None = None) -> int:
 
     before = old_codec()
     now = Codec()
-    print("codec per frame, µs (best of 5)")
-    f_now = per_frame(now)
-    f_before = per_frame(before) if before is not None else {}
+    print("codec per frame, µs (best of 9, measured alternately)")
+    figures = per_frame({"before": before, "now": now} if before is not None else {"now": now})
+    f_now, f_before = figures["now"], figures.get("before", {})
     for key, v in f_now.items():
         b = f_before.get(key)
         print(f"  {key:<26} before {b:6.2f}   now {v:6.2f}" if b else f"  {key:<26} now {v:6.2f}")
