@@ -14,8 +14,9 @@ strictly, in both directions:
   delivers the node's frames straight into the link's decode path
   (:meth:`RigLink._on_frame`), so ``latest()``, ``recv()``, counters and statistics
   behave as on any link;
-* :class:`InprocClock` -- the controller's lockstep clock (``step(advance_us)``,
-  ``steps``, ``sim_time``, as :class:`guidectl.loop.clock.LockstepClock`) advancing the
+* :class:`InprocStepper` -- the lockstep step behind
+  :class:`~guidectl.loop.clock.LockstepClock` (``step(advance_us)``, ``steps``,
+  ``sim_time``, as :class:`guidectl.loop.clock.LockstepStepper`) advancing the
   node directly (:meth:`RigNode.advance_us <firmware_sim.node.RigNode.advance_us>`)
   instead of round-tripping ``SimControl`` / ``SimStatus``.
 
@@ -26,7 +27,7 @@ run's to the last bit (``tests/firmware_sim/test_inproc.py``).
 
 One difference is kept on purpose and stated: the rig's wall-time silences in lockstep
 (``link_drop`` and ``rig_restart`` faults, which a silent rig cannot measure in sim
-time) make :meth:`InprocClock.step` wait its ``timeout`` and raise
+time) make :meth:`InprocStepper.step` wait its ``timeout`` and raise
 :class:`~guidectl.errors.LinkTimeoutError`, as an unacknowledged step does across
 processes; a link drop does not close the link (there is no connection to drop).
 
@@ -45,7 +46,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, Self
@@ -55,13 +56,13 @@ import can
 from firmware_sim.node import RigNode
 from firmware_sim.plant import Plant
 from guidectl.errors import ConfigError, LinkError, LinkTimeoutError
-from guidectl.link.base import RigLink
+from guidectl.link.base import Received, RigLink
 from guidectl.loop.clock import LockstepClock
 from guidectl.protocol.codec import Codec, get_codec
 from guidectl.protocol.messages import NodeState
 from guidectl.rig.profile import RigProfile
 
-__all__ = ["InprocClock", "InprocLink", "InprocRig", "NodeBus", "open_inproc_rig"]
+__all__ = ["InprocLink", "InprocRig", "InprocStepper", "NodeBus", "open_inproc_rig"]
 
 log = logging.getLogger(__name__)
 
@@ -180,40 +181,35 @@ class InprocLink(RigLink):
         return "in-process virtual rig"
 
 
-class InprocClock(LockstepClock):
-    """Lockstep clock advancing an in-process :class:`RigNode` directly.
-
-    Compatible with :class:`guidectl.loop.clock.LockstepClock` (it is one, for code that
-    checks the type): :meth:`step`, :attr:`steps`, :attr:`sim_time_us`,
-    :attr:`sim_time`, :attr:`cycle_us`.
+class InprocStepper:
+    """The lockstep step of an in-process :class:`RigNode`: the
+    :class:`~guidectl.loop.clock.LockstepStepper` contract (``step``, ``steps``,
+    ``sim_time_us``, ``sim_time``, ``link``) without a ``SimControl`` round trip -- the
+    node is advanced directly, its frames arrive on the link synchronously.
 
     Parameters
     ----------
     link : InprocLink
-        The link the node's frames arrive on (kept for ``LockstepClock`` users).
+        The link the node's frames arrive on.
     node : RigNode
         The node to advance.
-    cycle_us : int
-        Default advance per :meth:`step`, µs.
     timeout : float
         Seconds an unacknowledged step waits (the rig silent in wall time, as after a
         ``link_drop`` or ``rig_restart`` in lockstep) before raising.
     """
 
-    def __init__(
-        self, link: RigLink, node: RigNode, cycle_us: int = 1000, timeout: float = 0.5
-    ) -> None:
+    def __init__(self, link: RigLink, node: RigNode, timeout: float = 0.5) -> None:
         self.link = link
         self.node = node
-        self.cycle_us = int(cycle_us)
         self.timeout = float(timeout)
-        self.first_timeout = self.timeout
-        self._counter = 0
         self.sim_time_us = node.sim_us
         self.steps = 0
 
-    def step(self, advance_us: int | None = None) -> int:
-        """Advance the rig ``advance_us`` µs (default :attr:`cycle_us`); return its sim time.
+    def step(self, advance_us: int, on_message: Callable[[Received], None] | None = None) -> int:
+        """Advance the rig ``advance_us`` µs; return its sim time.
+
+        With ``on_message`` the frames the node published are handed to it in order
+        (drained from the link's receive buffer), as the cross-process stepper does.
 
         Raises
         ------
@@ -222,7 +218,6 @@ class InprocClock(LockstepClock):
         LinkError
             The link is shut down.
         """
-        n = self.cycle_us if advance_us is None else int(advance_us)
         if self.link.closed:
             raise LinkError(f"{self.link} is shut down")
         node = self.node
@@ -230,11 +225,19 @@ class InprocClock(LockstepClock):
             time.sleep(self.timeout)
             log.warning("lockstep: no acknowledgement (the in-process rig is silent)")
             raise LinkTimeoutError("in-process rig silent: step not acknowledged")
-        self._counter = (self._counter + 1) % 256
-        node.advance_us(n)
+        node.advance_us(int(advance_us))
+        if on_message is not None:
+            while (r := self.link.recv(timeout=0)) is not None:
+                if r.name != "SimStatus":
+                    on_message(r)
         self.sim_time_us = node.sim_us
         self.steps += 1
         return self.sim_time_us
+
+    @property
+    def sim_time(self) -> float:
+        """The rig's sim time at the last step, s."""
+        return self.sim_time_us * 1e-6
 
 
 @dataclass
@@ -245,8 +248,9 @@ class InprocRig:
     ----------
     link : InprocLink
         The controller's link (hand it to ``GuideLoop`` or ``hil.runner.Runner``).
-    clock : InprocClock
-        The lockstep clock for ``GuideLoop(..., clock=rig.clock)``.
+    clock : LockstepClock
+        The lockstep clock for ``GuideLoop(..., clock=rig.clock)`` (over an
+        :class:`InprocStepper`).
     node : RigNode
         The rig's firmware logic (faults: ``node.inject(...)``; statistics).
     plant : Plant
@@ -256,7 +260,7 @@ class InprocRig:
     """
 
     link: InprocLink
-    clock: InprocClock
+    clock: LockstepClock
     node: RigNode
     plant: Plant
     bus: NodeBus
@@ -335,7 +339,7 @@ def open_inproc_rig(
     codec : Codec, optional
         The protocol (packaged rig.dbc by default), shared by link and node.
     step_timeout : float
-        See :class:`InprocClock`.
+        See :class:`InprocStepper`.
 
     Returns
     -------
@@ -359,5 +363,5 @@ def open_inproc_rig(
     link.attach(node)
     if cycle_us is None:
         cycle_us = round(1e6 / profile.loop_rate)
-    clock = InprocClock(link, node, cycle_us=cycle_us, timeout=step_timeout)
+    clock = LockstepClock(InprocStepper(link, node, timeout=step_timeout), cycle_us=cycle_us)
     return InprocRig(link=link, clock=clock, node=node, plant=plant, bus=bus)

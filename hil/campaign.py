@@ -575,6 +575,13 @@ def _design_profile(profile: RigProfile, base: RigProfile) -> RigProfile:
 _TRUE_ATTR = {"EdgeSensor1": "y0", "EdgeSensor2": "yL", "EdgeSensor3": "y2", "EdgeSensor4": "y2"}
 
 
+def _source_messages(source: Any) -> list[str]:
+    from guidectl.loop.config import SOURCE_HEADS
+    from guidectl.protocol.messages import EDGE_SENSOR_MESSAGES
+
+    return [EDGE_SENSOR_MESSAGES[h - 1] for h in SOURCE_HEADS[source]]
+
+
 class _Truth:
     """``on_cycle`` hook: the true (noise-free) error at the guiding head, per cycle."""
 
@@ -632,7 +639,7 @@ def _run_loop(
     task: RunTask, known: RigProfile, truth: RigProfile, controller: Any
 ) -> dict[str, Any]:
     from firmware_sim.inproc import open_inproc_rig
-    from guidectl.loop.engine import LOG_COLUMNS, SOURCE_MESSAGES, GuideLoop, LoopConfig
+    from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 
     p = task.parameters()
     cfg = LoopConfig(sensor_timeout=known.sensors_timeout)
@@ -644,7 +651,7 @@ def _run_loop(
         disturbances=_disturbances(p.get("disturbance", True)),
     ) as rig:
         rows = _Rows()
-        sampler = _Truth(rig.plant, SOURCE_MESSAGES[cfg.source])
+        sampler = _Truth(rig.plant, _source_messages(cfg.source))
         loop = GuideLoop(rig.link, known, controller, cfg, clock=rig.clock, cycle_log=rows)  # type: ignore[arg-type]
         loop.run(task.duration, on_cycle=sampler)
         col = {n: i for i, n in enumerate(LOG_COLUMNS)}
@@ -679,7 +686,7 @@ def _run_scenario(
     import tempfile
 
     from firmware_sim.inproc import open_inproc_rig
-    from guidectl.loop.engine import SOURCE_MESSAGES, LoopConfig
+    from guidectl.loop.engine import LoopConfig
     from hil.bench import evaluate, load_scenario, scenario_plan
     from hil.runner import Runner
 
@@ -709,7 +716,7 @@ def _run_scenario(
                     return stop.value
                 if msg.command == "run_loop":
                     spec = msg.args[0]
-                    sampler = _Truth(rig.plant, SOURCE_MESSAGES[spec.config.source], spec.on_cycle)
+                    sampler = _Truth(rig.plant, _source_messages(spec.config.source), spec.on_cycle)
                     truth_of.append(sampler)
                     msg = dataclasses.replace(
                         msg, args=(dataclasses.replace(spec, on_cycle=sampler),)

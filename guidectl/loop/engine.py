@@ -456,14 +456,16 @@ class GuideLoop:
             return
         self._shutdown_done = True
         stop = RigCommand(self.policy.command, False, ActuatorMode.OFF)
+        retry: RigCommand | None = stop
         try:
             self.port.write(self._t, stop)
+            retry = None  # sent; close() need not send it again
             self.clock.settle()
         except GuidectlError as exc:
             log.warning("could not let the rig take the stop command: %s", exc)
         finally:
             try:
-                self.port.close(stop)
+                self.port.close(retry)
             finally:
                 if self.cycle_log is not None:
                     self.cycle_log.close()

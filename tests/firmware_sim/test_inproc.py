@@ -13,7 +13,7 @@ from typing import Any
 import can
 import pytest
 
-from firmware_sim.inproc import InprocClock, InprocLink, open_inproc_rig
+from firmware_sim.inproc import InprocLink, InprocStepper, open_inproc_rig
 from guidectl.design import design_for_profile
 from guidectl.errors import LinkError, LinkTimeoutError, ProtocolError
 from guidectl.link import open_link
@@ -213,7 +213,7 @@ def test_closed_rig_refuses() -> None:
         ip.link.send("CtrlHeartbeat", Heartbeat(NodeState.RUNNING))
     with pytest.raises(LinkError):
         ip.clock.step()
-    assert isinstance(ip.clock, LockstepClock) and isinstance(ip.clock, InprocClock)
+    assert isinstance(ip.clock, LockstepClock) and isinstance(ip.clock.stepper, InprocStepper)
     assert isinstance(ip.link, InprocLink)
     with pytest.raises(can.CanOperationError):
         ip.bus.send(can.Message(arbitration_id=0x100, data=b"\0\0\0\0", is_extended_id=False))

@@ -9,13 +9,13 @@ from __future__ import annotations
 import threading
 
 import pytest
+from fakes import FakeRig
 
 from guidectl.design import design_for_profile
 from guidectl.loop.engine import GuideLoop, LoopConfig, Mode
 from guidectl.port import RigPort
 from guidectl.protocol.messages import ActuatorMode, EdgeStatus, NodeState, SliderStatus
 from guidectl.rig import load_profile
-from fakes import FakeRig
 
 pytestmark = pytest.mark.timeout(60)
 
