@@ -53,9 +53,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--url", help="pyserial URL for --link serial (/dev/ttyUSB0, socket://...)")
     p.add_argument(
         "--virtual-link",
-        choices=["socketcand", "slcan", "serial"],
-        default="socketcand",
-        help="link to the virtual rig (default socketcand)",
+        choices=["inproc", "socketcand", "slcan", "serial"],
+        help="link to the virtual rig: inproc (in this process, lockstep only; the default "
+        "with --lockstep) or a firmware-sim subprocess on socketcand (the default in real "
+        "time), slcan or serial",
     )
     p.add_argument(
         "--lockstep",
@@ -121,17 +122,25 @@ def _real_link_factory(args: argparse.Namespace) -> Callable[[], RigLink]:
 @contextlib.contextmanager
 def _rig_links(
     args: argparse.Namespace, profile: RigProfile
-) -> Iterator[tuple[Callable[[], RigLink], dict[str, Any]]]:
+) -> Iterator[tuple[Callable[[], RigLink], dict[str, Any], Clock | None]]:
+    """The rig: a factory of links to it, what it says of itself, and its own clock
+    (the in-process rig's lockstep; ``None``: the loop makes one)."""
     if args.link is not None:
-        yield _real_link_factory(args), {"rig": "real", "link": args.link}
+        yield _real_link_factory(args), {"rig": "real", "link": args.link}, None
         return
-    extra = [] if args.seed is None else ["--seed", str(args.seed)]
+    seed = 0 if args.seed is None else args.seed
+    if args.virtual_link == "inproc":
+        from firmware_sim.inproc import open_inproc_rig  # the CLI starts the virtual rig
+
+        with open_inproc_rig(profile, seed=seed, fidelity=args.fidelity) as ip:
+            yield (lambda: ip.link), {"rig": "virtual", **ip.info}, ip.clock
+        return
     rig = VirtualRig(
         args.virtual_link,
         rig=args.rig,
         clock="lockstep" if args.lockstep else "realtime",
         fidelity=args.fidelity,
-        extra_args=extra,
+        extra_args=["--seed", str(seed)],
     )
     with rig:
         cfg = rig.link_config()
@@ -140,7 +149,7 @@ def _rig_links(
         def factory() -> RigLink:
             return open_link(kind, **cfg)
 
-        yield factory, {"rig": "virtual", "link": args.virtual_link, **rig.info}
+        yield factory, {"rig": "virtual", "link": args.virtual_link, **rig.info}, None
 
 
 def _loop_config(args: argparse.Namespace, profile: RigProfile, rate: float) -> LoopConfig:
@@ -202,6 +211,10 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
     rate = args.rate if args.rate is not None else profile.loop_rate
     if not (math.isfinite(rate) and 0 < rate <= MAX_LOOP_RATE):
         raise ConfigError(f"--rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate!r})")
+    if args.virtual_link is None:
+        args.virtual_link = "inproc" if args.lockstep else "socketcand"
+    if args.virtual_link == "inproc" and not args.lockstep:
+        raise ConfigError("--virtual-link inproc runs in lockstep only: add --lockstep")
     if args.trigger == "sensor" and args.lockstep:
         raise ConfigError(
             "--trigger sensor runs on the sensor's frames in real time, not --lockstep"
@@ -219,7 +232,7 @@ def run_command(args: argparse.Namespace) -> int:
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     out = Path(args.log_dir) / f"run-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
-    with _rig_links(args, profile) as (factory, rig_info):
+    with _rig_links(args, profile) as (factory, rig_info, rig_clock):
         link = factory()
         header = _header(profile, rig_info, controller, design, config)
         cycle_log = CycleLog(out / "cycles.csv", LOG_COLUMNS, header)
@@ -229,7 +242,7 @@ def run_command(args: argparse.Namespace) -> int:
             profile,
             controller,
             config,
-            clock=_clock(args, link, config),
+            clock=rig_clock or _clock(args, link, config),
             cycle_log=cycle_log,
             frame_log=frame_log,
             link_factory=None if args.lockstep else factory,

@@ -30,6 +30,7 @@ __all__ = [
     "LockstepStepper",
     "RealtimeClock",
     "SampleTriggeredClock",
+    "Stepper",
 ]
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,24 @@ class Clock(Protocol):
 
     def summary(self) -> dict[str, Any]:
         """The ``loop`` object of the run summary."""
+        ...
+
+
+class Stepper(Protocol):
+    """One lockstep step of a virtual rig: :class:`LockstepStepper` over a link, or an
+    in-process rig's own (``firmware_sim.inproc.InprocStepper``)."""
+
+    link: RigLink
+    steps: int
+    sim_time_us: int
+
+    def step(self, advance_us: int, on_message: Callable[[Received], None] | None = None) -> int:
+        """Advance ``advance_us`` µs and wait until the rig has; its sim time, µs."""
+        ...
+
+    @property
+    def sim_time(self) -> float:
+        """Sim time at the last step, s."""
         ...
 
 
@@ -139,8 +158,8 @@ class LockstepClock:
 
     Parameters
     ----------
-    stepper : LockstepStepper or RigLink
-        The stepper (a link is wrapped in one).
+    stepper : Stepper or RigLink
+        The stepper (a link is wrapped in a :class:`LockstepStepper`).
     cycle_us : int
         Advance per cycle, µs.
     timeout, first_timeout : float
@@ -149,14 +168,14 @@ class LockstepClock:
 
     def __init__(
         self,
-        stepper: LockstepStepper | RigLink,
+        stepper: Stepper | RigLink,
         cycle_us: int = RIG_CYCLE_US,
         timeout: float = 0.5,
         first_timeout: float = 3.0,
     ) -> None:
         if isinstance(stepper, RigLink):
             stepper = LockstepStepper(stepper, timeout, first_timeout)
-        self.stepper = stepper
+        self.stepper: Stepper = stepper
         self.cycle_us = int(cycle_us)
         self.rate_hz = 1e6 / self.cycle_us
         self.compute = LatencyHistogram()
