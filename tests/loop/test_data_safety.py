@@ -41,6 +41,8 @@ def test_kill_9_leaves_readable_logs_and_no_orphan_rig(tmp_path: Path) -> None:
             "guidectl.cli.main",
             "run",
             "--lockstep",
+            "--virtual-link",  # a rig in another process: it must not outlive a kill -9
+            "socketcand",
             "--duration",
             "600",
             "--log-dir",
