@@ -63,12 +63,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 from guidectl.protocol.messages import FaultCode
 
 __all__ = [
     "COMMANDS",
+    "Command",
     "Msg",
     "acquire",
     "clear_faults",
@@ -87,24 +89,29 @@ __all__ = [
     "wait",
 ]
 
-COMMANDS: tuple[str, ...] = (
-    "hold",
-    "release",
-    "send",
-    "wait",
-    "acquire",
-    "read",
-    "state",
-    "run_loop",
-    "inject_fault",
-    "clear_faults",
-    "open_run",
-    "save",
-    "close_run",
-    "progress",
-    "log",
-)
-"""Every command the runner understands."""
+
+class Command(StrEnum):
+    """Every command the runner understands (the module table)."""
+
+    HOLD = "hold"
+    RELEASE = "release"
+    SEND = "send"
+    WAIT = "wait"
+    ACQUIRE = "acquire"
+    READ = "read"
+    STATE = "state"
+    RUN_LOOP = "run_loop"
+    INJECT_FAULT = "inject_fault"
+    CLEAR_FAULTS = "clear_faults"
+    OPEN_RUN = "open_run"
+    SAVE = "save"
+    CLOSE_RUN = "close_run"
+    PROGRESS = "progress"
+    LOG = "log"
+
+
+COMMANDS: tuple[str, ...] = tuple(str(c) for c in Command)
+"""Every command the runner understands, by name."""
 
 
 @dataclass(frozen=True)
@@ -113,17 +120,20 @@ class Msg:
 
     Parameters
     ----------
-    command : str
-        One of :data:`COMMANDS`.
+    command : Command
+        What to do (a plain name is converted; an unknown one raises ``ValueError``).
     args : tuple
         Positional arguments of the command.
     kwargs : mapping
         Keyword arguments of the command.
     """
 
-    command: str
+    command: Command
     args: tuple[Any, ...] = ()
     kwargs: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "command", Command(self.command))
 
     def __repr__(self) -> str:
         parts = [repr(a) for a in self.args] + [f"{k}={v!r}" for k, v in self.kwargs.items()]
@@ -132,76 +142,78 @@ class Msg:
 
 def hold(name: str, message: Any, period_s: float | None = None) -> Msg:
     """Keep ``message`` (a typed rig message) in force, re-sent every ``period_s``."""
-    return Msg("hold", (name, message), {"period_s": period_s})
+    return Msg(Command.HOLD, (name, message), {"period_s": period_s})
 
 
 def release(name: str) -> Msg:
     """Stop re-sending the held ``name``."""
-    return Msg("release", (name,))
+    return Msg(Command.RELEASE, (name,))
 
 
 def send(name: str, message: Any) -> Msg:
     """Send ``message`` once."""
-    return Msg("send", (name, message))
+    return Msg(Command.SEND, (name, message))
 
 
 def wait(duration_s: float) -> Msg:
     """Let ``duration_s`` of rig time pass; the result is a :class:`~hil.runner.RigState`."""
-    return Msg("wait", (float(duration_s),))
+    return Msg(Command.WAIT, (float(duration_s),))
 
 
 def acquire(duration_s: float) -> Msg:
     """Record ``duration_s`` of 1 ms rig samples; the result is a :class:`~hil.runner.Block`."""
-    return Msg("acquire", (float(duration_s),))
+    return Msg(Command.ACQUIRE, (float(duration_s),))
 
 
 def read(name: str) -> Msg:
     """The typed view of the latest ``name`` frame (or ``None``)."""
-    return Msg("read", (name,))
+    return Msg(Command.READ, (name,))
 
 
 def state() -> Msg:
     """A :class:`~hil.runner.RigState` snapshot."""
-    return Msg("state")
+    return Msg(Command.STATE)
 
 
 def run_loop(spec: Any) -> Msg:
     """Run the guide loop as ``spec`` (:class:`~hil.runner.LoopRun`) says."""
-    return Msg("run_loop", (spec,))
+    return Msg(Command.RUN_LOOP, (spec,))
 
 
 def inject_fault(fault: FaultCode | str, channel: int = 0, duration_ms: int = 0) -> Msg:
     """Ask the virtual rig for a fault (``SimControl inject_fault``)."""
     return Msg(
-        "inject_fault", (FaultCode(fault),), {"channel": channel, "duration_ms": duration_ms}
+        Command.INJECT_FAULT, (FaultCode(fault),), {"channel": channel, "duration_ms": duration_ms}
     )
 
 
 def clear_faults() -> Msg:
     """End every injected fault."""
-    return Msg("clear_faults")
+    return Msg(Command.CLEAR_FAULTS)
 
 
 def open_run(header: Mapping[str, Any]) -> Msg:
     """Start a run: ``header`` describes it (written once to the results)."""
-    return Msg("open_run", (dict(header),))
+    return Msg(Command.OPEN_RUN, (dict(header),))
 
 
 def save(record: Mapping[str, Any]) -> Msg:
     """Save one finished record (a sweep point, a bench-scenario check)."""
-    return Msg("save", (dict(record),))
+    return Msg(Command.SAVE, (dict(record),))
 
 
 def close_run(status: str = "complete") -> Msg:
     """End the run with ``status``."""
-    return Msg("close_run", (status,))
+    return Msg(Command.CLOSE_RUN, (status,))
 
 
 def progress(done: float, total: float, label: str = "", span_s: float = 0.0) -> Msg:
     """Report progress: ``done`` of ``total`` finished; the current unit takes ``span_s``."""
-    return Msg("progress", (float(done), float(total)), {"label": label, "span_s": float(span_s)})
+    return Msg(
+        Command.PROGRESS, (float(done), float(total)), {"label": label, "span_s": float(span_s)}
+    )
 
 
 def log(text: str, level: str = "info") -> Msg:
     """Log ``text`` at ``level`` (``debug``, ``info``, ``warning``)."""
-    return Msg("log", (text,), {"level": level})
+    return Msg(Command.LOG, (text,), {"level": level})

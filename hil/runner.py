@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 from guidectl.design.controller import Controller
 from guidectl.errors import ExperimentError, GuidectlError, LinkError, LinkTimeoutError
 from guidectl.link.base import Received, RigLink
-from guidectl.loop.clock import LockstepClock, LockstepStepper
+from guidectl.loop.clock import ClockKind, LockstepClock, LockstepStepper
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.timing import RealtimeClock
 from guidectl.protocol.messages import (
@@ -55,7 +55,7 @@ from guidectl.protocol.messages import (
     from_signals,
 )
 from guidectl.rig.profile import RigProfile
-from hil.messages import COMMANDS, Msg
+from hil.messages import Command, Msg
 
 __all__ = [
     "CHANNELS",
@@ -376,15 +376,17 @@ class Runner:
         link: RigLink,
         profile: RigProfile,
         *,
-        clock: str = "lockstep",
+        clock: ClockKind | str = ClockKind.LOCKSTEP,
         max_step_s: float = 0.08,
         subscribers: Sequence[Subscriber] = (),
         progress: ProgressCallback | None = None,
         timeout_s: float = 5.0,
         link_factory: Callable[[], RigLink] | None = None,
     ) -> None:
-        if clock not in ("lockstep", "realtime"):
-            raise ExperimentError(f"clock must be lockstep or realtime (got {clock!r})")
+        try:
+            clock = ClockKind(clock)
+        except ValueError:
+            raise ExperimentError(f"clock must be lockstep or realtime (got {clock!r})") from None
         if not (0.001 <= max_step_s <= 0.099):
             raise ExperimentError(f"max_step_s must lie in [0.001, 0.099] s (got {max_step_s!r})")
         self.link = link
@@ -395,7 +397,7 @@ class Runner:
         self.subscribers = list(subscribers)
         self.progress_cb = progress
         self.timeout_s = float(timeout_s)
-        self.lockstep = clock == "lockstep"
+        self.lockstep = clock == ClockKind.LOCKSTEP
         self._sim_us = 0
         self._stepper = LockstepStepper(link, timeout=timeout_s)
         self._sampler = _Sampler()
@@ -501,10 +503,28 @@ class Runner:
         """Execute one message (see :mod:`hil.messages`) and return its result."""
         if not isinstance(msg, Msg):
             raise ExperimentError(f"a plan must yield Msg objects (got {msg!r})")
-        if msg.command not in COMMANDS:
-            raise ExperimentError(f"unknown plan command {msg.command!r}")
-        handler = getattr(self, f"_do_{msg.command}")
-        return handler(*msg.args, **msg.kwargs)
+        return self._handlers[msg.command](*msg.args, **msg.kwargs)
+
+    @property
+    def _handlers(self) -> dict[Command, Callable[..., Any]]:
+        """The handler of each plan command (every :class:`~hil.messages.Command`)."""
+        return {
+            Command.HOLD: self._do_hold,
+            Command.RELEASE: self._do_release,
+            Command.SEND: self._do_send,
+            Command.WAIT: self._do_wait,
+            Command.ACQUIRE: self._do_acquire,
+            Command.READ: self._do_read,
+            Command.STATE: self._do_state,
+            Command.RUN_LOOP: self._do_run_loop,
+            Command.INJECT_FAULT: self._do_inject_fault,
+            Command.CLEAR_FAULTS: self._do_clear_faults,
+            Command.OPEN_RUN: self._do_open_run,
+            Command.SAVE: self._do_save,
+            Command.CLOSE_RUN: self._do_close_run,
+            Command.PROGRESS: self._do_progress,
+            Command.LOG: self._do_log,
+        }
 
     def _do_hold(self, name: str, message: Any, period_s: float | None = None) -> None:
         self._check_message(name)

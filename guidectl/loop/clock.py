@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from enum import StrEnum
 from typing import Any, Protocol, runtime_checkable
 
 from guidectl.errors import LinkTimeoutError
@@ -26,6 +27,7 @@ from guidectl.protocol.messages import SimControl
 __all__ = [
     "RIG_CYCLE_US",
     "Clock",
+    "ClockKind",
     "LockstepClock",
     "LockstepStepper",
     "RealtimeClock",
@@ -34,6 +36,14 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+
+class ClockKind(StrEnum):
+    """Which clock drives the loop (and the hil runner)."""
+
+    REALTIME = "realtime"
+    LOCKSTEP = "lockstep"
+
 
 RIG_CYCLE_US = 1000
 """The rig's cycle, µs: the period of its 1 ms messages in rig.dbc (checked by a test)."""

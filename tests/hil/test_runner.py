@@ -168,8 +168,12 @@ def test_handler_errors_are_thrown_into_the_plan(rig: Any) -> None:
 
     with pytest.raises(ExperimentError, match="Msg objects"):
         _runner(rig).run(bad())
-    with pytest.raises(ExperimentError, match="unknown plan command"):
-        _runner(rig).run([m.Msg("dance")])
+    with pytest.raises(ValueError, match="dance"):  # refused where the plan builds it
+        m.Msg("dance")
+
+
+def test_every_plan_command_has_a_handler(rig: Any) -> None:
+    assert set(_runner(rig)._handlers) == set(m.Command)
 
 
 def test_faults_and_missing_channels(rig: Any) -> None:
