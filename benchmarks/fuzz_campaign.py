@@ -23,7 +23,7 @@ import traceback
 from collections import Counter
 from pathlib import Path
 
-from firmware_sim.fuzzing import FuzzTargets, biased_raws, structured_frame
+from firmware_sim.fuzzing import FuzzTargets, biased_raws, fuzz_id, fuzz_id_bytes, structured_frame
 from guidectl.protocol.codec import get_codec
 from guidectl.protocol.framing import encode_frame
 
@@ -33,7 +33,7 @@ def _valid_frames(rng: random.Random) -> list[bytes]:
     out = []
     for info in codec.messages:
         payload = bytes(rng.getrandbits(8) for _ in range(info.length))
-        out.append(info.frame_id.to_bytes(2, "little") + payload)
+        out.append(fuzz_id_bytes(info.frame_id) + payload)
     return out
 
 
@@ -55,12 +55,12 @@ def _mutate(rng: random.Random, data: bytes) -> bytes:
 def _input(rng: random.Random, target: str, valid: list[bytes]) -> bytes:
     if target in ("dbc_decode", "rig_node_frame", "link_frame"):
         if rng.random() < 0.5:
-            frame_id = int.from_bytes(rng.choice(valid)[:2], "little")
+            frame_id = fuzz_id(rng.choice(valid))[0]
             return structured_frame(frame_id, biased_raws(frame_id, rng))
         return _mutate(rng, rng.choice(valid))
     if target == "serial_framing":
         f = rng.choice(valid)
-        frame = encode_frame(rng.randrange(256), int.from_bytes(f[:2], "little"), f[2:10])[:-1]
+        frame = encode_frame(rng.randrange(256), fuzz_id(f)[0], f[2:10])[:-1]
         return _mutate(rng, frame)
     if target == "slcan_line":
         c = rng.choice("tTrRxOCSsVvNFZQ\x07")

@@ -20,11 +20,28 @@ from firmware_sim.plant import Plant
 from firmware_sim.transports import SlcanAdapterBus, SocketcandServerBus
 from guidectl.errors import ProtocolError
 from guidectl.link.can_link import VirtualLink
-from guidectl.protocol.codec import get_codec
+from guidectl.protocol.codec import ID_PREFIX, get_codec
 from guidectl.protocol.framing import FrameDecoder
 from guidectl.rig import load_profile
 
 __all__ = ["FuzzTargets", "biased_raws", "structured_frame"]
+
+
+def fuzz_id(data: bytes) -> tuple[int, bool]:
+    """``(can_id, is_extended_id)`` from a fuzz input's first two bytes (LE): bits 0–10
+    the number, bit 11 clear = the project's extended ID ``ID_PREFIX | n``, set = the
+    standard 11-bit ID ``n`` (CANopen's range, which the codec must refuse)."""
+    raw = int.from_bytes(data[:2], "little")
+    if raw & 0x800:
+        return raw & 0x7FF, False
+    return ID_PREFIX | (raw & 0x7FF), True
+
+
+def fuzz_id_bytes(frame_id: int) -> bytes:
+    """The two leading bytes :func:`fuzz_id` maps back to rig.dbc's ``frame_id``."""
+    if frame_id & ~0x7FF != ID_PREFIX:
+        raise ValueError(f"0x{frame_id:X} is not in the project's ID plan")
+    return (frame_id & 0x7FF).to_bytes(2, "little")
 
 
 def biased_raws(frame_id: int, rng: random.Random) -> list[int]:
@@ -92,7 +109,7 @@ def structured_frame(frame_id: int, raws: Sequence[int]) -> bytes:
             v -= 1 << sig.length
         values[sig.name] = v
     payload = msg.encode(values, scaling=False, strict=False)
-    return frame_id.to_bytes(2, "little") + bytes(payload)
+    return fuzz_id_bytes(frame_id) + bytes(payload)
 
 
 class _RecordingClient:
@@ -145,12 +162,12 @@ class FuzzTargets:
 
     # -- targets --------------------------------------------------------------------------
     def dbc_decode(self, data: bytes) -> str:
-        """First two bytes: 11-bit ID; the rest (up to 8): payload."""
+        """First two bytes: the ID (:func:`fuzz_id`); the rest (up to 8): payload."""
         if len(data) < 2:
             return "short_input"
-        can_id = int.from_bytes(data[:2], "little") & 0x7FF
+        can_id, ext = fuzz_id(data)
         try:
-            self.codec.decode(can_id, data[2:10])
+            self.codec.decode(can_id, data[2:10], is_extended_id=ext)
         except ProtocolError as exc:
             return exc.reason
         return "accepted"
@@ -192,9 +209,9 @@ class FuzzTargets:
     def rig_node_frame(self, data: bytes) -> str:
         if len(data) < 2:
             return "short_input"
-        can_id = int.from_bytes(data[:2], "little") & 0x7FF
+        can_id, ext = fuzz_id(data)
         before = Counter(self.node.stats.rejected)
-        self.node.handle(can.Message(arbitration_id=can_id, data=data[2:10], is_extended_id=False))
+        self.node.handle(can.Message(arbitration_id=can_id, data=data[2:10], is_extended_id=ext))
         # undo what an accepted SimControl may have switched on, to keep fuzzing decoders
         self.node.clock = "realtime"
         self.node.clear_faults()
@@ -206,8 +223,8 @@ class FuzzTargets:
     def link_frame(self, data: bytes) -> str:
         if len(data) < 2:
             return "short_input"
-        can_id = int.from_bytes(data[:2], "little") & 0x7FF
+        can_id, ext = fuzz_id(data)
         before = Counter(self.link.stats.rx_rejected)
-        self.link._on_frame(can_id, data[2:10], 0.0)
+        self.link._on_frame(can_id, data[2:10], 0.0, is_extended_id=ext)
         grew = Counter(self.link.stats.rx_rejected) - before
         return next(iter(grew)) if grew else "accepted"

@@ -321,7 +321,10 @@ class RigNode:
             log.warning("could not encode %s: %s", name, exc)
             return
         msg = can.Message(
-            arbitration_id=frame_id, data=data, is_extended_id=False, timestamp=time.time()
+            arbitration_id=frame_id,
+            data=data,
+            is_extended_id=self.codec.is_extended_id(frame_id),
+            timestamp=time.time(),
         )
         # corrupt the rig's data, never the lockstep acknowledgement (the sim's own
         # control channel: a lost ack would only stall the clock, not test the controller)
@@ -357,7 +360,7 @@ class RigNode:
         else:
             data = bytearray(self._rng.getrandbits(8) for _ in data)
         return can.Message(
-            arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=False
+            arbitration_id=msg.arbitration_id, data=bytes(data), is_extended_id=msg.is_extended_id
         )
 
     def _sim_status(self) -> dict[str, Any]:

@@ -703,7 +703,7 @@ class SerialFramedBus(_PtyBus):
                 can.Message(
                     timestamp=time.time(),
                     arbitration_id=frame.can_id,
-                    is_extended_id=False,
+                    is_extended_id=frame.is_extended_id,
                     data=frame.data,
                 )
             )
@@ -713,7 +713,7 @@ class SerialFramedBus(_PtyBus):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send one frame to the host."""
-        data = encode_frame(self._seq, msg.arbitration_id, bytes(msg.data))
+        data = encode_frame(self._seq, msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
         self._seq = (self._seq + 1) % 256
         if self._pty.write(data):
             self.sent += 1
@@ -721,7 +721,9 @@ class SerialFramedBus(_PtyBus):
     def send_corrupted(self, msg: can.Message, rng: random.Random) -> None:
         """Send one frame damaged on the wire, as line noise would: a flipped bit (the
         CRC or the COBS structure catches it), a dropped byte, or a cut-off frame."""
-        wire = bytearray(encode_frame(self._seq, msg.arbitration_id, bytes(msg.data)))
+        wire = bytearray(
+            encode_frame(self._seq, msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+        )
         self._seq = (self._seq + 1) % 256
         body = len(wire) - 1  # keep the closing delimiter: the next frame stays intact
         kind = rng.choice(("flip", "drop", "cut"))

@@ -250,7 +250,11 @@ class CanLink(RigLink):
         return f"{self.kind}:{self._bus.channel_info}"
 
     def _send_internal(self, arbitration_id: int, data: bytes) -> None:
-        msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False)
+        msg = can.Message(
+            arbitration_id=arbitration_id,
+            data=data,
+            is_extended_id=self.codec.is_extended_id(arbitration_id),
+        )
         self._bus.send(msg, timeout=self._tx_timeout)
 
     def _shutdown_internal(self) -> None:

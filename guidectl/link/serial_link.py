@@ -7,10 +7,10 @@ a pseudo-terminal such as ``/dev/pts/3``) and pyserial's URLs (``socket://127.0.
 into a :class:`~guidectl.protocol.framing.FrameDecoder` and hands each frame to
 :meth:`RigLink._on_frame`.
 
-Bandwidth: a frame with a d-byte payload takes d + 8 bytes on the wire (d + 6 framed,
+Bandwidth: a frame with a d-byte payload takes d + 10 bytes on the wire (d + 8 framed,
 one COBS overhead byte, one delimiter). The 1 ms messages (4 × EdgeSensor, SliderFeedback,
-ActuatorCommand) need 74 kB/s (:func:`guidectl.protocol.budget.link_budget`) — about
-740 kBd with 8N1 — so a real UART must run at 1 MBd or more (the default here); USB CDC
+ActuatorCommand) need 86 kB/s (:func:`guidectl.protocol.budget.link_budget`) — about
+860 kBd with 8N1 — so a real UART must run at 1 MBd or more (the default here); USB CDC
 ports ignore the baud rate.
 """
 
@@ -141,7 +141,9 @@ class SerialLink(RigLink):
             t_rx = time.monotonic()
             for frame in self._decoder.feed(chunk):
                 self._rx_seq.check(frame.seq)
-                self._on_frame(frame.can_id, frame.data, t_rx)
+                self._on_frame(
+                    frame.can_id, frame.data, t_rx, is_extended_id=frame.is_extended_id
+                )
 
     def _extra_stats(self) -> dict[str, Any]:
         return {
@@ -152,7 +154,9 @@ class SerialLink(RigLink):
 
     # -- transmit ------------------------------------------------------------------
     def _send_internal(self, arbitration_id: int, data: bytes) -> None:
-        frame = encode_frame(self._tx_seq, arbitration_id, data)
+        frame = encode_frame(
+            self._tx_seq, arbitration_id, data, self.codec.is_extended_id(arbitration_id)
+        )
         self._tx_seq = (self._tx_seq + 1) % 256
         if self._resync:
             frame = DELIMITER + frame

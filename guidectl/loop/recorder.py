@@ -22,6 +22,8 @@ from typing import Any
 
 import can
 
+from guidectl.protocol.codec import get_codec
+
 __all__ = ["CycleLog", "FrameRecorder", "read_cycle_log"]
 
 log = logging.getLogger(__name__)
@@ -150,7 +152,7 @@ class FrameRecorder:
             timestamp=timestamp,
             arbitration_id=arbitration_id,
             data=data,
-            is_extended_id=False,
+            is_extended_id=get_codec().is_extended_id(arbitration_id),
             is_rx=is_rx,
             channel=1,
         )

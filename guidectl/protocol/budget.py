@@ -3,7 +3,8 @@
 CAN frames are counted at their worst case: an 11-bit data frame with *n* payload bytes has
 ``47 + 8n`` bits (start of frame to the end of the interframe space) plus up to one stuff
 bit per four of the ``34 + 8n`` bits from the start of frame to the end of the CRC (95 bits
-for 4 bytes, 105 for 5, 115 for 6). A serial frame takes ``n + 8`` bytes on the wire (the
+for 4 bytes, 105 for 5, 115 for 6); a 29-bit frame (every message of rig.dbc) has 20
+more bits, all stuffable (120, 130, 140). A serial frame takes ``n + 10`` bytes on the wire (the
 framing of :mod:`guidectl.protocol.framing` plus one COBS overhead byte and the
 delimiter); a UART with 8N1 spends 10 bit times per byte.
 
@@ -88,10 +89,10 @@ def link_budget(codec: Codec | None = None) -> LinkBudget:
     fast = [m for m in cyclic if m.cycle_time_s == fast_cycle]
 
     def can_rate(ms: list) -> float:
-        return sum(can_frame_bits(m.length) / m.cycle_time_s for m in ms)
+        return sum(can_frame_bits(m.length, m.is_extended_id) / m.cycle_time_s for m in ms)
 
     def serial_rate(ms: list) -> float:
-        return sum((m.length + 8) / m.cycle_time_s for m in ms)
+        return sum((m.length + 10) / m.cycle_time_s for m in ms)
 
     return LinkBudget(
         fast_messages=tuple(m.name for m in fast),

@@ -54,6 +54,17 @@ COUNTER_SIGNAL = "Counter"
 """Name of the rolling-counter signal; every message in rig.dbc has one."""
 
 MAX_STANDARD_ID = 0x7FF
+MAX_EXTENDED_ID = 0x1FFFFFFF
+
+ID_BASE = 0x0FF
+"""Base (top 11 bits) of every project identifier: the 29-bit ID is ``ID_BASE << 18 | n``.
+
+A standard CANopen frame with an 11-bit ID ``<= 0x0FF`` (NMT, SYNC, every EMCY) wins
+arbitration against all of the project's frames; the project's frames win against TIME,
+PDOs, SDOs, heartbeats and LSS. See docs/protocol.md, "ID plan"."""
+ID_PREFIX = ID_BASE << 18
+"""``0x03FC0000``: the project's 29-bit identifiers are ``ID_PREFIX | n``, ``n < 0x800``
+(the message's number in the old 11-bit plan, which keeps the order of priority)."""
 
 
 def default_dbc_path() -> str:
@@ -85,6 +96,8 @@ class MessageInfo:
 
     name: str
     frame_id: int
+    is_extended_id: bool
+    """``True`` for a 29-bit identifier (every message of rig.dbc, see :data:`ID_PREFIX`)."""
     length: int
     cycle_time_s: float | None
     """``GenMsgCycleTime`` in seconds, ``None`` for a pure event message."""
@@ -126,6 +139,7 @@ def _message_info(msg: Message) -> MessageInfo:
     return MessageInfo(
         name=msg.name,
         frame_id=msg.frame_id,
+        is_extended_id=bool(msg.is_extended_frame),
         length=msg.length,
         cycle_time_s=msg.cycle_time / 1000.0 if msg.cycle_time else None,
         send_type=msg.send_type,
@@ -183,8 +197,13 @@ class Codec:
         self._by_name: dict[str, _Entry] = {}
         self._by_id: dict[int, _Entry] = {}
         for msg in self._db.messages:
-            if msg.is_extended_frame or msg.frame_id > MAX_STANDARD_ID:
-                raise ConfigError(f"{path}: message {msg.name} does not have a standard 11-bit ID")
+            limit = MAX_EXTENDED_ID if msg.is_extended_frame else MAX_STANDARD_ID
+            if not 0 <= msg.frame_id <= limit:
+                raise ConfigError(
+                    f"{path}: message {msg.name}: frame ID 0x{msg.frame_id:X} too big"
+                )
+            if msg.frame_id in self._by_id:
+                raise ConfigError(f"{path}: frame ID 0x{msg.frame_id:X} used twice")
             entry = _Entry(msg)
             self._by_name[msg.name] = entry
             self._by_id[msg.frame_id] = entry
@@ -220,6 +239,17 @@ class Codec:
 
     def name_of(self, frame_id: int) -> str:
         return self.info(frame_id).name
+
+    def is_extended_id(self, frame_id: int) -> bool:
+        """Whether frames with ID ``frame_id`` go on the bus with a 29-bit identifier.
+
+        A message of rig.dbc: as the DBC says. Any other ID (never sent by the project's
+        links): extended if it does not fit 11 bits.
+        """
+        entry = self._by_id.get(frame_id)
+        if entry is None:
+            return frame_id > MAX_STANDARD_ID
+        return entry.info.is_extended_id
 
     # -- encode --------------------------------------------------------------------
     def encode(self, name: str, signals: Mapping[str, Any]) -> tuple[int, bytes]:
@@ -270,20 +300,29 @@ class Codec:
 
     # -- decode --------------------------------------------------------------------
     def decode(
-        self, arbitration_id: int, data: bytes | bytearray, *, is_extended_id: bool = False
+        self,
+        arbitration_id: int,
+        data: bytes | bytearray,
+        *,
+        is_extended_id: bool | None = None,
     ) -> tuple[str, dict[str, SignalValue]]:
         """Decode one frame; returns ``(name, signals)`` in DBC units.
 
-        Raises :class:`ProtocolError` with reason ``unknown_id`` (not in rig.dbc, or an
-        extended ID), ``bad_dlc`` (payload length differs from the DBC's), ``undecodable``
+        ``is_extended_id`` is the frame's IDE flag as received; ``None`` (a transport
+        without one) skips that check. Raises :class:`ProtocolError` with reason
+        ``unknown_id`` (not in rig.dbc, or the right number with the wrong ID format, e.g.
+        a standard 11-bit CANopen frame), ``bad_dlc`` (payload length differs from the
+        DBC's), ``undecodable``
         (cantools cannot decode it, e.g. an undefined multiplexer value), ``bad_enum``
         (raw value not in the signal's value table) or ``out_of_range`` (outside the
         DBC's [min, max]).
         """
-        entry = None if is_extended_id else self._by_id.get(arbitration_id)
-        if entry is None:
-            kind = "extended" if is_extended_id else "standard"
-            raise ProtocolError(f"unknown {kind} frame ID 0x{arbitration_id:X}", "unknown_id")
+        entry = self._by_id.get(arbitration_id)
+        if entry is None or (
+            is_extended_id is not None and is_extended_id != entry.info.is_extended_id
+        ):
+            kind = {True: "extended ", False: "standard ", None: ""}[is_extended_id]
+            raise ProtocolError(f"unknown {kind}frame ID 0x{arbitration_id:X}", "unknown_id")
         info = entry.info
         if len(data) != info.length:
             raise ProtocolError(

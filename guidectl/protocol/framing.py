@@ -2,7 +2,10 @@
 
 A frame, before stuffing (all integers little-endian)::
 
-    seq (u8) | can_id (u16) | dlc (u8) | payload (dlc bytes) | crc16 (u16)
+    seq (u8) | can_id (u32) | dlc (u8) | payload (dlc bytes) | crc16 (u16)
+
+``can_id`` carries the identifier in bits 0–28 and, in bit 31, the IDE flag (1 = an
+extended 29-bit identifier: SocketCAN's ``CAN_EFF_FLAG``); bits 29–30 are 0.
 
 ``crc16`` is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final
 XOR; ``crc16(b"123456789") == 0x29B1``) over every byte before it. The frame is then
@@ -32,26 +35,30 @@ from crccheck.crc import Crc16CcittFalse
 from guidectl.errors import ProtocolError
 
 DELIMITER = b"\x00"
-HEADER = struct.Struct("<BHB")
-"""seq, can_id, dlc."""
+HEADER = struct.Struct("<BIB")
+"""seq, can_id (with :data:`EFF_FLAG`), dlc."""
 CRC = struct.Struct("<H")
 MAX_DLC = 8
 """Classic CAN: at most 8 payload bytes."""
 MIN_FRAME = HEADER.size + CRC.size
-"""Bytes of an unstuffed frame with an empty payload (6)."""
+"""Bytes of an unstuffed frame with an empty payload (8)."""
 MAX_FRAME = MIN_FRAME + MAX_DLC
-"""Bytes of an unstuffed frame with 8 payload bytes (14)."""
+"""Bytes of an unstuffed frame with 8 payload bytes (16)."""
 MAX_ENCODED = cobs.max_encoded_length(MAX_FRAME)
-"""Longest COBS block a valid frame can give (15), delimiter not counted."""
-MAX_CAN_ID = 0x7FF
+"""Longest COBS block a valid frame can give (17), delimiter not counted."""
+MAX_STANDARD_ID = 0x7FF
+MAX_EXTENDED_ID = 0x1FFFFFFF
+EFF_FLAG = 0x80000000
+"""Bit 31 of the ``can_id`` field: the identifier is extended (29-bit)."""
 
-REJECT_REASONS = ("bad_cobs", "bad_crc", "truncated", "too_long", "bad_dlc")
+REJECT_REASONS = ("bad_cobs", "bad_crc", "truncated", "too_long", "bad_dlc", "bad_id")
 """Why :class:`FrameDecoder` rejected input:
 
 ``bad_cobs``  the block between two delimiters is not valid COBS;
-``truncated`` it decodes to fewer than 6 bytes (no room for header and CRC);
+``truncated`` it decodes to fewer than 8 bytes (no room for header and CRC);
 ``bad_crc``   the CRC does not match (any corruption, incl. frames cut short);
 ``bad_dlc``   CRC good, but dlc > 8 or the length disagrees with dlc;
+``bad_id``    CRC good, but ``can_id`` has bits 29–30 set, or a standard ID above 0x7FF;
 ``too_long``  more than :data:`MAX_ENCODED` bytes without a delimiter (counted once per
               run; the decoder then discards up to the next delimiter).
 """
@@ -82,23 +89,36 @@ class Frame:
     seq: int
     can_id: int
     data: bytes
+    is_extended_id: bool = False
 
 
-def pack_frame(seq: int, can_id: int, data: bytes | bytearray) -> bytes:
-    """The unstuffed frame (header, payload, CRC)."""
+def pack_frame(
+    seq: int, can_id: int, data: bytes | bytearray, is_extended_id: bool | None = None
+) -> bytes:
+    """The unstuffed frame (header, payload, CRC).
+
+    ``is_extended_id=None``: extended if ``can_id`` does not fit 11 bits (give it
+    explicitly for an extended ID ``<= 0x7FF``; rig.dbc has none).
+    """
     if not 0 <= seq <= 0xFF:
         raise ProtocolError(f"seq {seq} outside 0..255", "bad_seq")
-    if not 0 <= can_id <= MAX_CAN_ID:
-        raise ProtocolError(f"can_id 0x{can_id:X} is not a standard 11-bit ID", "unknown_id")
+    extended = can_id > MAX_STANDARD_ID if is_extended_id is None else is_extended_id
+    limit = MAX_EXTENDED_ID if extended else MAX_STANDARD_ID
+    if not 0 <= can_id <= limit:
+        kind = "an extended 29-bit" if extended else "a standard 11-bit"
+        raise ProtocolError(f"can_id 0x{can_id:X} is not {kind} ID", "unknown_id")
     if len(data) > MAX_DLC:
         raise ProtocolError(f"{len(data)} payload bytes, at most {MAX_DLC}", "bad_dlc")
-    body = HEADER.pack(seq, can_id, len(data)) + bytes(data)
+    body = HEADER.pack(seq, can_id | (EFF_FLAG if extended else 0), len(data)) + bytes(data)
     return body + CRC.pack(crc16_ccitt_false(body))
 
 
-def encode_frame(seq: int, can_id: int, data: bytes | bytearray) -> bytes:
-    """The bytes to write: COBS(frame) followed by the 0x00 delimiter."""
-    return cobs.encode(pack_frame(seq, can_id, data)) + DELIMITER
+def encode_frame(
+    seq: int, can_id: int, data: bytes | bytearray, is_extended_id: bool | None = None
+) -> bytes:
+    """The bytes to write: COBS(frame) followed by the 0x00 delimiter (see
+    :func:`pack_frame` for ``is_extended_id``)."""
+    return cobs.encode(pack_frame(seq, can_id, data, is_extended_id)) + DELIMITER
 
 
 def unpack_frame(raw: bytes) -> Frame:
@@ -108,10 +128,14 @@ def unpack_frame(raw: bytes) -> Frame:
     (crc,) = CRC.unpack_from(raw, len(raw) - CRC.size)
     if crc != crc16_ccitt_false(memoryview(raw)[: -CRC.size]):
         raise ProtocolError("CRC mismatch", "bad_crc")
-    seq, can_id, dlc = HEADER.unpack_from(raw)
+    seq, field, dlc = HEADER.unpack_from(raw)
     if dlc > MAX_DLC or len(raw) != MIN_FRAME + dlc:
         raise ProtocolError(f"dlc {dlc} but {len(raw) - MIN_FRAME} payload bytes", "bad_dlc")
-    return Frame(seq, can_id, bytes(raw[HEADER.size : HEADER.size + dlc]))
+    extended = bool(field & EFF_FLAG)
+    can_id = field & ~EFF_FLAG
+    if can_id > (MAX_EXTENDED_ID if extended else MAX_STANDARD_ID):
+        raise ProtocolError(f"can_id field 0x{field:08X} is not a CAN identifier", "bad_id")
+    return Frame(seq, can_id, bytes(raw[HEADER.size : HEADER.size + dlc]), extended)
 
 
 class FrameDecoder:

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.fuzzing import FuzzTargets, biased_raws, structured_frame
+from firmware_sim.fuzzing import FuzzTargets, biased_raws, fuzz_id_bytes, structured_frame
 from guidectl.protocol.codec import get_codec
 from guidectl.protocol.framing import encode_frame
 
@@ -28,8 +28,9 @@ def targets() -> Iterator[FuzzTargets]:
 
 IDS = sorted(m.frame_id for m in get_codec().messages)
 frames = st.tuples(
-    st.one_of(st.sampled_from(IDS), st.integers(0, 0x7FF)), st.binary(max_size=9)
-).map(lambda t: t[0].to_bytes(2, "little") + t[1])
+    st.one_of(st.sampled_from(IDS).map(fuzz_id_bytes), st.binary(min_size=2, max_size=2)),
+    st.binary(max_size=9),
+).map(lambda t: t[0] + t[1])
 
 
 # well-formed frames with arbitrary raw signal values: these get past the decoder and

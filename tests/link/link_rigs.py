@@ -65,7 +65,7 @@ class VirtualRig(RigSide):
         self.bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
 
     def send_raw(self, can_id: int, data: bytes, **flags: Any) -> None:
-        flags.setdefault("is_extended_id", False)
+        flags.setdefault("is_extended_id", self.codec.is_extended_id(can_id))
         self.bus.send(can.Message(arbitration_id=can_id, data=data, **flags))
 
     def recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
@@ -218,7 +218,8 @@ class SocketcandRig(RigSide):
     def send_raw(self, can_id: int, data: bytes) -> None:
         assert self.conn is not None
         now = time.time()
-        self.conn.sendall(f"< frame {can_id:03X} {now:.6f} {data.hex().upper()} >".encode())
+        ident = f"{can_id:08X}" if self.codec.is_extended_id(can_id) else f"{can_id:03X}"
+        self.conn.sendall(f"< frame {ident} {now:.6f} {data.hex().upper()} >".encode())
 
     def recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         assert self.conn is not None

@@ -19,13 +19,14 @@ def test_worst_case_can_frame_lengths_are_the_textbook_ones() -> None:
     assert can_frame_bits(8, extended=True) == 160
     assert can_frame_bits(0) == 55
     assert [can_frame_bits(n) for n in (4, 5, 6)] == [95, 105, 115]
+    assert [can_frame_bits(n, extended=True) for n in (4, 5, 6)] == [120, 130, 140]
     with pytest.raises(ValueError, match="dlc"):
         can_frame_bits(9)
 
 
-def test_serial_frame_size_is_payload_plus_eight() -> None:
+def test_serial_frame_size_is_payload_plus_ten() -> None:
     for n in range(9):
-        assert len(encode_frame(7, 0x100, bytes([1]) * n)) == n + 8
+        assert len(encode_frame(7, 0x03FC0100, bytes([1]) * n)) == n + 10
 
 
 def test_docs_quote_the_budget_of_the_dbc() -> None:

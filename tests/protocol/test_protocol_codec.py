@@ -17,19 +17,19 @@ NAMES = CODEC.names
 
 # The brief: names, IDs, directions, cycle times (ms; None = event only).
 SPEC = {
-    "SimControl": (0x050, "CTRL", None),
-    "SimStatus": (0x058, "RIG", 10),
-    "SimWeb": (0x060, "CTRL", None),
-    "ActuatorCommand": (0x080, "CTRL", 1),
-    "ExciterCommand": (0x0A0, "CTRL", 100),
-    "EdgeSensor1": (0x100, "RIG", 1),
-    "EdgeSensor2": (0x101, "RIG", 1),
-    "EdgeSensor3": (0x102, "RIG", 1),
-    "EdgeSensor4": (0x103, "RIG", 1),
-    "SliderFeedback": (0x110, "RIG", 1),
-    "WebState": (0x120, "RIG", 10),
-    "CtrlHeartbeat": (0x700, "CTRL", 100),
-    "RigHeartbeat": (0x701, "RIG", 100),
+    "SimControl": (0x03FC0050, "CTRL", None),
+    "SimStatus": (0x03FC0058, "RIG", 10),
+    "SimWeb": (0x03FC0060, "CTRL", None),
+    "ActuatorCommand": (0x03FC0080, "CTRL", 1),
+    "ExciterCommand": (0x03FC00A0, "CTRL", 100),
+    "EdgeSensor1": (0x03FC0100, "RIG", 1),
+    "EdgeSensor2": (0x03FC0101, "RIG", 1),
+    "EdgeSensor3": (0x03FC0102, "RIG", 1),
+    "EdgeSensor4": (0x03FC0103, "RIG", 1),
+    "SliderFeedback": (0x03FC0110, "RIG", 1),
+    "WebState": (0x03FC0120, "RIG", 10),
+    "CtrlHeartbeat": (0x03FC0700, "CTRL", 100),
+    "RigHeartbeat": (0x03FC0701, "RIG", 100),
 }
 
 
@@ -97,7 +97,8 @@ def test_message_table_matches_the_spec():
 @pytest.mark.parametrize("name", NAMES)
 def test_every_message_has_a_counter_and_fitting_ranges(name):
     info = CODEC.info(name)
-    assert info.frame_id <= 0x7FF
+    assert info.is_extended_id
+    assert info.frame_id & ~0x7FF == 0x03FC0000
     assert info.counter_modulo in (16, 256)
     for sig in info.signals:
         assert sig.minimum is not None and sig.maximum is not None, sig.name
@@ -157,14 +158,31 @@ def test_bad_dbc_path_is_a_config_error(tmp_path):
         Codec(tmp_path / "missing.dbc")
 
 
-def test_extended_ids_in_a_dbc_are_refused(tmp_path):
-    dbc = tmp_path / "ext.dbc"
+def _dbc(tmp_path, std_id: int):
+    dbc = tmp_path / "mixed.dbc"
     dbc.write_text(
-        'VERSION ""\n\nBS_:\n\nBU_: A\n\nBO_ 2147484672 Ext: 1 A\n'
-        ' SG_ X : 0|8@1+ (1,0) [0|255] "" A\n'
+        'VERSION ""\n\nBS_:\n\nBU_: A\n\nBO_ 2147484672 Ext: 1 A\n'  # 0x80000000 | 0x400
+        ' SG_ X : 0|8@1+ (1,0) [0|255] "" A\n\n'
+        f'BO_ {std_id} Std: 1 A\n SG_ Y : 0|8@1+ (1,0) [0|255] "" A\n'
     )
-    with pytest.raises(ConfigError, match="11-bit"):
-        Codec(dbc)
+    return dbc
+
+
+def test_a_dbc_may_mix_standard_and_extended_ids(tmp_path):
+    codec = Codec(_dbc(tmp_path, 0x401))
+    assert [(m.name, m.frame_id, m.is_extended_id) for m in codec.messages] == [
+        ("Ext", 0x400, True),
+        ("Std", 0x401, False),
+    ]
+    assert codec.decode(0x400, b"\x01", is_extended_id=True)[0] == "Ext"
+    assert codec.decode(0x401, b"\x01", is_extended_id=False)[0] == "Std"
+    with pytest.raises(ProtocolError, match="unknown standard"):
+        codec.decode(0x400, b"\x01", is_extended_id=False)
+
+
+def test_one_number_for_a_standard_and_an_extended_message_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="used twice"):
+        Codec(_dbc(tmp_path, 0x400))
 
 
 # -- round trips -----------------------------------------------------------------------
@@ -189,7 +207,7 @@ def test_round_trip_every_message(name, data):
 def test_known_payload():
     assert CODEC.encode(
         "EdgeSensor1", {"Position": -1234, "Status": "saturated", "Counter": 5}
-    ) == (0x100, bytes.fromhex("2EFB1F50"))
+    ) == (0x03FC0100, bytes.fromhex("2EFB1F50"))
 
 
 def test_module_level_helpers_use_the_packaged_dbc():
@@ -206,12 +224,12 @@ def test_enum_as_raw_number_and_bool_are_accepted():
         "ActuatorCommand",
         {"StrokeSetpoint": 1, "VelocityCommand": 0, "Enable": True, "Mode": 2, "Counter": 0},
     )
-    assert CODEC.decode(0x080, payload)[1]["Mode"] == "velocity"
+    assert CODEC.decode(CODEC.frame_id("ActuatorCommand"), payload)[1]["Mode"] == "velocity"
 
 
 def test_non_integer_values_round_to_the_resolution():
     _, payload = CODEC.encode("EdgeSensor1", {"Position": 10.6, "Status": "valid", "Counter": 0})
-    assert CODEC.decode(0x100, payload)[1]["Position"] == 11
+    assert CODEC.decode(CODEC.frame_id("EdgeSensor1"), payload)[1]["Position"] == 11
 
 
 # -- strict encoding -------------------------------------------------------------------
@@ -280,18 +298,25 @@ def test_unknown_message_name():
 
 
 # -- decode rejects --------------------------------------------------------------------
-@pytest.mark.parametrize("frame_id", [0x000, 0x123, 0x6FF, 0x7FF, 0x800, 0x1FFFFFFF])
+@pytest.mark.parametrize(
+    "frame_id", [0x000, 0x080, 0x100, 0x123, 0x6FF, 0x701, 0x7FF, 0x800, 0x03FC07FF, 0x1FFFFFFF]
+)
 def test_decode_unknown_id(frame_id):
     with pytest.raises(ProtocolError) as err:
         CODEC.decode(frame_id, bytes(4))
     assert err.value.reason == "unknown_id"
 
 
-def test_decode_extended_id_with_a_known_number_is_unknown():
-    _, payload = CODEC.encode("EdgeSensor1", {"Position": 0, "Status": "valid", "Counter": 0})
-    with pytest.raises(ProtocolError) as err:
-        CODEC.decode(0x100, payload, is_extended_id=True)
-    assert err.value.reason == "unknown_id"
+def test_decode_a_known_id_with_the_wrong_id_format_is_unknown():
+    frame_id, payload = CODEC.encode(
+        "EdgeSensor1", {"Position": 0, "Status": "valid", "Counter": 0}
+    )
+    assert CODEC.decode(frame_id, payload, is_extended_id=True)[0] == "EdgeSensor1"
+    assert CODEC.decode(frame_id, payload)[0] == "EdgeSensor1"  # no IDE flag to check
+    for wrong in (frame_id, 0x100):  # the 29-bit number as 11-bit frame; the old 11-bit ID
+        with pytest.raises(ProtocolError) as err:
+            CODEC.decode(wrong, payload, is_extended_id=False)
+        assert err.value.reason == "unknown_id"
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -304,21 +329,21 @@ def test_decode_wrong_dlc(name):
 
 
 @pytest.mark.parametrize(
-    ("frame_id", "payload", "reason"),
+    ("name", "payload", "reason"),
     [
-        (0x100, bytes.fromhex("FFFF0700"), "out_of_range"),  # Position +524287 um
-        (0x100, bytes.fromhex("00000800"), "out_of_range"),  # Position -524288 um
-        (0x100, bytes.fromhex("00005000"), "bad_enum"),  # Status 5
-        (0x110, bytes.fromhex("0000F000"), "bad_enum"),  # Status 15
-        (0x120, bytes.fromhex("FFFF000000"), "out_of_range"),  # Speed 65535 mm/s
-        (0x0A0, bytes.fromhex("0000030000"), "undecodable"),  # FrequencyRef 3
-        (0x080, bytes.fromhex("000000000E"), "bad_dlc"),
-        (0x080, bytes.fromhex("00000000000E"), "bad_enum"),  # Mode 7
+        ("EdgeSensor1", bytes.fromhex("FFFF0700"), "out_of_range"),  # Position +524287 um
+        ("EdgeSensor1", bytes.fromhex("00000800"), "out_of_range"),  # Position -524288 um
+        ("EdgeSensor1", bytes.fromhex("00005000"), "bad_enum"),  # Status 5
+        ("SliderFeedback", bytes.fromhex("0000F000"), "bad_enum"),  # Status 15
+        ("WebState", bytes.fromhex("FFFF000000"), "out_of_range"),  # Speed 65535 mm/s
+        ("ExciterCommand", bytes.fromhex("0000030000"), "undecodable"),  # FrequencyRef 3
+        ("ActuatorCommand", bytes.fromhex("000000000E"), "bad_dlc"),
+        ("ActuatorCommand", bytes.fromhex("00000000000E"), "bad_enum"),  # Mode 7
     ],
 )
-def test_decode_rejects_bad_values(frame_id, payload, reason):
+def test_decode_rejects_bad_values(name, payload, reason):
     with pytest.raises(ProtocolError) as err:
-        CODEC.decode(frame_id, payload)
+        CODEC.decode(CODEC.frame_id(name), payload)
     assert err.value.reason == reason
     assert reason in DECODE_REASONS
 

@@ -85,13 +85,13 @@ def generated_tables() -> str:
         if m.send_type == "CyclicAndEvent":
             cycle += " + event"
         out.append(
-            f"| `{m.name}` | 0x{m.frame_id:03X} | {m.senders[0]} → "
+            f"| `{m.name}` | 0x{m.frame_id:08X} | {m.senders[0]} → "
             f"{', '.join(m.receivers)} | {cycle} | {m.length} | {m.comment} |"
         )
     out.append("")
     for m in CODEC.messages:
         out += [
-            f"### {m.name} — 0x{m.frame_id:03X}, {m.senders[0]} → {', '.join(m.receivers)}",
+            f"### {m.name} — 0x{m.frame_id:08X}, {m.senders[0]} → {', '.join(m.receivers)}",
             "",
             "| Signal | Bits | Type | Unit | Scale | Range | Values | Meaning |",
             "|---|---|---|---|---|---|---|---|",

@@ -86,10 +86,22 @@ def test_worked_example_of_docs():
     can_id, data = codec.encode(
         "EdgeSensor1", {"Position": -1234, "Status": "saturated", "Counter": 5}
     )
-    assert pack_frame(7, can_id, data) == bytes.fromhex("07 00 01 04 2E FB 1F 50 8F F5")
+    assert can_id == 0x03FC0100
+    # can_id 0x03FC0100 | EFF flag (bit 31) = 0x83FC0100, u32 little-endian
+    body = bytes.fromhex("07 00 01 FC 83 04 2E FB 1F 50")
+    assert crc16_reference(body) == 0x9B2A
+    assert pack_frame(7, can_id, data) == body + bytes.fromhex("2A 9B")
     wire = encode_frame(7, can_id, data)
-    assert wire == bytes.fromhex("02 07 09 01 04 2E FB 1F 50 8F F5 00")
-    assert FrameDecoder().feed(wire) == [Frame(7, 0x100, data)]
+    assert wire == bytes.fromhex("02 07 0B 01 FC 83 04 2E FB 1F 50 2A 9B 00")
+    assert FrameDecoder().feed(wire) == [Frame(7, 0x03FC0100, data, True)]
+
+
+def test_standard_and_extended_ids_are_told_apart():
+    std = FrameDecoder().feed(encode_frame(1, 0x100, b"\x01"))
+    ext = FrameDecoder().feed(encode_frame(1, 0x100, b"\x01", is_extended_id=True))
+    assert std == [Frame(1, 0x100, b"\x01", False)]
+    assert ext == [Frame(1, 0x100, b"\x01", True)]
+    assert encode_frame(1, 0x03FC0100, b"") == encode_frame(1, 0x03FC0100, b"", True)
 
 
 @pytest.mark.parametrize(
@@ -97,7 +109,7 @@ def test_worked_example_of_docs():
     [
         (256, 1, b"", "bad_seq"),
         (-1, 1, b"", "bad_seq"),
-        (0, 0x800, b"", "unknown_id"),
+        (0, 0x20000000, b"", "unknown_id"),
         (0, 1, bytes(9), "bad_dlc"),
     ],
 )
@@ -105,6 +117,12 @@ def test_pack_frame_refuses_bad_fields(seq, can_id, data, reason):
     with pytest.raises(ProtocolError) as err:
         pack_frame(seq, can_id, data)
     assert err.value.reason == reason
+
+
+def test_pack_frame_refuses_a_standard_id_above_11_bits():
+    with pytest.raises(ProtocolError) as err:
+        pack_frame(0, 0x800, b"", is_extended_id=False)
+    assert err.value.reason == "unknown_id"
 
 
 frames_st = st.builds(
@@ -174,7 +192,7 @@ def _with_crc(body: bytes) -> bytes:
     return body + struct.pack("<H", crc16_ccitt_false(body))
 
 
-GOOD = encode_frame(1, 0x101, b"\x01\x02\x03\x04")
+GOOD = encode_frame(1, 0x03FC0101, b"\x01\x02\x03\x04")
 
 
 @pytest.mark.parametrize(
@@ -182,11 +200,13 @@ GOOD = encode_frame(1, 0x101, b"\x01\x02\x03\x04")
     [
         (b"\x05\x11\x00", "bad_cobs"),
         (_cobs_frame(b"\x01\x02\x03"), "truncated"),
-        (_cobs_frame(b"\x07\x00\x01\x04\x2e"), "truncated"),
-        (_cobs_frame(bytes.fromhex("07 00 01 04 2E FB 1F 51 8F F5")), "bad_crc"),
-        (_cobs_frame(_with_crc(b"\x07\x00\x01\x09" + bytes(8))), "bad_dlc"),
-        (_cobs_frame(_with_crc(b"\x07\x00\x01\x04" + bytes(3))), "bad_dlc"),
-        (_cobs_frame(_with_crc(b"\x07\x00\x01\x02" + bytes(3))), "bad_dlc"),
+        (_cobs_frame(b"\x07\x00\x01\xfc\x83\x04\x2e"), "truncated"),
+        (_cobs_frame(bytes.fromhex("07 00 01 FC 83 04 2E FB 1F 51 2A 9B")), "bad_crc"),
+        (_cobs_frame(_with_crc(b"\x07\x00\x01\xfc\x83\x09" + bytes(8))), "bad_dlc"),
+        (_cobs_frame(_with_crc(b"\x07\x00\x01\xfc\x83\x04" + bytes(3))), "bad_dlc"),
+        (_cobs_frame(_with_crc(b"\x07\x00\x01\xfc\x83\x02" + bytes(3))), "bad_dlc"),
+        (_cobs_frame(_with_crc(b"\x07\x00\x01\xfc\xa3\x00")), "bad_id"),  # bit 29 set
+        (_cobs_frame(_with_crc(b"\x07\x00\x08\x00\x00\x00")), "bad_id"),  # std 0x800
         (b"\x11" * (MAX_ENCODED + 1) + b"\x00", "too_long"),
         (b"\x11" * 500 + b"\x00", "too_long"),
     ],
@@ -203,7 +223,7 @@ def test_too_long_spanning_chunks_is_counted_once():
     decoder = FrameDecoder()
     for _ in range(10):
         decoder.feed(b"\x11" * 7)
-    assert decoder.feed(b"\x00" + GOOD) == [Frame(1, 0x101, b"\x01\x02\x03\x04")]
+    assert decoder.feed(b"\x00" + GOOD) == [Frame(1, 0x03FC0101, b"\x01\x02\x03\x04", True)]
     assert decoder.rejected["too_long"] == 1
 
 
@@ -217,7 +237,7 @@ def test_a_frame_cut_short_costs_it_and_is_counted():
     decoder = FrameDecoder()
     cut = encode_frame(5, 0x100, b"\xaa\xbb\xcc\xdd")[:6]  # lost tail (no delimiter)
     frames = decoder.feed(b"\x00" + cut + b"\x00" + GOOD)  # leading 0x00: sender resync
-    assert frames == [Frame(1, 0x101, b"\x01\x02\x03\x04")]
+    assert frames == [Frame(1, 0x03FC0101, b"\x01\x02\x03\x04", True)]
     assert decoder.rejected_total == 1
     decoder.reset()
     assert decoder.pending == 0
