@@ -142,7 +142,11 @@ class SlcanPtyRig(_PtyRig):
         self.commands: list[str] = []
 
     def send_raw(self, can_id: int, data: bytes) -> None:
-        self.write(f"t{can_id:03X}{len(data):d}{data.hex().upper()}\r".encode())
+        if self.codec.is_extended_id(can_id):
+            head = f"T{can_id:08X}"
+        else:
+            head = f"t{can_id:03X}"
+        self.write(f"{head}{len(data):d}{data.hex().upper()}\r".encode())
 
     def recv_raw(self, timeout: float) -> tuple[int, bytes] | None:
         deadline = time.monotonic() + timeout
@@ -150,9 +154,10 @@ class SlcanPtyRig(_PtyRig):
             while b"\r" in self._buf:
                 line, self._buf = self._buf.split(b"\r", 1)
                 text = line.decode()
-                if text.startswith("t"):
-                    dlc = int(text[4])
-                    return int(text[1:4], 16), bytes.fromhex(text[5 : 5 + 2 * dlc])
+                if text[:1] in ("t", "T"):
+                    n = 3 if text[0] == "t" else 8  # standard / extended ID digits
+                    dlc = int(text[1 + n])
+                    return int(text[1 : 1 + n], 16), bytes.fromhex(text[2 + n : 2 + n + 2 * dlc])
                 self.commands.append(text)  # C, O, S8 ...: answer OK
                 self.write(b"\r")
             remaining = deadline - time.monotonic()

@@ -34,7 +34,7 @@ def test_bus_level_rejects(virtual_pair):
     can_id, data = rig.codec.encode("EdgeSensor1", EDGE)
     rig.send_raw(can_id, data, is_remote_frame=True, dlc=4)
     rig.send_raw(can_id, data, is_error_frame=True)
-    rig.send_raw(can_id, data, is_extended_id=True)
+    rig.send_raw(can_id & 0x7FF, data, is_extended_id=False)  # its number as an 11-bit frame
     rig.send_raw(can_id, data, is_fd=True)
     rig.send_raw(can_id, data)
     assert link.recv(2.0).signals == EDGE
@@ -98,7 +98,7 @@ def test_can_kind_honours_can_rc(monkeypatch):
     try:
         assert isinstance(link, CanLink) and link.kind == "can"
         can_id, data = link.codec.encode("EdgeSensor1", EDGE)
-        rig.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        rig.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=True))
         assert link.recv(2.0).signals == EDGE
         assert "from-can-rc" in link.describe()
     finally:

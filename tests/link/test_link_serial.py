@@ -72,7 +72,7 @@ def test_framing_rejects_and_seq_gaps_are_counted(pty_pair):
     can_id, data = CODEC.encode("EdgeSensor1", EDGE)
     good = encode_frame(0, can_id, data)
     corrupt = bytearray(encode_frame(1, can_id, data))
-    corrupt[5] ^= 0x40  # one bit flipped in the payload
+    corrupt[7] ^= 0x40  # one bit flipped in the payload
     rig.write(b"noise\x00" + bytes(corrupt) + b"\x11" * 40 + b"\x00" + good)
     rig.write(encode_frame(5, can_id, data))  # seq 1..4 never arrive
     link.wait_for("EdgeSensor1", 2.0, since=0.0)
@@ -84,6 +84,7 @@ def test_framing_rejects_and_seq_gaps_are_counted(pty_pair):
         "truncated": 0,
         "too_long": 1,
         "bad_dlc": 0,
+        "bad_id": 0,
     }
     assert stats.seq_lost == 4
     assert stats.rx_messages == 2 and stats.rx_rejected == {}
