@@ -16,6 +16,7 @@ import serial
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
 from guidectl.loop.clock import LockstepClock
+from guidectl.protocol import get_codec
 from guidectl.protocol.messages import (
     ActuatorCommand,
     ActuatorMode,
@@ -147,7 +148,8 @@ def test_malformed_socketcand_input_is_counted_and_refused() -> None:
                 b"< bogus >",
                 b"garbage-without-brackets",
                 b"< send 7EE 1 00 >",
-                b"< send 080 1 00 >",
+                b"< send 080 1 00 >",  # an 11-bit frame (CANopen SYNC's ID): unknown
+                b"< send 03FC0080 1 00 >",  # ActuatorCommand with 1 byte
             ):
                 s.sendall(bad)
                 time.sleep(0.02)
@@ -168,8 +170,8 @@ def test_malformed_socketcand_input_is_counted_and_refused() -> None:
     ):
         assert transport.get(reason, 0) >= 1, (reason, transport)
     node = stats["stats"]["rejected"]
-    assert node.get("unknown_id", 0) >= 1  # 0x7EE is not in rig.dbc
-    assert node.get("bad_dlc", 0) >= 1  # SimControl with 1 byte
+    assert node.get("unknown_id", 0) >= 2  # 0x7EE, 0x080 (11-bit) are not in rig.dbc
+    assert node.get("bad_dlc", 0) >= 1  # ActuatorCommand with 1 byte
 
 
 def test_malformed_slcan_and_serial_input_is_counted_and_refused() -> None:
@@ -184,6 +186,7 @@ def test_malformed_slcan_and_serial_input_is_counted_and_refused() -> None:
                 b"Q\r",
                 b"t7EE100\r",
                 b"t0801AA\r",
+                b"T03FC00801AA\r",
             ],
         ),
         ("serial", [b"\x05\x01\x02\x03\x00", b"\xff" * 40 + b"\x00", os.urandom(200) + b"\x00"]),
@@ -265,7 +268,10 @@ def test_python_can_logger_records_alongside_the_controller(realtime_socketcand,
     frames = list(can.LogReader(str(out)))
     ids = {m.arbitration_id for m in frames}
     assert len(frames) > 500
-    assert {0x102, 0x110, 0x080} <= ids  # the rig's frames and the controller's command
+    codec = get_codec()
+    wanted = {codec.frame_id(n) for n in ("EdgeSensor3", "SliderFeedback", "ActuatorCommand")}
+    assert wanted <= ids  # the rig's frames and the controller's command
+    assert all(m.is_extended_id for m in frames if m.arbitration_id in wanted)
 
 
 def test_a_client_that_stops_reading_does_not_stall_the_rig(realtime_socketcand) -> None:

@@ -142,10 +142,8 @@ class SlcanPtyRig(_PtyRig):
         self.commands: list[str] = []
 
     def send_raw(self, can_id: int, data: bytes) -> None:
-        if self.codec.is_extended_id(can_id):
-            head = f"T{can_id:08X}"
-        else:
-            head = f"t{can_id:03X}"
+        extended = self.codec.is_extended_id(can_id)
+        head = f"T{can_id:08X}" if extended else f"t{can_id:03X}"
         self.write(f"{head}{len(data):d}{data.hex().upper()}\r".encode())
 
     def recv_raw(self, timeout: float) -> tuple[int, bytes] | None:

@@ -10,6 +10,7 @@ from conftest import DESIGN, Bench
 
 from guidectl.loop.engine import GuideLoop, LoopConfig, Mode
 from guidectl.loop.recorder import read_cycle_log
+from guidectl.protocol import get_codec
 from guidectl.protocol.messages import FaultCode, SimControl
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
@@ -199,4 +200,7 @@ def test_can_log_replays_with_python_can(quiet_bench: Bench, tmp_path: Path) -> 
     frames = list(can.LogReader(str(tmp_path / "can.asc")))
     assert len(frames) > 300
     ids = {m.arbitration_id for m in frames}
-    assert {0x080, 0x102, 0x110} <= ids  # our commands and the rig's frames
+    codec = get_codec()
+    wanted = {codec.frame_id(n) for n in ("ActuatorCommand", "EdgeSensor3", "SliderFeedback")}
+    assert wanted <= ids  # our commands and the rig's frames
+    assert all(m.is_extended_id for m in frames if m.arbitration_id in wanted)

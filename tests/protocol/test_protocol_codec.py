@@ -17,19 +17,19 @@ NAMES = CODEC.names
 
 # The brief: names, IDs, directions, cycle times (ms; None = event only).
 SPEC = {
-    "SimControl": (0x03FC0050, "CTRL", None),
-    "SimStatus": (0x03FC0058, "RIG", 10),
-    "SimWeb": (0x03FC0060, "CTRL", None),
-    "ActuatorCommand": (0x03FC0080, "CTRL", 1),
-    "ExciterCommand": (0x03FC00A0, "CTRL", 100),
-    "EdgeSensor1": (0x03FC0100, "RIG", 1),
-    "EdgeSensor2": (0x03FC0101, "RIG", 1),
-    "EdgeSensor3": (0x03FC0102, "RIG", 1),
-    "EdgeSensor4": (0x03FC0103, "RIG", 1),
-    "SliderFeedback": (0x03FC0110, "RIG", 1),
-    "WebState": (0x03FC0120, "RIG", 10),
-    "CtrlHeartbeat": (0x03FC0700, "CTRL", 100),
-    "RigHeartbeat": (0x03FC0701, "RIG", 100),
+    "SimControl": (0x03FC0680, "CTRL", None),
+    "SimStatus": (0x03FC0688, "RIG", 10),
+    "SimWeb": (0x03FC0690, "CTRL", None),
+    "ActuatorCommand": (0x03FC06A0, "CTRL", 1),
+    "ExciterCommand": (0x03FC06A8, "CTRL", 100),
+    "EdgeSensor1": (0x03FC06B0, "RIG", 1),
+    "EdgeSensor2": (0x03FC06B1, "RIG", 1),
+    "EdgeSensor3": (0x03FC06B2, "RIG", 1),
+    "EdgeSensor4": (0x03FC06B3, "RIG", 1),
+    "SliderFeedback": (0x03FC06B8, "RIG", 1),
+    "WebState": (0x03FC06C0, "RIG", 10),
+    "CtrlHeartbeat": (0x03FC06D0, "CTRL", 100),
+    "RigHeartbeat": (0x03FC06D1, "RIG", 100),
 }
 
 
@@ -99,6 +99,7 @@ def test_every_message_has_a_counter_and_fitting_ranges(name):
     info = CODEC.info(name)
     assert info.is_extended_id
     assert info.frame_id & ~0x7FF == 0x03FC0000
+    assert 0x680 <= info.frame_id & 0x7FF <= 0x6DF
     assert info.counter_modulo in (16, 256)
     for sig in info.signals:
         assert sig.minimum is not None and sig.maximum is not None, sig.name
@@ -207,7 +208,7 @@ def test_round_trip_every_message(name, data):
 def test_known_payload():
     assert CODEC.encode(
         "EdgeSensor1", {"Position": -1234, "Status": "saturated", "Counter": 5}
-    ) == (0x03FC0100, bytes.fromhex("2EFB1F50"))
+    ) == (0x03FC06B0, bytes.fromhex("2EFB1F50"))
 
 
 def test_module_level_helpers_use_the_packaged_dbc():
@@ -299,7 +300,7 @@ def test_unknown_message_name():
 
 # -- decode rejects --------------------------------------------------------------------
 @pytest.mark.parametrize(
-    "frame_id", [0x000, 0x080, 0x100, 0x123, 0x6FF, 0x701, 0x7FF, 0x800, 0x03FC07FF, 0x1FFFFFFF]
+    "frame_id", [0x000, 0x080, 0x100, 0x123, 0x6FF, 0x701, 0x7FF, 0x800, 0x03FC07FF, 0x03FC0100, 0x1FFFFFFF]
 )
 def test_decode_unknown_id(frame_id):
     with pytest.raises(ProtocolError) as err:
@@ -313,7 +314,7 @@ def test_decode_a_known_id_with_the_wrong_id_format_is_unknown():
     )
     assert CODEC.decode(frame_id, payload, is_extended_id=True)[0] == "EdgeSensor1"
     assert CODEC.decode(frame_id, payload)[0] == "EdgeSensor1"  # no IDE flag to check
-    for wrong in (frame_id, 0x100):  # the 29-bit number as 11-bit frame; the old 11-bit ID
+    for wrong in (frame_id, frame_id & 0x7FF, 0x100):  # as 11-bit: its number, its n, old ID
         with pytest.raises(ProtocolError) as err:
             CODEC.decode(wrong, payload, is_extended_id=False)
         assert err.value.reason == "unknown_id"

@@ -86,14 +86,14 @@ def test_worked_example_of_docs():
     can_id, data = codec.encode(
         "EdgeSensor1", {"Position": -1234, "Status": "saturated", "Counter": 5}
     )
-    assert can_id == 0x03FC0100
-    # can_id 0x03FC0100 | EFF flag (bit 31) = 0x83FC0100, u32 little-endian
-    body = bytes.fromhex("07 00 01 FC 83 04 2E FB 1F 50")
-    assert crc16_reference(body) == 0x9B2A
-    assert pack_frame(7, can_id, data) == body + bytes.fromhex("2A 9B")
+    assert can_id == 0x03FC06B0
+    # can_id 0x03FC06B0 | EFF flag (bit 31) = 0x83FC06B0, u32 little-endian
+    body = bytes.fromhex("07 B0 06 FC 83 04 2E FB 1F 50")
+    assert crc16_reference(body) == 0x1782
+    assert pack_frame(7, can_id, data) == body + bytes.fromhex("82 17")
     wire = encode_frame(7, can_id, data)
-    assert wire == bytes.fromhex("02 07 0B 01 FC 83 04 2E FB 1F 50 2A 9B 00")
-    assert FrameDecoder().feed(wire) == [Frame(7, 0x03FC0100, data, True)]
+    assert wire == bytes.fromhex("0D 07 B0 06 FC 83 04 2E FB 1F 50 82 17 00")
+    assert FrameDecoder().feed(wire) == [Frame(7, 0x03FC06B0, data, True)]
 
 
 def test_standard_and_extended_ids_are_told_apart():
