@@ -149,7 +149,7 @@ def test_malformed_socketcand_input_is_counted_and_refused() -> None:
                 b"garbage-without-brackets",
                 b"< send 7EE 1 00 >",
                 b"< send 080 1 00 >",  # an 11-bit frame (CANopen SYNC's ID): unknown
-                b"< send 03FC0080 1 00 >",  # ActuatorCommand with 1 byte
+                b"< send 03FC06A0 1 00 >",  # ActuatorCommand with 1 byte
             ):
                 s.sendall(bad)
                 time.sleep(0.02)

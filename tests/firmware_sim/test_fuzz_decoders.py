@@ -55,7 +55,7 @@ def test_can_frame_decoders_never_raise(targets: FuzzTargets, name: str, data: b
 
 def test_fault_channel_beyond_the_sensors_is_refused(targets: FuzzTargets) -> None:
     """Regression (found by the fuzzer in CI): inject sensor_stuck on FaultChannel 5."""
-    frame = bytes.fromhex("5000") + b"\x21\x00\x00\x00\x00\x05\x00\x00"
+    frame = fuzz_id_bytes(get_codec().frame_id("SimControl")) + bytes.fromhex("2100000000050000")
     assert targets.rig_node_frame(frame) == "out_of_range"
     assert targets.dbc_decode(frame) == "out_of_range"
 
@@ -66,7 +66,7 @@ def test_fault_channel_beyond_the_sensors_is_refused(targets: FuzzTargets) -> No
         st.binary(max_size=40),
         st.builds(
             lambda f, i, b: bytearray(f[:i] + bytes([b]) + f[i + 1 :]),
-            st.just(encode_frame(1, 0x102, b"\x01\x02\x03\x04")[:-1]),
+            st.just(encode_frame(1, get_codec().frame_id("EdgeSensor3"), bytes(4))[:-1]),
             st.integers(0, 8),
             st.integers(0, 255),
         ),

@@ -33,7 +33,7 @@ def test_bus_level_rejects(virtual_pair):
     link, rig = virtual_pair
     can_id, data = rig.codec.encode("EdgeSensor1", EDGE)
     rig.send_raw(can_id, data, is_remote_frame=True, dlc=4)
-    rig.send_raw(can_id, data, is_error_frame=True)
+    rig.send_raw(0x100, bytes(8), is_error_frame=True)  # error class in the ID: "restarted"
     rig.send_raw(can_id & 0x7FF, data, is_extended_id=False)  # its number as an 11-bit frame
     rig.send_raw(can_id, data, is_fd=True)
     rig.send_raw(can_id, data)
