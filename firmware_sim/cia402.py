@@ -147,19 +147,21 @@ class DriveTapBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-            if left is not None:
-                left = min(left, 0.001)  # the drive's timers run at least every 1 ms
-            msg = self.inner.recv(left)
-            self.drive.poll()
-            self.service()
-            if msg is not None:
-                if msg.is_extended_id or msg.is_error_frame:
-                    return msg, False
-                self.drive.on_frame(msg)
-                continue
-            if deadline is not None and time.monotonic() >= deadline:
-                return None, False
+            msg = self.inner.recv(0.0)
+            if msg is None:
+                # every frame that arrived so far is handled: now the watchdogs may judge
+                self.drive.poll()
+                self.service()
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None, False
+                # the drive's timers run at least every 1 ms
+                msg = self.inner.recv(0.001 if left is None else min(left, 0.001))
+                if msg is None:
+                    continue
+            if msg.is_extended_id or msg.is_error_frame:
+                return msg, False
+            self.drive.on_frame(msg)
 
     def shutdown(self) -> None:
         self._tasks.clear()
