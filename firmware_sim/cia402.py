@@ -38,6 +38,7 @@ thread.
 
 from __future__ import annotations
 
+import argparse
 import logging
 import math
 import time
@@ -517,8 +518,11 @@ class Cia402Drive:
 
 def parse_node_id(text: str) -> int:
     """``--node-id``: 1-127, decimal or 0x hex."""
-    value = int(text, 0)
+    try:
+        value = int(text, 0)
+    except ValueError:
+        value = 0
     if not 1 <= value <= 127:
-        raise ValueError(f"CANopen node ID must be 1-127, got {text!r}")
+        raise argparse.ArgumentTypeError(f"a CANopen node ID is 1-127, got {text!r}")
     return value
 

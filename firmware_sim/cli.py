@@ -13,10 +13,12 @@ from typing import Any
 
 import can
 
+from firmware_sim.cia402 import Cia402Drive, parse_node_id
 from firmware_sim.node import RigNode
 from firmware_sim.plant import DISTURBANCES, FIDELITIES, Plant
 from firmware_sim.transports import SerialFramedBus, SlcanAdapterBus, SocketcandServerBus
-from guidectl.errors import GuidectlError
+from guidectl.canopen.config import DEFAULT_EDS
+from guidectl.errors import ConfigError, GuidectlError
 from guidectl.rig import DEFAULT_PROFILE, list_profiles, load_profile
 
 __all__ = ["build_parser", "main", "open_server_bus"]
@@ -102,6 +104,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="stop when stdin reaches end of file (the parent that started the sim died)",
     )
+    parser.add_argument(
+        "--drive",
+        choices=["cia402"],
+        help="add a CANopen drive positioning the slider: cia402 = a CiA 402 servo drive "
+        "(canopen LocalNode, guidectl's EDS) on the same bus (socketcand, slcan, virtual)",
+    )
+    parser.add_argument(
+        "--node-id", type=parse_node_id, default=5, help="CANopen node ID of --drive (1-127)"
+    )
     parser.add_argument("--debug", action="store_true", help="debug logging, tracebacks")
     return parser
 
@@ -146,6 +157,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             noise=not args.no_noise,
         )
         bus, info = open_server_bus(args)
+        drive = None
+        if args.drive == "cia402":
+            if args.link == "serial":
+                bus.shutdown()
+                raise ConfigError("--drive needs a CAN link (socketcand, slcan, virtual)")
+            drive = Cia402Drive(plant, args.node_id)
+            bus = drive.attach(bus)
+            info["drive"] = {"profile": "cia402", "node_id": args.node_id, "eds": DEFAULT_EDS}
     except GuidectlError as exc:
         if args.debug:
             raise
@@ -195,6 +214,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "stats": node.stats.to_dict(),
                     "transport_rejected": dict(getattr(bus, "rejected", {})),
                     "dropped_clients": dict(getattr(bus, "dropped_clients", {})),
+                    **({"drive": drive.stats.to_dict()} if drive is not None else {}),
                 }
             ),
             file=sys.stderr,
