@@ -175,12 +175,18 @@ class Cia402Actuator:
         node.nmt.state = "OPERATIONAL"
         node.setup_402_state_machine(read_pdos=False)
         self._started = True
+        # BaseNode402 only sets the RPDO's data when the RPDO is synchronous: send it
+        # every cycle while it walks the state machine; command() takes over after.
+        node.rpdo[1].start(self.sync_period_s)
         try:
+            node.check_statusword(timeout=max(1.0, 50 * self.sync_period_s))
             if node.is_faulted():
                 node.reset_from_fault()
             node.state = "OPERATION ENABLED"
         except RuntimeError as exc:
             raise LinkError(f"CiA 402 drive {cfg.node_id}: cannot enable: {exc}") from exc
+        finally:
+            node.rpdo[1].stop()
         log.info("CiA 402 drive %d enabled in %s mode", cfg.node_id, self.mode)
 
     def _configure(self) -> None:
@@ -441,10 +447,15 @@ class Cia402Actuator:
     def reset_fault(self) -> bool:
         """Reset a fault and enable again with ``BaseNode402.reset_from_fault``
         (blocking, up to about a second); ``True`` if the drive is enabled."""
+        rpdo = self.node.rpdo[1]
+        rpdo.start(self.sync_period_s)  # as in start(): BaseNode402 only sets the data
         try:
+            self.node.check_statusword(timeout=max(1.0, 50 * self.sync_period_s))
             self.node.reset_from_fault()
         except RuntimeError as exc:
             log.warning("fault reset failed: %s", exc)
+        finally:
+            rpdo.stop()
         return self.node.state == "OPERATION ENABLED"
 
     def timing(self) -> DriveTiming:
