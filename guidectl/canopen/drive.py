@@ -100,6 +100,12 @@ class Cia402Actuator:
         limit, commands are clamped to it.
     owns_network : bool
         Disconnect the network on :meth:`shutdown`.
+    sdo_timeout_s : float
+        Wait this long for an SDO answer (canopen's default, 0.3 s, is tight on a
+        loaded host).
+    state_timeout_s : float
+        Wait this long for the drive to confirm each 402 state change (canopen's
+        default 0.4 s) and for a TPDO (0.2 s).
     clock : callable
         Monotonic time in s.
     """
@@ -112,6 +118,8 @@ class Cia402Actuator:
         sync_period_s: float = 1e-3,
         travel_m: float | None = None,
         owns_network: bool = False,
+        sdo_timeout_s: float = 1.0,
+        state_timeout_s: float = 1.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if not sync_period_s > 0:
@@ -123,6 +131,11 @@ class Cia402Actuator:
         self._owns_network = owns_network
         self._clock = clock
         self.node = BaseNode402(config.node_id, config.eds)
+        self.node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+        self.node.TIMEOUT_CHECK_TPDO = state_timeout_s
+        self.node.TIMEOUT_SWITCH_STATE_SINGLE = state_timeout_s
+        self.node.TIMEOUT_SWITCH_STATE_FINAL = 4 * state_timeout_s
+        self.node.TIMEOUT_RESET_FAULT = state_timeout_s
         network.add_node(self.node)
         self.mode: str | None = None
         self.identity: dict[str, int] = {}

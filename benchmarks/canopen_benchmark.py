@@ -1,0 +1,133 @@
+"""CiA 402 drive timing: in a SYNC-driven loop, the drive's TPDO in → guidectl's RPDO out.
+
+guidectl produces SYNC at the loop rate; the (simulated) drive answers each SYNC with
+TPDO1 (statusword + position actual); the loop wakes on that TPDO
+(:meth:`Cia402Actuator.wait_feedback`), computes the next set point (a sine trajectory
+and a proportional correction on the feedback, standing in for the guide controller) and
+sends RPDO1 (controlword + target position). The latency is measured inside the
+actuator from the TPDO's arrival (canopen callback) to the return of the RPDO send.
+
+    python benchmarks/canopen_benchmark.py                       # virtual bus, in process
+    python benchmarks/canopen_benchmark.py --link socketcand     # firmware-sim subprocess
+
+Prints the figures (µs) and, with ``--json``, one JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import threading
+import time
+
+import can
+import canopen
+
+from firmware_sim.cia402 import Cia402Drive
+from firmware_sim.node import RigNode
+from firmware_sim.plant import Plant
+from guidectl.canopen import Cia402Actuator, Cia402Config, open_cia402_actuator
+from guidectl.rig import load_profile
+from guidectl.rig.virtual import VirtualRig
+
+NODE_ID = 9
+
+
+def _loop(act: Cia402Actuator, seconds: float, rate_hz: float) -> dict[str, float]:
+    t0 = time.monotonic()
+    missed = 0
+    cycles = 0
+    err_max = 0.0
+    while time.monotonic() - t0 < seconds:
+        fb = act.wait_feedback(0.05)
+        if fb is None:
+            missed += 1
+            continue
+        t = time.monotonic() - t0
+        ref = 2e-3 * math.sin(2 * math.pi * 0.5 * t)
+        u = ref + 0.2 * (ref - fb.value.stroke_m)
+        act.command(u)
+        cycles += 1
+        if t > 1.0:
+            err_max = max(err_max, abs(ref - fb.value.stroke_m))
+    timing = act.timing()
+    return {
+        "rate_hz": rate_hz,
+        "cycles": cycles,
+        "missed_tpdo": missed,
+        "syncs_sent": act.syncs_sent,
+        "samples": timing.samples,
+        "p50_us": timing.p50_us,
+        "p99_us": timing.p99_us,
+        "max_us": timing.max_us,
+        "tracking_error_max_mm": err_max * 1e3,
+    }
+
+
+def run_virtual(seconds: float, rate_hz: float) -> dict[str, float]:
+    channel = "canopen-benchmark"
+    plant = Plant(load_profile(), dt=5e-4, seed=0, disturbances=False, noise=False)
+    drive = Cia402Drive(plant, NODE_ID)
+    tap = drive.attach(can.Bus(interface="virtual", channel=channel, ignore_config=True))
+    node = RigNode(tap, plant, clock="realtime")
+    thread = threading.Thread(target=node.run, daemon=True)
+    thread.start()
+    network = canopen.Network()
+    network.connect(interface="virtual", channel=channel, ignore_config=True)
+    act = Cia402Actuator(network, Cia402Config(node_id=NODE_ID), sync_period_s=1 / rate_hz)
+    try:
+        act.start()
+        act.node.sdo[0x2000].raw = 500
+        return _loop(act, seconds, rate_hz)
+    finally:
+        act.shutdown()
+        network.disconnect()
+        node.stop()
+        thread.join(5)
+        tap.shutdown()
+
+
+def run_socketcand(seconds: float, rate_hz: float) -> dict[str, float]:
+    rig = VirtualRig(
+        "socketcand",
+        clock="realtime",
+        extra_args=["--no-noise", "--no-disturbance", "--drive", "cia402", "--node-id",
+                    str(NODE_ID)],
+    )  # fmt: skip
+    rig.start()
+    try:
+        cfg = rig.link_config()
+        cfg.pop("kind")
+        act = open_cia402_actuator(Cia402Config(node_id=NODE_ID), cfg, loop_rate_hz=rate_hz)
+        try:
+            act.node.sdo[0x2000].raw = 500
+            return _loop(act, seconds, rate_hz)
+        finally:
+            act.shutdown()
+    finally:
+        rig.stop()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--link", choices=["virtual", "socketcand"], default="virtual")
+    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--rate", type=float, default=1000.0, help="SYNC / loop rate, Hz")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    run = run_virtual if args.link == "virtual" else run_socketcand
+    out = {"link": args.link, **run(args.seconds, args.rate)}
+    if args.json:
+        print(json.dumps(out))
+        return
+    print(f"CiA 402 SYNC-driven loop, {args.link}, {args.rate:g} Hz, {args.seconds:g} s")
+    print(f"  cycles {out['cycles']}, SYNC sent {out['syncs_sent']}, "
+          f"TPDO waits timed out {out['missed_tpdo']}")  # fmt: skip
+    print(f"  TPDO in -> RPDO out: p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
+          f"max {out['max_us']:.0f} us ({out['samples']} samples)")  # fmt: skip
+    print(f"  tracking error (after 1 s) max {out['tracking_error_max_mm']:.3f} mm")
+
+
+if __name__ == "__main__":
+    main()
