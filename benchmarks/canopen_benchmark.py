@@ -28,29 +28,41 @@ from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.node import RigNode
 from firmware_sim.plant import Plant
 from guidectl.canopen import Cia402Actuator, Cia402Config, open_cia402_actuator
+from guidectl.link.contracts import Timed
+from guidectl.protocol.messages import SliderFeedback
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 
 NODE_ID = 9
 
 
-def _loop(act: Cia402Actuator, seconds: float, rate_hz: float) -> dict[str, float]:
+def _loop(
+    act: Cia402Actuator, seconds: float, rate_hz: float, in_callback: bool
+) -> dict[str, float]:
     t0 = time.monotonic()
     missed = 0
     cycles = 0
     err_max = 0.0
-    while time.monotonic() - t0 < seconds:
-        fb = act.wait_feedback(0.05)
-        if fb is None:
-            missed += 1
-            continue
+
+    def step(fb: Timed[SliderFeedback]) -> None:
+        nonlocal cycles, err_max
         t = time.monotonic() - t0
         ref = 2e-3 * math.sin(2 * math.pi * 0.5 * t)
-        u = ref + 0.2 * (ref - fb.value.stroke_m)
-        act.command(u)
+        act.command(ref + 0.2 * (ref - fb.value.stroke_m))
         cycles += 1
         if t > 1.0:
             err_max = max(err_max, abs(ref - fb.value.stroke_m))
+
+    if in_callback:
+        act.add_feedback_callback(step)
+        time.sleep(seconds)
+    else:
+        while time.monotonic() - t0 < seconds:
+            fb = act.wait_feedback(0.05)
+            if fb is None:
+                missed += 1
+                continue
+            step(fb)
     timing = act.timing()
     return {
         "rate_hz": rate_hz,
@@ -65,7 +77,7 @@ def _loop(act: Cia402Actuator, seconds: float, rate_hz: float) -> dict[str, floa
     }
 
 
-def run_virtual(seconds: float, rate_hz: float) -> dict[str, float]:
+def run_virtual(seconds: float, rate_hz: float, in_callback: bool) -> dict[str, float]:
     channel = "canopen-benchmark"
     plant = Plant(load_profile(), dt=5e-4, seed=0, disturbances=False, noise=False)
     drive = Cia402Drive(plant, NODE_ID)
@@ -79,7 +91,7 @@ def run_virtual(seconds: float, rate_hz: float) -> dict[str, float]:
     try:
         act.start()
         act.node.sdo[0x2000].raw = 500
-        return _loop(act, seconds, rate_hz)
+        return _loop(act, seconds, rate_hz, in_callback)
     finally:
         act.shutdown()
         network.disconnect()
@@ -88,7 +100,7 @@ def run_virtual(seconds: float, rate_hz: float) -> dict[str, float]:
         tap.shutdown()
 
 
-def run_socketcand(seconds: float, rate_hz: float) -> dict[str, float]:
+def run_socketcand(seconds: float, rate_hz: float, in_callback: bool) -> dict[str, float]:
     rig = VirtualRig(
         "socketcand",
         clock="realtime",
@@ -102,7 +114,7 @@ def run_socketcand(seconds: float, rate_hz: float) -> dict[str, float]:
         act = open_cia402_actuator(Cia402Config(node_id=NODE_ID), cfg, loop_rate_hz=rate_hz)
         try:
             act.node.sdo[0x2000].raw = 500
-            return _loop(act, seconds, rate_hz)
+            return _loop(act, seconds, rate_hz, in_callback)
         finally:
             act.shutdown()
     finally:
@@ -114,14 +126,21 @@ def main() -> None:
     parser.add_argument("--link", choices=["virtual", "socketcand"], default="virtual")
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--rate", type=float, default=1000.0, help="SYNC / loop rate, Hz")
+    parser.add_argument(
+        "--in-callback",
+        action="store_true",
+        help="compute and send the RPDO in the TPDO callback (receive thread) instead of "
+        "waking a loop thread",
+    )
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     run = run_virtual if args.link == "virtual" else run_socketcand
-    out = {"link": args.link, **run(args.seconds, args.rate)}
+    out = {"link": args.link, **run(args.seconds, args.rate, args.in_callback)}
     if args.json:
         print(json.dumps(out))
         return
-    print(f"CiA 402 SYNC-driven loop, {args.link}, {args.rate:g} Hz, {args.seconds:g} s")
+    where = "in the TPDO callback" if args.in_callback else "loop thread woken by the TPDO"
+    print(f"CiA 402 SYNC-driven loop ({where}), {args.link}, {args.rate:g} Hz, {args.seconds:g} s")
     print(f"  cycles {out['cycles']}, SYNC sent {out['syncs_sent']}, "
           f"TPDO waits timed out {out['missed_tpdo']}")  # fmt: skip
     print(f"  TPDO in -> RPDO out: p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "

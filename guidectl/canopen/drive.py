@@ -160,6 +160,7 @@ class Cia402Actuator:
         self._answered_seq = -1
         self._latency: deque[float] = deque(maxlen=100_000)
         self.syncs_sent = 0
+        self._fb_callbacks: list[Callable[[Timed[SliderFeedback]], None]] = []
 
     # -- bring-up ---------------------------------------------------------------------------
     def start(self, timeout: float = 5.0) -> None:
@@ -308,6 +309,12 @@ class Cia402Actuator:
             self._fb_seq += 1
             self._t_tpdo = time.perf_counter()
             self._lock.notify_all()
+            feedback = self._feedback
+        for callback in self._fb_callbacks:  # a SYNC-driven loop without a thread hop
+            try:
+                callback(feedback)
+            except Exception:
+                log.exception("feedback callback failed")
 
     def _on_emcy(self, err: EmcyError) -> None:
         with self._lock:
@@ -422,6 +429,11 @@ class Cia402Actuator:
             seq = self._fb_seq
             self._lock.wait_for(lambda: self._fb_seq != seq, timeout)
             return self._feedback if self._fb_seq != seq else None
+
+    def add_feedback_callback(self, callback: Callable[[Timed[SliderFeedback]], None]) -> None:
+        """Call ``callback(feedback)`` on the receive thread for every TPDO1; it may call
+        :meth:`command` at once (the lowest TPDO → RPDO latency: no thread wake-up)."""
+        self._fb_callbacks.append(callback)
 
     def link_ok(self) -> bool:
         """The drive's heartbeat arrives (within ``heartbeat_timeout``)."""
