@@ -86,6 +86,8 @@ class DriveState(Enum):
 
 _VOLTAGE = {DriveState.READY_TO_SWITCH_ON, DriveState.SWITCHED_ON, DriveState.OPERATION_ENABLED,
             DriveState.QUICK_STOP_ACTIVE}  # fmt: skip
+_ENABLE_FROM = {DriveState.SWITCHED_ON, DriveState.READY_TO_SWITCH_ON,
+                DriveState.QUICK_STOP_ACTIVE}  # fmt: skip
 
 
 class _CyclicTask:
@@ -401,13 +403,12 @@ class Cia402Drive:
         elif cw & 0x0F == 0x07:  # switch on: 3, 5
             if s in (DriveState.READY_TO_SWITCH_ON, DriveState.OPERATION_ENABLED):
                 self._set(DriveState.SWITCHED_ON)
-        elif cw & 0x0F == 0x0F:  # enable operation: 4, 16 (and 3 + 4 in one step)
-            if s in (DriveState.SWITCHED_ON, DriveState.READY_TO_SWITCH_ON,
-                     DriveState.QUICK_STOP_ACTIVE):  # fmt: skip
-                self._set(DriveState.OPERATION_ENABLED)
-        if self.state == DriveState.OPERATION_ENABLED and self._raw(0x6061) == MODE_PP:
-            if cw & 0x10 and not old & 0x10:  # new set point (rising edge of bit 4)
-                self._pp_target = self._raw(0x607A)
+        elif cw & 0x0F == 0x0F and s in _ENABLE_FROM:  # enable operation: 4, 16 (3 + 4)
+            self._set(DriveState.OPERATION_ENABLED)
+        new_setpoint = cw & 0x10 and not old & 0x10  # rising edge of bit 4
+        enabled = self.state == DriveState.OPERATION_ENABLED
+        if new_setpoint and enabled and self._raw(0x6061) == MODE_PP:
+            self._pp_target = self._raw(0x607A)
 
     def _set(self, state: DriveState) -> None:
         if state == self.state:
@@ -495,8 +496,7 @@ class Cia402Drive:
             self.network.subscribe(cob, self._on_heartbeat)
         if self._hb_seen is not None and now - self._hb_seen > time_ms * 1e-3:
             self._hb_seen = None  # re-armed by the next heartbeat
-            if self.state in (DriveState.OPERATION_ENABLED, DriveState.SWITCHED_ON,
-                              DriveState.READY_TO_SWITCH_ON, DriveState.QUICK_STOP_ACTIVE):  # fmt: skip
+            if self.state in _VOLTAGE:
                 self.fault(EMCY_HEARTBEAT, "heartbeat_lost")
 
     def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:

@@ -159,7 +159,8 @@ class Cia402Config:
 
     def counts(self, stroke_m: float) -> int:
         """Drive counts for a slider stroke."""
-        return round(self.polarity * (stroke_m - self.position_offset_m) / self.position_resolution_m)
+        offset = stroke_m - self.position_offset_m
+        return round(self.polarity * offset / self.position_resolution_m)
 
     def stroke(self, counts: int) -> float:
         """Slider stroke (m) for drive counts."""

@@ -184,7 +184,9 @@ class Cia402Actuator:
             0x700 + cfg.host_node_id, bytes([0x05]), cfg.host_heartbeat_s
         )
         self._stop.clear()
-        self._sync_thread = threading.Thread(target=self._sync_loop, name="canopen-sync", daemon=True)
+        self._sync_thread = threading.Thread(
+            target=self._sync_loop, name="canopen-sync", daemon=True
+        )
         self._sync_thread.start()
         node.nmt.state = "OPERATIONAL"
         node.setup_402_state_machine(read_pdos=False)
@@ -440,7 +442,8 @@ class Cia402Actuator:
         with self._lock:
             if self._last_hb is None:
                 return False
-            return self._link_ok and self._clock() - self._last_hb <= self.config.heartbeat_timeout_s
+            fresh = self._clock() - self._last_hb <= self.config.heartbeat_timeout_s
+            return self._link_ok and fresh
 
     def fault(self) -> DriveFault | None:
         """The drive's fault, or ``None``."""

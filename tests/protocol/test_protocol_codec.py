@@ -300,7 +300,8 @@ def test_unknown_message_name():
 
 # -- decode rejects --------------------------------------------------------------------
 @pytest.mark.parametrize(
-    "frame_id", [0x000, 0x080, 0x100, 0x123, 0x6FF, 0x701, 0x7FF, 0x800, 0x03FC07FF, 0x03FC0100, 0x1FFFFFFF]
+    "frame_id",
+    [0x000, 0x080, 0x100, 0x123, 0x6FF, 0x701, 0x7FF, 0x800, 0x03FC07FF, 0x03FC0100, 0x1FFFFFFF],
 )
 def test_decode_unknown_id(frame_id):
     with pytest.raises(ProtocolError) as err:
