@@ -49,6 +49,11 @@ SIGINT / SIGTERM stop it cleanly (port closed, final statistics on stderr).
 
 faults (SimControl inject_fault, see docs/protocol.md): sensor_silence, sensor_stuck,
 slider_stall, actuator_saturation, corrupt_frames, link_drop, rig_restart.
+
+drive (--drive cia402 --node-id N): a CiA 402 servo drive on the same bus positions the
+slider (canopen LocalNode, guidectl/canopen/eds/guidectl-cia402-drive.eds): NMT, SDO,
+PDOs, SYNC, heartbeat, EMCY; cyclic synchronous position (8) and profile position (1).
+The rig's own messages have 29-bit IDs, the drive's the CiA 301 11-bit ones.
 """
 
 

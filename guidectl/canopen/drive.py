@@ -545,9 +545,10 @@ def open_cia402_actuator(
         The ``[cia402]`` settings (:func:`guidectl.canopen.config.load_canopen_config`).
     bus_config : dict
         python-can keywords for the bus the drive is on, as for the ``can`` link kind
-        (``interface``, ``channel``, ``host``, ``port`` ...). With socketcand and
-        SocketCAN this is a second connection next to the guidectl link's; a pty
-        (slcan) cannot be shared.
+        (``interface``, ``channel``, ``host``, ``port`` ...); a link configuration with
+        ``kind`` = ``"can"`` or ``"virtual"`` is taken as well (e.g.
+        ``VirtualRig.link_config()``). With socketcand and SocketCAN this is a second
+        connection next to the guidectl link's; a pty (slcan) cannot be shared.
     loop_rate_hz : float
         The loop rate: the SYNC rate and the drive's communication cycle period.
     travel_m : float, optional
@@ -559,7 +560,13 @@ def open_cia402_actuator(
 
     if not loop_rate_hz > 0:
         raise ConfigError(f"loop_rate_hz must be > 0, got {loop_rate_hz!r}")
-    bus = CanLink._open_bus(dict(bus_config))
+    bus_config = dict(bus_config)
+    kind = bus_config.pop("kind", "can")
+    if kind == "virtual":
+        bus_config.update(interface="virtual", ignore_config=True)
+    elif kind != "can":
+        raise ConfigError(f"a CiA 402 drive needs a CAN bus, not a {kind!r} link")
+    bus = CanLink._open_bus(bus_config)
     network = canopen.Network(bus)
     network.connect()  # a notifier on the bus we opened
     actuator = Cia402Actuator(
