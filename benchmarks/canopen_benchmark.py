@@ -42,13 +42,15 @@ def _loop(
     t0 = time.monotonic()
     missed = 0
     cycles = 0
+    refused = 0
     err_max = 0.0
 
     def step(fb: Timed[SliderFeedback]) -> None:
-        nonlocal cycles, err_max
+        nonlocal cycles, err_max, refused
         t = time.monotonic() - t0
         ref = 2e-3 * math.sin(2 * math.pi * 0.5 * t)
-        act.command(ref + 0.2 * (ref - fb.value.stroke_m))
+        if not act.command(ref + 0.2 * (ref - fb.value.stroke_m)):
+            refused += 1
         cycles += 1
         if t > 1.0:
             err_max = max(err_max, abs(ref - fb.value.stroke_m))
@@ -64,7 +66,10 @@ def _loop(
                 continue
             step(fb)
     timing = act.timing()
+    events = [e[0] for e in act.events()]
     return {
+        "commands_refused": refused,
+        "events": {name: events.count(name) for name in sorted(set(events))},
         "rate_hz": rate_hz,
         "cycles": cycles,
         "missed_tpdo": missed,
@@ -145,7 +150,8 @@ def main() -> None:
           f"TPDO waits timed out {out['missed_tpdo']}")  # fmt: skip
     print(f"  TPDO in -> RPDO out: p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
           f"max {out['max_us']:.0f} us ({out['samples']} samples)")  # fmt: skip
-    print(f"  tracking error (after 1 s) max {out['tracking_error_max_mm']:.3f} mm")
+    print(f"  tracking error (after 1 s) max {out['tracking_error_max_mm']:.3f} mm; "
+          f"commands refused (link lost) {out['commands_refused']}; events {out['events']}")
 
 
 if __name__ == "__main__":

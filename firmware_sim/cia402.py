@@ -31,9 +31,9 @@ adds, as a drive's firmware would:
 Threading: all of the drive runs on the thread that reads the bus (the rig node's),
 so the plant is only ever touched by one thread. :class:`DriveTapBus` wraps the rig's
 server bus: frames with a standard 11-bit ID go to the drive (the rig's DBC firmware
-only takes its 29-bit IDs, like a hardware acceptance filter), and periodic sends
-(canopen's heartbeat producer) are serviced from the same thread instead of a timer
-thread.
+only takes its 29-bit IDs, like a hardware acceptance filter). Only the heartbeat
+producer has a timer thread of its own (python-can's cyclic send task; the server
+buses' ``send`` is thread-safe).
 """
 
 from __future__ import annotations
@@ -90,35 +90,18 @@ _ENABLE_FROM = {DriveState.SWITCHED_ON, DriveState.READY_TO_SWITCH_ON,
                 DriveState.QUICK_STOP_ACTIVE}  # fmt: skip
 
 
-class _CyclicTask:
-    """A ``send_periodic`` task serviced by :meth:`DriveTapBus.service` (no thread)."""
-
-    def __init__(self, bus: DriveTapBus, msg: can.Message, period: float) -> None:
-        self._bus = bus
-        self.msg = msg
-        self.period = period
-        self.next_due = time.monotonic()
-        self.stopped = False
-
-    def stop(self) -> None:
-        self.stopped = True
-
-    def modify_data(self, msg: can.Message) -> None:
-        self.msg = msg
-
-
 class DriveTapBus(can.BusABC):
     """The rig's server bus as the rig node sees it, with the drive on it.
 
     ``recv`` hands every 11-bit frame to the drive (and never up to the rig node) and
     returns the other frames; ``send`` goes to the inner bus. Every ``recv`` call also
-    lets the drive run its timers (:meth:`Cia402Drive.poll`).
+    lets the drive run its timers (:meth:`Cia402Drive.poll`) once the frames received
+    so far are handled.
     """
 
     def __init__(self, inner: can.BusABC, drive: Cia402Drive) -> None:
         self.inner = inner
         self.drive = drive
-        self._tasks: list[_CyclicTask] = []
         self.channel_info = getattr(inner, "channel_info", "drive tap")
         super().__init__(channel=getattr(inner, "channel", None))
 
@@ -130,22 +113,11 @@ class DriveTapBus(can.BusABC):
 
     def send_periodic(  # type: ignore[override]
         self, msgs: can.Message, period: float, *args: Any, **kwargs: Any
-    ) -> _CyclicTask:
-        task = _CyclicTask(self, msgs, period)
-        self._tasks.append(task)
-        return task
-
-    def service(self) -> None:
-        """Send the periodic frames that are due (heartbeat producer)."""
-        now = time.monotonic()
-        self._tasks = [t for t in self._tasks if not t.stopped]
-        for task in self._tasks:
-            if now >= task.next_due:
-                task.next_due = max(task.next_due + task.period, now)
-                try:
-                    self.inner.send(task.msg)
-                except can.CanError as exc:
-                    log.debug("periodic send failed: %s", exc)
+    ) -> Any:
+        """Periodic frames (canopen's heartbeat producer) from python-can's cyclic task
+        on the inner bus: a timer of their own, as a drive's heartbeat is, so a rig loop
+        that falls behind under load does not also look dead."""
+        return self.inner.send_periodic(msgs, period, *args, **kwargs)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -154,7 +126,6 @@ class DriveTapBus(can.BusABC):
             if msg is None:
                 # every frame that arrived so far is handled: now the watchdogs may judge
                 self.drive.poll()
-                self.service()
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     return None, False
@@ -167,7 +138,6 @@ class DriveTapBus(can.BusABC):
             self.drive.on_frame(msg)
 
     def shutdown(self) -> None:
-        self._tasks.clear()
         try:
             self.inner.shutdown()
         finally:
