@@ -195,7 +195,7 @@ class Cia402Actuator:
         # every cycle while it walks the state machine; command() takes over after.
         node.rpdo[1].start(self.sync_period_s)
         try:
-            node.check_statusword(timeout=max(1.0, 50 * self.sync_period_s))
+            node.check_statusword(timeout=max(node.TIMEOUT_CHECK_TPDO, 50 * self.sync_period_s))
             if node.is_faulted():
                 node.reset_from_fault()
             node.state = "OPERATION ENABLED"
@@ -478,7 +478,8 @@ class Cia402Actuator:
         rpdo = self.node.rpdo[1]
         rpdo.start(self.sync_period_s)  # as in start(): BaseNode402 only sets the data
         try:
-            self.node.check_statusword(timeout=max(1.0, 50 * self.sync_period_s))
+            wait = max(self.node.TIMEOUT_CHECK_TPDO, 50 * self.sync_period_s)
+            self.node.check_statusword(timeout=wait)
             self.node.reset_from_fault()
         except RuntimeError as exc:
             log.warning("fault reset failed: %s", exc)

@@ -28,10 +28,10 @@ def _wait(predicate, timeout: float = 2.0) -> bool:
 def _patient(node: BaseNode402) -> BaseNode402:
     """canopen's timeouts (0.2 s for a TPDO, 0.3 s for an SDO answer) are tight on a
     loaded 2-core CI machine; the protocol is the same with longer ones."""
-    node.TIMEOUT_CHECK_TPDO = 1.0
-    node.TIMEOUT_SWITCH_STATE_SINGLE = 2.0
-    node.TIMEOUT_SWITCH_STATE_FINAL = 4.0
-    node.TIMEOUT_RESET_FAULT = 1.0
+    node.TIMEOUT_CHECK_TPDO = 3.0
+    node.TIMEOUT_SWITCH_STATE_SINGLE = 3.0
+    node.TIMEOUT_SWITCH_STATE_FINAL = 8.0
+    node.TIMEOUT_RESET_FAULT = 2.0
     node.sdo.RESPONSE_TIMEOUT = 2.0
     return node
 

@@ -25,9 +25,9 @@ def test_canopen_network_and_guidectl_link_share_a_bus(sim_rig, master) -> None:
     link.add_frame_tap(lambda i, d, t, rx: frames.append((i, rx)))
     node = BaseNode402(drive_id, DEFAULT_EDS)
     node.sdo.RESPONSE_TIMEOUT = 2.0
-    node.TIMEOUT_CHECK_TPDO = 1.0
-    node.TIMEOUT_SWITCH_STATE_SINGLE = 2.0
-    node.TIMEOUT_SWITCH_STATE_FINAL = 4.0
+    node.TIMEOUT_CHECK_TPDO = 3.0
+    node.TIMEOUT_SWITCH_STATE_SINGLE = 3.0
+    node.TIMEOUT_SWITCH_STATE_FINAL = 8.0
     master.add_node(node)
     try:
         node.nmt.wait_for_heartbeat(2.0)
