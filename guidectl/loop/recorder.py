@@ -23,6 +23,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import can
 
+from guidectl.protocol.codec import get_codec
+
 __all__ = ["CycleLog", "FrameRecorder", "RowSink", "read_cycle_log"]
 
 log = logging.getLogger(__name__)
@@ -236,7 +238,7 @@ class FrameRecorder:
             timestamp=timestamp,
             arbitration_id=arbitration_id,
             data=data,
-            is_extended_id=arbitration_id > 0x7FF,
+            is_extended_id=get_codec().is_extended_id(arbitration_id),
             is_rx=is_rx,
             channel=1,
         )

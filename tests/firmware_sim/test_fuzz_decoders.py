@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from firmware_sim.fuzzing import FuzzTargets, biased_raws, structured_frame
+from firmware_sim.fuzzing import FuzzTargets, biased_raws, fuzz_id_bytes, structured_frame
 from guidectl.protocol.codec import get_codec
 from guidectl.protocol.framing import encode_frame
 
@@ -28,8 +28,9 @@ def targets() -> Iterator[FuzzTargets]:
 
 IDS = sorted(m.frame_id for m in get_codec().messages)
 frames = st.tuples(
-    st.one_of(st.sampled_from(IDS), st.integers(0, 0x7FF)), st.binary(max_size=9)
-).map(lambda t: t[0].to_bytes(2, "little") + t[1])
+    st.one_of(st.sampled_from(IDS).map(fuzz_id_bytes), st.binary(min_size=2, max_size=2)),
+    st.binary(max_size=9),
+).map(lambda t: t[0] + t[1])
 
 
 # well-formed frames with arbitrary raw signal values: these get past the decoder and
@@ -54,7 +55,7 @@ def test_can_frame_decoders_never_raise(targets: FuzzTargets, name: str, data: b
 
 def test_fault_channel_beyond_the_sensors_is_refused(targets: FuzzTargets) -> None:
     """Regression (found by the fuzzer in CI): inject sensor_stuck on FaultChannel 5."""
-    frame = bytes.fromhex("5000") + b"\x21\x00\x00\x00\x00\x05\x00\x00"
+    frame = fuzz_id_bytes(get_codec().frame_id("SimControl")) + bytes.fromhex("2100000000050000")
     assert targets.rig_node_frame(frame) == "out_of_range"
     assert targets.dbc_decode(frame) == "out_of_range"
 
@@ -65,7 +66,7 @@ def test_fault_channel_beyond_the_sensors_is_refused(targets: FuzzTargets) -> No
         st.binary(max_size=40),
         st.builds(
             lambda f, i, b: bytearray(f[:i] + bytes([b]) + f[i + 1 :]),
-            st.just(encode_frame(1, 0x102, b"\x01\x02\x03\x04")[:-1]),
+            st.just(encode_frame(1, get_codec().frame_id("EdgeSensor3"), bytes(4))[:-1]),
             st.integers(0, 8),
             st.integers(0, 255),
         ),
