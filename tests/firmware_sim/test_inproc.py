@@ -158,7 +158,9 @@ def test_frames_go_through_the_codec_both_ways() -> None:
         stats = ip.link.stats
         assert stats.rx_messages == stats.rx_frames > 0 and not stats.counter_lost
         assert stats.tx_messages == 1
-        assert (0x080, False) in seen and (0x100, True) in seen
+        codec = ip.link.codec
+        assert (codec.frame_id("ActuatorCommand"), False) in seen
+        assert (codec.frame_id("EdgeSensor1"), True) in seen
         # strict encoding still applies on the in-process link
         with pytest.raises(ProtocolError):
             ip.link.send("ActuatorCommand", {"StrokeSetpoint": 1e12})

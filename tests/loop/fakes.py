@@ -44,6 +44,7 @@ class FakeRig:
     commands: list[RigCommand] = field(default_factory=list)
     writes_at: list[float] = field(default_factory=list)
     reconnects: int = 0
+    closed: bool = False
     closed_with: RigCommand | None = None
     _last_cmd: RigCommand | None = None
     _age_head: int = 10**9
@@ -96,4 +97,5 @@ class FakeRig:
         return "fake rig"
 
     def close(self, command: RigCommand | None = None) -> None:
+        self.closed = True
         self.closed_with = command

@@ -238,4 +238,5 @@ def test_run_until_stop_and_shutdown_switches_the_drive_off():
     loop.clock = LockstepClock(_Stepper())  # type: ignore[arg-type]
     loop.run(None, on_cycle=stop_after_200)
     assert 0.2 <= loop.summary()["duration_s"] < 0.21
-    assert fake.closed_with is not None and not fake.closed_with.enable
+    stop = fake.commands[-1]  # the last command written switches the drive off
+    assert fake.closed and not stop.enable and stop.mode == ActuatorMode.OFF
