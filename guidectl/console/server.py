@@ -1,0 +1,332 @@
+"""The console's HTTP server: the page, the JSON API and the live stream.
+
+Starlette app served by uvicorn in its own thread (never the loop's). Routes:
+
+========================  =====  ==========================================================
+``GET /``                 page   the console (``?token=...`` lets its buttons act)
+``GET /api/state``        read   latest sample + settings, limits, faults, design
+``GET /api/history``      read   buffered samples, ``?since=SEQ``
+``GET /api/stream``       read   server-sent events: one JSON list of new samples per event
+``GET /api/plot``         read   the Bokeh figures (JSON item)
+``POST /api/mode``        token  ``{"mode": "off"|"manual"|"servo-centre"|"auto"}``
+``POST /api/guide-point`` token  ``{"mm": 1.5}``
+``POST /api/jog``         token  ``{"mm_s": -2}`` (used in manual mode)
+``POST /api/deadband``    token  ``{"mm": 0.05}``
+``POST /api/controller``  token  ``{"controller": "pi-lead"|"zn-pid"}``
+``POST /api/log``         token  ``{"record": true|false}`` (cycle log start/stop)
+========================  =====  ==========================================================
+
+A state-changing request needs the session token (``Authorization: Bearer TOKEN`` or
+``?token=TOKEN``): without it 401 and nothing changes. A bad value gets 422 with the
+reason. A change is answered after the loop applied it (the reply is the new state), or
+503 if the loop did not take it within a second (it has ended or stalled).
+
+The stream never queues per client: each client reads the bridge's bounded sample
+buffer from its own position; a client that does not read only blocks its own
+coroutine (the socket's flow control), and one that falls more than the buffer behind
+skips ahead.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import ipaddress
+import json
+import logging
+import math
+import secrets
+import socket
+import threading
+from collections.abc import AsyncIterator
+from importlib import resources
+from typing import Any
+
+import uvicorn
+from starlette.applications import Starlette
+from starlette.requests import Request
+from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
+from starlette.routing import Mount, Route
+from starlette.staticfiles import StaticFiles
+
+from guidectl.console.bridge import BadValue, Command, ConsoleBridge
+from guidectl.console.plots import bokeh_version, bokehjs_dir, live_plots
+from guidectl.errors import ConfigError, GuidectlError
+
+__all__ = ["ConsoleServer", "check_bind", "new_token"]
+
+log = logging.getLogger(__name__)
+
+APPLY_TIMEOUT = 1.0
+"""Seconds a change request waits for the loop to apply it."""
+
+
+def new_token() -> str:
+    """A fresh session token (URL-safe, 128 bits)."""
+    return secrets.token_urlsafe(16)
+
+
+def check_bind(host: str, allow_remote: bool) -> None:
+    """Refuse a non-loopback address unless ``allow_remote``."""
+    if allow_remote:
+        return
+    if host == "localhost":
+        return
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        raise ConfigError(
+            f"--bind {host!r}: give an IP address (loopback unless --allow-remote)"
+        ) from None
+    if not loopback:
+        raise ConfigError(
+            f"--bind {host}: not a loopback address; add --allow-remote to serve the "
+            "console to other machines"
+        )
+
+
+def _clean(obj: Any) -> Any:
+    """JSON-able with non-finite floats as null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_clean(v) for v in obj]
+    return obj
+
+
+def _json(obj: Any, status_code: int = 200, **headers: str) -> JSONResponse:
+    return JSONResponse(_clean(obj), status_code=status_code, headers=headers or None)
+
+
+# request body field per command
+_FIELDS = {
+    Command.MODE: "mode",
+    Command.GUIDE_POINT: "mm",
+    Command.JOG: "mm_s",
+    Command.DEADBAND: "mm",
+    Command.CONTROLLER: "controller",
+    Command.RECORD: "record",
+}
+
+
+class ConsoleServer:
+    """The console's web server in a background thread.
+
+    Parameters
+    ----------
+    bridge : ConsoleBridge
+        The running loop's adapter.
+    host : str
+        Address to bind (loopback unless ``allow_remote``).
+    port : int
+        TCP port; 0 picks a free one (see :attr:`port` after :meth:`start`).
+    token : str, optional
+        Session token (default: a new random one).
+    allow_remote : bool
+        Allow a non-loopback ``host``.
+    window_s : float
+        Initial trace window of the page, s.
+    """
+
+    def __init__(
+        self,
+        bridge: ConsoleBridge,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        token: str | None = None,
+        allow_remote: bool = False,
+        window_s: float = 30.0,
+    ) -> None:
+        check_bind(host, allow_remote)
+        if not 0 <= port <= 65535:
+            raise ConfigError(f"--port must lie in [0, 65535] (got {port})")
+        if not 10 <= window_s <= 60:
+            raise ConfigError(f"trace window must lie in [10, 60] s (got {window_s:g})")
+        self.bridge = bridge
+        self.host = host
+        self.port = port
+        self.token = token or new_token()
+        self.window_s = window_s
+        self.app = self._make_app()
+        self._server: uvicorn.Server | None = None
+        self._thread: threading.Thread | None = None
+        self._sock: socket.socket | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------
+    @property
+    def url(self) -> str:
+        """The page's address with the token."""
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/?token={self.token}"
+
+    def start(self, timeout: float = 10.0) -> None:
+        """Bind, start serving in a thread and wait until it accepts connections."""
+        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((self.host, self.port))
+        except OSError as exc:
+            sock.close()
+            raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc.strerror}") from exc
+        sock.listen(64)
+        self._sock = sock
+        self.port = sock.getsockname()[1]
+        config = uvicorn.Config(
+            self.app,
+            log_level="warning",
+            access_log=False,
+            lifespan="off",
+            timeout_graceful_shutdown=1,
+            ws="none",
+        )
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(
+            target=self._server.run, kwargs={"sockets": [sock]}, name="console-http", daemon=True
+        )
+        self._thread.start()
+        ready = threading.Event()
+        for _ in range(round(timeout / 0.01)):
+            if self._server.started:
+                ready.set()
+                break
+            if not self._thread.is_alive():
+                break
+            ready.wait(0.01)
+        if not ready.is_set():
+            self.stop()
+            raise GuidectlError("the console's web server did not start")
+
+    def stop(self) -> None:
+        """Stop serving (idempotent)."""
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> ConsoleServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- the app -----------------------------------------------------------------------
+    def _authorized(self, request: Request) -> bool:
+        auth = request.headers.get("authorization", "")
+        given = auth[7:].strip() if auth.lower().startswith("bearer ") else None
+        if given is None:
+            given = request.query_params.get("token")
+        return given is not None and hmac.compare_digest(given.encode(), self.token.encode())
+
+    def _make_app(self) -> Starlette:
+        bridge = self.bridge
+
+        async def page(request: Request) -> Response:
+            html = resources.files("guidectl.console").joinpath("page.html").read_text("utf-8")
+            html = html.replace("{{BOKEH_VERSION}}", bokeh_version())
+            return HTMLResponse(html, headers={"Cache-Control": "no-store"})
+
+        async def state(request: Request) -> Response:
+            return _json(bridge.state())
+
+        async def history(request: Request) -> Response:
+            try:
+                since = int(request.query_params.get("since", "0"))
+            except ValueError:
+                return _json({"error": "since must be an integer"}, 422)
+            return _json(bridge.history(since))
+
+        async def plot(request: Request) -> Response:
+            gp = bridge.latest["guide_point_mm"] if bridge.latest else 0.0
+            item = live_plots(self.window_s, gp)
+            return _json({"item": item, "window_s": self.window_s})
+
+        async def stream(request: Request) -> Response:
+            try:
+                since = int(request.query_params.get("since", "0"))
+            except ValueError:
+                return _json({"error": "since must be an integer"}, 422)
+            period = 1.0 / bridge.sample_hz
+
+            async def events() -> AsyncIterator[str]:
+                nonlocal since
+                yield "retry: 1000\n\n"
+                while not (self._server is not None and self._server.should_exit):
+                    new = bridge.history(since)
+                    if new:
+                        since = new[-1]["seq"]
+                        yield f"id: {since}\ndata: {json.dumps(_clean(new))}\n\n"
+                    elif bridge.finished:
+                        yield "event: end\ndata: {}\n\n"
+                        return
+                    await asyncio.sleep(period)
+
+            return StreamingResponse(
+                events(),
+                media_type="text/event-stream",
+                headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+            )
+
+        def change(command: Command) -> Any:
+            field = _FIELDS[command]
+
+            async def handler(request: Request) -> Response:
+                if not self._authorized(request):
+                    return _json(
+                        {"error": "a session token is needed (Authorization: Bearer TOKEN)"},
+                        401,
+                        **{"WWW-Authenticate": 'Bearer realm="guidectl console"'},
+                    )
+                try:
+                    body = json.loads(await request.body() or b"null")
+                except (ValueError, UnicodeDecodeError) as exc:
+                    return _json({"error": f"body is not JSON: {exc}"}, 422)
+                if not isinstance(body, dict) or field not in body:
+                    return _json({"error": f'body must be a JSON object with "{field}"'}, 422)
+                extra = sorted(set(body) - {field})
+                if extra:
+                    return _json({"error": f"unknown field(s): {', '.join(extra)}"}, 422)
+                try:
+                    fut = bridge.submit(command, body[field])
+                except BadValue as exc:
+                    return _json({"error": str(exc)}, 422)
+                try:
+                    await asyncio.wait_for(asyncio.wrap_future(fut), APPLY_TIMEOUT)
+                except TimeoutError:
+                    return _json({"error": "the loop did not take the change in time"}, 503)
+                except BadValue as exc:
+                    return _json({"error": str(exc)}, 422)
+                except GuidectlError as exc:
+                    return _json({"error": str(exc)}, 503)
+                return _json(bridge.state())
+
+            return handler
+
+        routes = [
+            Route("/", page),
+            Route("/api/state", state),
+            Route("/api/history", history),
+            Route("/api/plot", plot),
+            Route("/api/stream", stream),
+            Route("/api/mode", change(Command.MODE), methods=["POST"]),
+            Route("/api/guide-point", change(Command.GUIDE_POINT), methods=["POST"]),
+            Route("/api/jog", change(Command.JOG), methods=["POST"]),
+            Route("/api/deadband", change(Command.DEADBAND), methods=["POST"]),
+            Route("/api/controller", change(Command.CONTROLLER), methods=["POST"]),
+            Route("/api/log", change(Command.RECORD), methods=["POST"]),
+            Mount("/static/bokeh", StaticFiles(directory=bokehjs_dir()), name="bokehjs"),
+            Mount(
+                "/static/console",
+                StaticFiles(packages=[("guidectl.console", "static")]),
+                name="console",
+            ),
+        ]
+        return Starlette(routes=routes)
+
