@@ -6,7 +6,7 @@ import argparse
 from collections.abc import Sequence
 
 from guidectl import __version__
-from guidectl.cli import design, run, web
+from guidectl.cli import console, design, run, web
 from guidectl.cli.common import add_common_options, run_main
 
 __all__ = ["build_parser", "main"]
@@ -24,6 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     web.add_parser(sub)
     design.add_parser(sub)
     run.add_parser(sub)
+    console.add_parser(sub)
     return parser
 
 

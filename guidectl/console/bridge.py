@@ -205,7 +205,7 @@ class ConsoleBridge:
     controllers : mapping of str to Controller
         The controllers the operator may choose from, by name.
     design : mapping
-        The design's margins and compensator (shown on the page).
+        Per controller name, its design's margins and compensator (shown on the page).
     cycle_log : GatedCycleLog, optional
         The loop's cycle log, for start/stop.
     sample_hz : float
@@ -333,7 +333,7 @@ class ConsoleBridge:
             controller=self.controller_name,
             controllers=list(self.controllers),
             modes=list(MODES),
-            design=self.design,
+            design=self.design.get(self.controller_name, {}),
             ranges=self.limits_ranges,
             recording=None if self.cycle_log is None else self.cycle_log.recording,
             cycle_log=None if self.cycle_log is None else str(self.cycle_log.path),

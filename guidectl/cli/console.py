@@ -1,0 +1,187 @@
+"""``guidectl console``: the guide loop plus a local web page and HTTP API to run it.
+
+Takes the options of ``guidectl run`` (virtual rig by default, a real one with
+``--link``); ``--port`` is the web page's port here (the socketcand port of a real rig
+is ``--can-port``). Prints one JSON line when the page is up::
+
+    {"ready": true, "url": "http://127.0.0.1:PORT/?token=...", "token": "...", "port": PORT, ...}
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import datetime as dt
+import math
+import signal
+from pathlib import Path
+from typing import Any
+
+from guidectl.cli.common import emit_json
+from guidectl.cli.run import _rig_links
+from guidectl.cli.run import add_parser as add_run_parser
+from guidectl.console.bridge import (
+    ConsoleBridge,
+    GatedCycleLog,
+    LoopSettings,
+    build_loop,
+    log_columns,
+)
+from guidectl.console.server import ConsoleServer, check_bind
+from guidectl.design import design_for_profile
+from guidectl.errors import ConfigError
+from guidectl.loop.recorder import CycleLog, FrameRecorder
+from guidectl.loop.timing import MAX_LOOP_RATE
+from guidectl.rig import load_profile
+
+__all__ = ["add_parser", "console_command"]
+
+CONTROLLERS = {"pi-lead": "design", "zn-pid": "zn-pid"}
+"""Controller names offered on the page -> the design's name for them."""
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Register ``guidectl console`` (``guidectl run``'s options plus the web page's)."""
+    holder = argparse.ArgumentParser(add_help=False)
+    run_sub = holder.add_subparsers()
+    add_run_parser(run_sub)
+    run_parser = run_sub.choices["run"]
+    p = sub.add_parser(
+        "console",
+        parents=[run_parser],
+        conflict_handler="resolve",
+        help="run the guide loop with a live web page and an HTTP API to control it",
+        description="The guide loop of `guidectl run` plus a local web page: live traces, "
+        "mode keys, jog, guide point, dead band, controller choice, cycle-log start/stop; "
+        "the same HTTP API for scripts. Binds loopback only unless --allow-remote. "
+        "Prints one JSON line {ready, url, token, port} when the page is up.",
+    )
+    p.add_argument("--port", type=int, default=0, help="web page port (0: a free one; default)")
+    p.add_argument("--can-port", type=int, help="socketcand port of a real rig (--link can)")
+    p.add_argument("--bind", default="127.0.0.1", help="web page address (default loopback)")
+    p.add_argument(
+        "--allow-remote", action="store_true", help="allow a non-loopback --bind address"
+    )
+    p.add_argument(
+        "--sample-hz", type=float, default=20.0, help="live-sample rate of the page (default 20)"
+    )
+    p.add_argument(
+        "--window", type=float, default=30.0, help="initial trace window, 10-60 s (default 30)"
+    )
+    p.add_argument("--json", action="store_true", help="end with one JSON summary line")
+    p.set_defaults(func=console_command)
+
+
+def console_command(args: argparse.Namespace) -> int:
+    """Run the guide loop with the console's web server."""
+    profile = load_profile(args.rig)
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration must be > 0 s (got {args.duration!r})")
+    rate = args.rate if args.rate is not None else profile.loop_rate
+    if not (math.isfinite(rate) and 0 < rate <= MAX_LOOP_RATE):
+        raise ConfigError(f"--rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate!r})")
+    if not (math.isfinite(args.sample_hz) and 10 <= args.sample_hz <= 100):
+        raise ConfigError(f"--sample-hz must lie in [10, 100] (got {args.sample_hz!r})")
+    if not 10 <= args.window <= 60:
+        raise ConfigError(f"--window must lie in [10, 60] s (got {args.window!r})")
+    check_bind(args.bind, args.allow_remote)
+    if not 0 <= args.port <= 65535:
+        raise ConfigError(f"--port must lie in [0, 65535] (got {args.port})")
+    design = design_for_profile(profile, loop_rate=rate)
+    controllers = {name: design.controller(which) for name, which in CONTROLLERS.items()}
+    margins = {"pi-lead": design.design.to_dict(), "zn-pid": design.zn.to_dict()}
+    settings = LoopSettings(
+        rate_hz=rate,
+        mode=args.mode,
+        source=args.source,
+        guide_point=args.guide_point * 1e-6,
+        deadband=args.deadband * 1e-6,
+        jog_speed=args.jog_speed * 1e-3,
+        stale_action=args.stale_action,
+        controller=args.controller,
+        lockstep=args.lockstep,
+        sched_fifo=args.sched_fifo,
+        cpu=args.cpu,
+    )
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    out = Path(args.log_dir) / f"console-{stamp}"
+    out.mkdir(parents=True, exist_ok=True)
+    duration = args.duration if args.duration is not None else float("inf")
+    link_args = copy.copy(args)
+    link_args.port = args.can_port  # the socketcand port of guidectl run's --link can
+    with _rig_links(link_args, profile) as (factory, rig_info):
+        span = profile.entering_span()
+        header: dict[str, Any] = {
+            "kind": "guidectl console",
+            "rig": profile.rig_name,
+            "rig_source": profile.source,
+            "link": rig_info,
+            "controller": controllers[args.controller].name,
+            "speed_m_s": profile.machine_speed,
+            "tension_N": profile.machine_tension,
+            "web": {
+                "modulus_Pa": profile.web_modulus,
+                "thickness_m": profile.web_thickness,
+                "width_m": profile.web_width,
+            },
+            "KL": span.KL,
+            "T1_s": span.T1,
+            "loop_rate_hz": rate,
+            "mode": args.mode,
+            "source": args.source,
+            "guide_point_m": settings.guide_point,
+            "design": design.design.to_dict(),
+        }
+        link = factory()
+        cycle_log = GatedCycleLog(CycleLog(out / "cycles.csv", log_columns(), header))
+        frame_log = None if args.can_log == "none" else FrameRecorder(out / f"can.{args.can_log}")
+        loop = build_loop(link, profile, controllers, settings, cycle_log, frame_log, factory)
+        bridge = ConsoleBridge(
+            loop,
+            profile,
+            controllers,
+            design=margins,
+            cycle_log=cycle_log,
+            sample_hz=args.sample_hz,
+            info={"rig": profile.rig_name, **rig_info},
+        )
+        server = ConsoleServer(
+            bridge, args.bind, args.port, allow_remote=args.allow_remote, window_s=args.window
+        )
+
+        def _stop(_signum: int, _frame: object) -> None:
+            bridge.stop()
+
+        old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            server.start()
+            emit_json(
+                {
+                    "ready": True,
+                    "url": server.url,
+                    "token": server.token,
+                    "port": server.port,
+                    "log_dir": str(out),
+                }
+            )
+            bridge.run(duration)
+        finally:
+            server.stop()
+            for s, h in old.items():
+                signal.signal(s, h)
+            loop.link.shutdown()
+        summary = bridge.summary(out / "cycles.csv")
+        summary["can_log"] = None if frame_log is None else str(frame_log.path)
+        summary["rig"] = rig_info
+        summary["cycle_log_rows_dropped"] = cycle_log.rows_dropped
+    if args.json:
+        emit_json(summary)
+    else:
+        e = summary["error_mm"]
+        print(
+            f"{summary['controller']}: {summary['duration_s']:.1f} s, error rms "
+            f"{e['rms']:.4f} mm, p99 {e['p99']:.4f} mm; loop p99 lateness "
+            f"{summary['loop']['p99_us']:.0f} us, overruns {summary['loop']['overruns']}; "
+            f"faults {len(summary['faults'])}; log {out}"
+        )
+    return 0
