@@ -347,6 +347,7 @@ class ConsoleBridge:
     def on_cycle(self, loop: GuideLoop, t: float) -> None:
         """Apply queued commands and take a sample every few cycles (never blocks)."""
         self.running = True
+        done: list[_Pending] = []
         while True:
             try:
                 p = self._commands.get_nowait()
@@ -358,13 +359,16 @@ class ConsoleBridge:
                 log.warning("console command %s failed: %s", p.command, exc)
                 p.future.set_exception(exc)
             else:
-                self._cycles = 0  # sample now: the reply shows the change
-                self.latest = self._sample(loop)
-                p.future.set_result(self.latest)
+                done.append(p)
         if len(loop.events) != self._n_events:
             for ev in loop.events[self._n_events :]:
                 self.events.append(ev.to_dict())
             self._n_events = len(loop.events)
+        if done:
+            self._cycles = 0  # sample now: the reply shows the change
+            self.latest = self._sample(loop)
+            for p in done:
+                p.future.set_result(self.latest)
         self._cycles += 1
         if self._cycles >= self._every:
             self._cycles = 0
