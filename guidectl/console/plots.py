@@ -65,7 +65,7 @@ def live_plots(window_s: float = 30.0, guide_point_mm: float = 0.0) -> dict[str,
 
     err = figure(title="Guiding error", y_axis_label="mm", **common)
     err.line("t", "error", source=source, color="#1f77b4", legend_label="measured")
-    err.line("t", "true_error", source=source, color="#2ca02c", legend_label="true (virtual rig)")
+    err.line("t", "true_error", source=source, color="#2ca02c", legend_label="true (if the rig reports it)")
     err.add_layout(Span(location=0, dimension="width", line_color="#888", line_dash="dashed"))
 
     pos = figure(title="Web position at each head", y_axis_label="mm", **common)
@@ -84,11 +84,15 @@ def live_plots(window_s: float = 30.0, guide_point_mm: float = 0.0) -> dict[str,
 
     web = figure(title="Web speed and tension", y_axis_label="m/s", x_axis_label="loop time, s",
                  **common)
-    web.extra_y_ranges = {"tension": DataRange1d()}
+    sp = web.line("t", "speed", source=source, color="#17becf", legend_label="speed, m/s")
+    web.y_range = DataRange1d(renderers=[sp], range_padding=0.2)
+    web.extra_y_ranges = {"tension": DataRange1d(range_padding=0.2)}
     web.add_layout(LinearAxis(y_range_name="tension", axis_label="N"), "right")
-    web.line("t", "speed", source=source, color="#17becf", legend_label="speed, m/s")
-    web.line("t", "tension", source=source, color="#bcbd22", legend_label="tension, N",
-             y_range_name="tension")
+    tn = web.line(
+        "t", "tension", source=source, color="#bcbd22", legend_label="tension, N",
+        y_range_name="tension",
+    )
+    web.extra_y_ranges["tension"].renderers = [tn]
     for p in (err, pos, stroke, web):
         p.legend.location = "top_left"
         p.legend.click_policy = "hide"

@@ -1,0 +1,204 @@
+"""The console page in a real browser: Debian's headless Chromium driven by selenium.
+
+The module's setup saves a screenshot of the page to docs/figures/console.png.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from guidectl.loop.recorder import read_cycle_log
+
+from .conftest import Console
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "figures" / "console.png"
+
+if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
+    pytest.skip(
+        "Debian's chromium and chromium-driver are not installed "
+        "(apt-get install -y chromium chromium-driver; .ci/run does it)",
+        allow_module_level=True,
+    )
+
+webdriver = pytest.importorskip("selenium.webdriver")
+from selenium.webdriver.chrome.service import Service  # noqa: E402
+from selenium.webdriver.common.by import By  # noqa: E402
+from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+
+
+def chromium(width: int = 1400, height: int = 1150) -> tuple[Any, str]:
+    """A headless Chromium (selenium driver) and its temporary profile directory."""
+    profile = tempfile.mkdtemp(prefix="guidectl-chromium-")
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = str(CHROMIUM)
+    for flag in (
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        "--no-first-run",
+        f"--user-data-dir={profile}",
+        f"--window-size={width},{height}",
+    ):
+        opts.add_argument(flag)
+    try:
+        driver = webdriver.Chrome(service=Service(str(CHROMEDRIVER)), options=opts)
+    except BaseException:
+        shutil.rmtree(profile, ignore_errors=True)
+        raise
+    driver.set_script_timeout(20)
+    return driver, profile
+
+
+@pytest.fixture(scope="module")
+def browser(console: Console) -> Iterator[Any]:
+    """Chromium with the console page open (token link); saves the screenshot."""
+    driver, profile = chromium()
+    try:
+        driver.get(console.ready["url"])
+        WebDriverWait(driver, 60).until(
+            lambda d: d.execute_script("return window.consoleLive && window.consoleLive.samples")
+            > 0
+        )
+        # let the traces fill a few seconds for the picture, with a guide-point step in it
+        time.sleep(4.0)
+        console.post("/api/guide-point", {"mm": 1.0})
+        time.sleep(4.0)
+        console.post("/api/guide-point", {"mm": 0.0})
+        time.sleep(3.0)
+        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+        assert driver.save_screenshot(str(SCREENSHOT))
+        yield driver
+    finally:
+        driver.quit()
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+def _live(driver: Any) -> dict[str, Any]:
+    return dict(
+        driver.execute_script(
+            "const l = window.consoleLive;"
+            "return {samples: l.samples, lastT: l.lastT, points: l.source.data.t.length,"
+            " lastError: l.source.data.error[l.source.data.error.length - 1]};"
+        )
+    )
+
+
+def test_page_loads_with_bokeh_figures(browser: Any) -> None:
+    assert browser.title == "guidectl console"
+    assert browser.execute_script("return typeof Bokeh") == "object"
+    # Bokeh 3 draws into canvases inside shadow roots
+    canvases = browser.execute_script(
+        "function count(root) { let n = root.querySelectorAll('canvas').length;"
+        " for (const el of root.querySelectorAll('*')) if (el.shadowRoot) n += count(el.shadowRoot);"
+        " return n; }"
+        "return count(document.getElementById('plots'));"
+    )
+    assert canvases >= 4, "no Bokeh canvas on the page"
+    figures = browser.execute_script(
+        "return Bokeh.documents[Bokeh.documents.length - 1].roots()[0].children.length"
+    )
+    assert figures == 4
+    assert browser.find_element(By.ID, "conn").text == "live"
+    assert SCREENSHOT.stat().st_size > 20_000
+    logs = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    assert not logs, logs
+
+
+def test_traces_move(browser: Any) -> None:
+    a = _live(browser)
+    time.sleep(1.5)
+    b = _live(browser)
+    assert b["samples"] - a["samples"] >= 15  # >= 10 Hz
+    assert b["lastT"] > a["lastT"] + 1.0
+    assert b["points"] >= a["points"]
+    assert isinstance(b["lastError"], float | int)
+    t = float(browser.find_element(By.ID, "v-t").text)
+    assert t >= a["lastT"]
+
+
+def test_manual_key_changes_the_loop_mode(browser: Any, console: Console) -> None:
+    try:
+        browser.find_element(By.ID, "mode-manual").click()
+        st = console.wait_state(lambda s: s["mode"] == "manual", timeout=5)
+        t_manual = [e["t"] for e in st["events"] if e["detail"] == "auto -> manual"][-1]
+        WebDriverWait(browser, 5).until(
+            lambda d: d.find_element(By.ID, "mode").text == "manual"
+        )
+        assert "active" in browser.find_element(By.ID, "mode-manual").get_attribute("class")
+        # the cycle log records the loop in manual mode (its rows are written in blocks)
+        deadline = time.monotonic() + 10
+        while True:
+            _, cols, rows = read_cycle_log(console.cycle_log)
+            manual = [r for r in rows if r[cols.index("mode")] == "manual"]
+            if manual:
+                break
+            assert time.monotonic() < deadline, "no manual row in the cycle log"
+            time.sleep(0.3)
+        # the first manual row is the cycle right after the mode event
+        assert float(manual[0][cols.index("t_s")]) == pytest.approx(t_manual, abs=0.1)
+    finally:
+        browser.find_element(By.ID, "mode-auto").click()
+        console.wait_state(lambda s: s["mode"] == "auto", timeout=5)
+
+
+def test_jog_moves_the_slider(browser: Any, console: Console) -> None:
+    try:
+        browser.find_element(By.ID, "mode-manual").click()
+        console.wait_state(lambda s: s["mode"] == "manual", timeout=5)
+        speed = browser.find_element(By.ID, "jog-speed")
+        speed.clear()
+        speed.send_keys("5")
+        s0 = console.state()["stroke_mm"]
+        browser.find_element(By.ID, "jog-plus").click()
+        st = console.wait_state(lambda s: s["stroke_mm"] > s0 + 2.0, timeout=5)
+        assert st["jog_mm_s"] == pytest.approx(5.0)
+        browser.find_element(By.ID, "jog-stop").click()
+        console.wait_state(lambda s: s["jog_mm_s"] == 0, timeout=5)
+        s1 = console.state()["stroke_mm"]
+        browser.find_element(By.ID, "jog-minus").click()
+        console.wait_state(lambda s: s["stroke_mm"] < s1 - 2.0, timeout=5)
+    finally:
+        browser.find_element(By.ID, "jog-stop").click()
+        browser.find_element(By.ID, "mode-auto").click()
+        console.wait_state(lambda s: s["mode"] == "auto" and s["jog_mm_s"] == 0, timeout=5)
+
+
+def test_page_without_the_token_is_refused(console: Console) -> None:
+    driver, profile = chromium(900, 700)
+    try:
+        driver.get(console.base + "/")
+        WebDriverWait(driver, 60).until(
+            lambda d: d.execute_script("return window.consoleLive && window.consoleLive.samples")
+            > 0
+        )
+        assert "read-only" in driver.find_element(By.ID, "message").text
+        driver.find_element(By.ID, "mode-off").click()
+        WebDriverWait(driver, 5).until(
+            lambda d: d.find_element(By.ID, "message").text.startswith("401")
+        )
+        status = driver.execute_async_script(
+            "const done = arguments[0];"
+            "fetch('/api/mode', {method: 'POST', body: JSON.stringify({mode: 'off'})})"
+            ".then(r => done(r.status));"
+        )
+        assert status == 401
+        time.sleep(0.2)
+        assert console.state()["mode"] == "auto"
+    finally:
+        driver.quit()
+        shutil.rmtree(profile, ignore_errors=True)
