@@ -1,11 +1,18 @@
 """Console benchmark: the guide loop's lateness with and without the console page open.
 
 Runs ``guidectl console`` (virtual rig, real time, 1 kHz) for ``--seconds`` several
-times, alternating: without a browser, and with Debian's headless Chromium showing the
-page (live traces at the console's sample rate) for the whole run. Each run's
-``--json`` summary gives the loop's lateness (cycle start against the ideal schedule);
-printed per run, then the median of each kind and their ratio (target: with the page
-within 1.2x of without). Alternating the kinds spreads a busy machine's noise over both.
+times, alternating three kinds of run:
+
+* ``none``   -- nobody looks (the web server idles in its thread);
+* ``stream`` -- four clients read the live stream and one polls ``/api/state`` at 5 Hz
+  (from this process: the console's own cost of serving, without a browser's CPU);
+* ``page``   -- Debian's headless Chromium shows the page (live Bokeh traces) for the
+  whole run. The browser runs at nice 19, as a lab PC's browser would on another core:
+  on a small shared machine its rendering otherwise takes the CPU from everything.
+
+Each run's ``--json`` summary gives the loop's lateness (cycle start against the ideal
+schedule); printed per run, then the median p99 of each kind and its ratio to ``none``
+(target: within 1.2x). Alternating the kinds spreads a busy machine's noise over all.
 
 Usage::
 
@@ -22,11 +29,14 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMEDRIVER = "/usr/bin/chromedriver"
+KINDS = ("none", "stream", "page")
 
 
 def _browser(url: str) -> tuple[Any, str]:
@@ -34,6 +44,9 @@ def _browser(url: str) -> tuple[Any, str]:
     from selenium.webdriver.chrome.service import Service
 
     profile = tempfile.mkdtemp(prefix="guidectl-bench-chromium-")
+    niced = Path(profile) / "chromedriver-nice"
+    niced.write_text(f'#!/bin/sh\nexec nice -n 19 {CHROMEDRIVER} "$@"\n')
+    niced.chmod(0o755)
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
     for flag in (
@@ -42,13 +55,36 @@ def _browser(url: str) -> tuple[Any, str]:
         "--no-first-run", f"--user-data-dir={profile}", "--window-size=1400,1000",
     ):  # fmt: skip
         opts.add_argument(flag)
-    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    driver = webdriver.Chrome(service=Service(str(niced)), options=opts)
     driver.get(url)
     return driver, profile
 
 
-def run_once(seconds: float, page: bool, log_dir: Path) -> dict[str, Any]:
-    """One ``guidectl console`` run; its summary plus how many samples the page drew."""
+def _clients(base: str, stop: threading.Event, counts: list[int]) -> list[threading.Thread]:
+    import httpx
+
+    def reader() -> None:
+        with httpx.stream("GET", base + "/api/stream", timeout=30.0) as r:
+            for line in r.iter_lines():
+                if line.startswith("data: "):
+                    counts[0] += len(json.loads(line[6:]))
+                if stop.is_set():
+                    return
+
+    def poller() -> None:
+        while not stop.is_set():
+            httpx.get(base + "/api/state", timeout=30.0)
+            time.sleep(0.2)
+
+    threads = [threading.Thread(target=reader, daemon=True) for _ in range(4)]
+    threads.append(threading.Thread(target=poller, daemon=True))
+    for t in threads:
+        t.start()
+    return threads
+
+
+def run_once(seconds: float, kind: str, log_dir: Path) -> dict[str, Any]:
+    """One ``guidectl console`` run; its summary plus how many samples were shown."""
     args = [
         sys.executable, "-m", "guidectl.cli.main", "console", "--duration", str(seconds),
         "--json", "--can-log", "none", "--log-dir", str(log_dir), "--port", "0",
@@ -59,11 +95,18 @@ def run_once(seconds: float, page: bool, log_dir: Path) -> dict[str, Any]:
     try:
         assert proc.stdout is not None
         ready = json.loads(proc.stdout.readline())
-        if page:
+        stop = threading.Event()
+        counts = [0]
+        if kind == "page":
             driver, profile = _browser(ready["url"])
+        elif kind == "stream":
+            _clients(f"http://127.0.0.1:{ready['port']}", stop, counts)
         out = proc.stdout.read()  # until the run ends
+        stop.set()
         if driver is not None:
             drawn = driver.execute_script("return window.consoleLive && window.consoleLive.samples")
+        elif kind == "stream":
+            drawn = counts[0]
         proc.wait(30)
         summary = json.loads(out.strip().splitlines()[-1])
     finally:
@@ -76,7 +119,7 @@ def run_once(seconds: float, page: bool, log_dir: Path) -> dict[str, Any]:
             proc.wait(30)
     loop = summary["loop"]
     return {
-        "page": page,
+        "kind": kind,
         "p50_us": loop["p50_us"],
         "p99_us": loop["p99_us"],
         "max_us": loop["max_us"],
@@ -89,7 +132,7 @@ def run_once(seconds: float, page: bool, log_dir: Path) -> dict[str, Any]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0)
-    ap.add_argument("--rounds", type=int, default=2, help="pairs of runs (without, with)")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of (none, stream, page)")
     ap.add_argument("--out", type=Path, help="also write the results as JSON")
     a = ap.parse_args()
     if not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()):
@@ -97,34 +140,29 @@ def main() -> None:
     runs = []
     with tempfile.TemporaryDirectory(prefix="guidectl-console-bench-") as tmp:
         for _ in range(a.rounds):
-            for page in (False, True):
-                r = run_once(a.seconds, page, Path(tmp))
+            for kind in KINDS:
+                r = run_once(a.seconds, kind, Path(tmp))
                 runs.append(r)
                 print(
-                    f"{'page open' if page else 'no page  '}: lateness p50 {r['p50_us']:7.0f} "
+                    f"{kind:<6}: lateness p50 {r['p50_us']:7.0f} "
                     f"us  p99 {r['p99_us']:7.0f} us  max {r['max_us']:8.0f} us  overruns "
                     f"{r['overruns']:5d}/{r['cycles']} cycles"
-                    + ("" if r["samples_drawn"] is None else f"  samples drawn {r['samples_drawn']}"),
+                    + ("" if r["samples_drawn"] is None else f"  drawn {r['samples_drawn']}"),
                     flush=True,
                 )
-    without = statistics.median(r["p99_us"] for r in runs if not r["page"])
-    with_page = statistics.median(r["p99_us"] for r in runs if r["page"])
-    ratio = with_page / without if without > 0 else float("nan")
+    p99 = {k: statistics.median(r["p99_us"] for r in runs if r["kind"] == k) for k in KINDS}
+    base = p99["none"]
+    print("median lateness p99: " + ", ".join(f"{k} {v:.0f} us" for k, v in p99.items()))
+    ratios = {k: (v / base if base > 0 else float("nan")) for k, v in p99.items()}
     print(
-        f"median lateness p99: without the page {without:.0f} us, with the page "
-        f"{with_page:.0f} us, ratio {ratio:.2f} (target <= 1.2)"
+        "ratio to none: "
+        + ", ".join(f"{k} {v:.2f}" for k, v in ratios.items() if k != "none")
+        + " (target <= 1.2)"
     )
     if a.out:
         a.out.write_text(
             json.dumps(
-                {
-                    "seconds": a.seconds,
-                    "runs": runs,
-                    "p99_without_us": without,
-                    "p99_with_page_us": with_page,
-                    "ratio": ratio,
-                },
-                indent=2,
+                {"seconds": a.seconds, "runs": runs, "p99_us": p99, "ratio": ratios}, indent=2
             )
         )
 

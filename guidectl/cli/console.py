@@ -14,6 +14,7 @@ import copy
 import datetime as dt
 import math
 import signal
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,9 @@ from guidectl.loop.timing import MAX_LOOP_RATE
 from guidectl.rig import load_profile
 
 __all__ = ["add_parser", "console_command"]
+
+SWITCH_INTERVAL = 0.0005
+"""Interpreter thread switch interval while the console serves, s."""
 
 CONTROLLERS = {"pi-lead": "design", "zn-pid": "zn-pid"}
 """Controller names offered on the page -> the design's name for them."""
@@ -153,6 +157,10 @@ def console_command(args: argparse.Namespace) -> int:
             bridge.stop()
 
         old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        # the web server's thread hands the interpreter back within 0.5 ms (default 5 ms)
+        # when the loop's thread wakes for its next cycle
+        switch = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch, SWITCH_INTERVAL))
         try:
             server.start()
             emit_json(
@@ -169,6 +177,7 @@ def console_command(args: argparse.Namespace) -> int:
             server.stop()
             for s, h in old.items():
                 signal.signal(s, h)
+            sys.setswitchinterval(switch)
             loop.link.shutdown()
         summary = bridge.summary(out / "cycles.csv")
         summary["can_log"] = None if frame_log is None else str(frame_log.path)

@@ -7,7 +7,7 @@
 * :mod:`guidectl.console.plots` -- the Bokeh figures (BokehJS served from the bokeh wheel).
 """
 
-from guidectl.console.bridge import BadValue, ConsoleBridge
+from guidectl.console.bridge import BadValueError, ConsoleBridge
 from guidectl.console.server import ConsoleServer
 
-__all__ = ["BadValue", "ConsoleBridge", "ConsoleServer"]
+__all__ = ["BadValueError", "ConsoleBridge", "ConsoleServer"]

@@ -50,7 +50,7 @@ from guidectl.rig.profile import RigProfile
 
 __all__ = [
     "MODES",
-    "BadValue",
+    "BadValueError",
     "Command",
     "ConsoleBridge",
     "GatedCycleLog",
@@ -67,7 +67,7 @@ HEADS = ("EdgeSensor1", "EdgeSensor2", "EdgeSensor3", "EdgeSensor4")
 """The four sensing heads: two at the entering span, two at the exiting span."""
 
 
-class BadValue(ConfigError):
+class BadValueError(ConfigError):
     """A console request with a value the loop cannot take (the HTTP API's 422)."""
 
 
@@ -179,10 +179,10 @@ def log_columns() -> tuple[str, ...]:
 
 def _finite(value: Any, what: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
-        raise BadValue(f"{what} must be a number (got {value!r})")
+        raise BadValueError(f"{what} must be a number (got {value!r})")
     v = float(value)
     if not math.isfinite(v):
-        raise BadValue(f"{what} must be finite (got {value!r})")
+        raise BadValueError(f"{what} must be finite (got {value!r})")
     return v
 
 
@@ -258,16 +258,16 @@ class ConsoleBridge:
 
     # -- from the server's thread ------------------------------------------------------
     def validate(self, command: Command, value: Any) -> Any:
-        """Check a request's value; return it in the loop's units or raise :class:`BadValue`."""
+        """Check a request's value; return it in SI units or raise :class:`BadValueError`."""
         r = self.limits_ranges
         if command == Command.MODE:
             if value not in MODES:
-                raise BadValue(f"mode must be one of {', '.join(MODES)} (got {value!r})")
+                raise BadValueError(f"mode must be one of {', '.join(MODES)} (got {value!r})")
             return Mode(value)
         if command == Command.GUIDE_POINT:
             v = _finite(value, "guide point (mm)")
             if abs(v) > r["guide_point_mm"]:
-                raise BadValue(
+                raise BadValueError(
                     f"guide point must lie within ±{r['guide_point_mm']:.4g} mm, the sensors' "
                     f"half proportional band (got {v:g} mm)"
                 )
@@ -275,7 +275,7 @@ class ConsoleBridge:
         if command == Command.JOG:
             v = _finite(value, "jog speed (mm/s)")
             if abs(v) > r["jog_mm_s"]:
-                raise BadValue(
+                raise BadValueError(
                     f"jog speed must lie within ±{r['jog_mm_s']:.4g} mm/s, the servo's rate "
                     f"(got {v:g} mm/s)"
                 )
@@ -283,23 +283,27 @@ class ConsoleBridge:
         if command == Command.DEADBAND:
             v = _finite(value, "dead band (mm)")
             if not 0 <= v <= r["deadband_mm"]:
-                raise BadValue(
+                raise BadValueError(
                     f"dead band must lie in [0, {r['deadband_mm']:.4g}] mm (got {v:g} mm)"
                 )
             return v * 1e-3
         if command == Command.CONTROLLER:
             if value not in self.controllers:
-                raise BadValue(
+                raise BadValueError(
                     f"controller must be one of {', '.join(self.controllers)} (got {value!r})"
                 )
             return value
         if command == Command.RECORD:
             if not isinstance(value, bool):
-                raise BadValue(f"record must be true or false (got {value!r})")
+                raise BadValueError(f"record must be true or false (got {value!r})")
             if self.cycle_log is None:
-                raise BadValue("this console runs without a cycle log")
+                raise BadValueError("this console runs without a cycle log")
             return value
-        raise BadValue(f"unknown command {command!r}")
+        raise BadValueError(f"unknown command {command!r}")
+
+    def guide_point_mm(self) -> float:
+        """The loop's present guide point, mm."""
+        return float(self.loop.config.guide_point) * 1e3
 
     def submit(self, command: Command, value: Any) -> concurrent.futures.Future[dict[str, Any]]:
         """Queue a validated command for the loop's thread; the future ends with the

@@ -14,7 +14,8 @@ from typing import Any
 import bokeh
 from bokeh.embed import json_item
 from bokeh.layouts import column
-from bokeh.models import ColumnDataSource, DataRange1d, LinearAxis, Span
+from bokeh.models import ColumnDataSource, DataRange1d, LinearAxis
+from bokeh.models.annotations import Span
 from bokeh.plotting import figure
 
 __all__ = ["COLUMNS", "bokeh_version", "bokehjs_dir", "live_plots"]
@@ -65,7 +66,7 @@ def live_plots(window_s: float = 30.0, guide_point_mm: float = 0.0) -> dict[str,
 
     err = figure(title="Guiding error", y_axis_label="mm", **common)
     err.line("t", "error", source=source, color="#1f77b4", legend_label="measured")
-    err.line("t", "true_error", source=source, color="#2ca02c", legend_label="true (if the rig reports it)")
+    err.line("t", "true_error", source=source, color="#2ca02c", legend_label="true (if reported)")
     err.add_layout(Span(location=0, dimension="width", line_color="#888", line_dash="dashed"))
 
     pos = figure(title="Web position at each head", y_axis_label="mm", **common)
@@ -82,17 +83,23 @@ def live_plots(window_s: float = 30.0, guide_point_mm: float = 0.0) -> dict[str,
     stroke.line("t", "lo", source=source, color="#999", line_dash="dashed", legend_label="limits")
     stroke.line("t", "hi", source=source, color="#999", line_dash="dashed")
 
-    web = figure(title="Web speed and tension", y_axis_label="m/s", x_axis_label="loop time, s",
-                 **common)
+    web = figure(
+        title="Web speed and tension", y_axis_label="m/s", x_axis_label="loop time, s", **common
+    )
     sp = web.line("t", "speed", source=source, color="#17becf", legend_label="speed, m/s")
     web.y_range = DataRange1d(renderers=[sp], range_padding=0.2)
-    web.extra_y_ranges = {"tension": DataRange1d(range_padding=0.2)}
+    tension = DataRange1d(range_padding=0.2)
+    web.extra_y_ranges = {"tension": tension}
     web.add_layout(LinearAxis(y_range_name="tension", axis_label="N"), "right")
     tn = web.line(
-        "t", "tension", source=source, color="#bcbd22", legend_label="tension, N",
+        "t",
+        "tension",
+        source=source,
+        color="#bcbd22",
+        legend_label="tension, N",
         y_range_name="tension",
     )
-    web.extra_y_ranges["tension"].renderers = [tn]
+    tension.renderers = [tn]
     for p in (err, pos, stroke, web):
         p.legend.location = "top_left"
         p.legend.click_policy = "hide"

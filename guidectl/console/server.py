@@ -49,7 +49,7 @@ from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingR
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from guidectl.console.bridge import BadValue, Command, ConsoleBridge
+from guidectl.console.bridge import BadValueError, Command, ConsoleBridge
 from guidectl.console.plots import bokeh_version, bokehjs_dir, live_plots
 from guidectl.errors import ConfigError, GuidectlError
 
@@ -149,6 +149,9 @@ class ConsoleServer:
         self.port = port
         self.token = token or new_token()
         self.window_s = window_s
+        # the figures are made once, here, before the loop runs (not in a request)
+        gp = bridge.guide_point_mm()
+        self._plot = {"item": live_plots(window_s, gp), "window_s": window_s}
         self.app = self._make_app()
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
@@ -244,9 +247,7 @@ class ConsoleServer:
             return _json(bridge.history(since))
 
         async def plot(request: Request) -> Response:
-            gp = bridge.latest["guide_point_mm"] if bridge.latest else 0.0
-            item = live_plots(self.window_s, gp)
-            return _json({"item": item, "window_s": self.window_s})
+            return _json(self._plot)
 
         async def stream(request: Request) -> Response:
             try:
@@ -295,13 +296,13 @@ class ConsoleServer:
                     return _json({"error": f"unknown field(s): {', '.join(extra)}"}, 422)
                 try:
                     fut = bridge.submit(command, body[field])
-                except BadValue as exc:
+                except BadValueError as exc:
                     return _json({"error": str(exc)}, 422)
                 try:
                     await asyncio.wait_for(asyncio.wrap_future(fut), APPLY_TIMEOUT)
                 except TimeoutError:
                     return _json({"error": "the loop did not take the change in time"}, 503)
-                except BadValue as exc:
+                except BadValueError as exc:
                     return _json({"error": str(exc)}, 422)
                 except GuidectlError as exc:
                     return _json({"error": str(exc)}, 503)
@@ -329,4 +330,3 @@ class ConsoleServer:
             ),
         ]
         return Starlette(routes=routes)
-

@@ -52,9 +52,7 @@ class Console:
         if token is not None:
             headers["Authorization"] = f"Bearer {token}"
         content = body if isinstance(body, bytes | str) else json.dumps(body)
-        return httpx.post(
-            self.base + path, content=content, headers=headers, timeout=10.0, **kw
-        )
+        return httpx.post(self.base + path, content=content, headers=headers, timeout=10.0, **kw)
 
     def state(self) -> dict[str, Any]:
         r = self.get("/api/state")

@@ -71,8 +71,9 @@ def browser(console: Console) -> Iterator[Any]:
     try:
         driver.get(console.ready["url"])
         WebDriverWait(driver, 60).until(
-            lambda d: d.execute_script("return window.consoleLive && window.consoleLive.samples")
-            > 0
+            lambda d: (
+                d.execute_script("return window.consoleLive && window.consoleLive.samples") > 0
+            )
         )
         # let the traces fill a few seconds for the picture, with a guide-point step in it
         time.sleep(4.0)
@@ -104,7 +105,8 @@ def test_page_loads_with_bokeh_figures(browser: Any) -> None:
     # Bokeh 3 draws into canvases inside shadow roots
     canvases = browser.execute_script(
         "function count(root) { let n = root.querySelectorAll('canvas').length;"
-        " for (const el of root.querySelectorAll('*')) if (el.shadowRoot) n += count(el.shadowRoot);"
+        " for (const el of root.querySelectorAll('*'))"
+        "  if (el.shadowRoot) n += count(el.shadowRoot);"
         " return n; }"
         "return count(document.getElementById('plots'));"
     )
@@ -136,9 +138,7 @@ def test_manual_key_changes_the_loop_mode(browser: Any, console: Console) -> Non
         browser.find_element(By.ID, "mode-manual").click()
         st = console.wait_state(lambda s: s["mode"] == "manual", timeout=5)
         t_manual = [e["t"] for e in st["events"] if e["detail"] == "auto -> manual"][-1]
-        WebDriverWait(browser, 5).until(
-            lambda d: d.find_element(By.ID, "mode").text == "manual"
-        )
+        WebDriverWait(browser, 5).until(lambda d: d.find_element(By.ID, "mode").text == "manual")
         assert "active" in browser.find_element(By.ID, "mode-manual").get_attribute("class")
         # the cycle log records the loop in manual mode (its rows are written in blocks)
         deadline = time.monotonic() + 10
@@ -183,8 +183,9 @@ def test_page_without_the_token_is_refused(console: Console) -> None:
     try:
         driver.get(console.base + "/")
         WebDriverWait(driver, 60).until(
-            lambda d: d.execute_script("return window.consoleLive && window.consoleLive.samples")
-            > 0
+            lambda d: (
+                d.execute_script("return window.consoleLive && window.consoleLive.samples") > 0
+            )
         )
         assert "read-only" in driver.find_element(By.ID, "message").text
         driver.find_element(By.ID, "mode-off").click()

@@ -4,7 +4,7 @@
 "use strict";
 
 const token = new URLSearchParams(window.location.search).get("token");
-const live = { source: null, xrange: null, samples: 0, lastT: null, sampleHz: 20, state: null };
+const live = { source: null, xrange: null, guidePoint: null, samples: 0, lastT: null, sampleHz: 20, state: null };
 window.consoleLive = live; // read by the browser tests
 
 const $ = (id) => document.getElementById(id);
@@ -53,6 +53,7 @@ function showSample(s) {
   $("v-tension").textContent = fmt(s.tension_n, 1);
   $("v-gp").textContent = fmt(s.guide_point_mm) + " / " + fmt(s.deadband_mm);
   $("jog").textContent = fmt(s.jog_mm_s, 2);
+  if (live.guidePoint && s.guide_point_mm !== null) live.guidePoint.location = s.guide_point_mm;
   const f = $("faults");
   f.innerHTML = "";
   const faults = s.faults || [];
@@ -168,6 +169,7 @@ async function main() {
   const doc = Bokeh.documents[Bokeh.documents.length - 1];
   live.source = doc.get_model_by_name("live");
   live.xrange = doc.get_model_by_name("xrange");
+  live.guidePoint = doc.get_model_by_name("guide_point");
   $("window").value = String(plot.window_s);
   await refresh();
   if (live.state) live.sampleHz = live.state.sample_hz;
