@@ -7,8 +7,9 @@ times, alternating three kinds of run:
 * ``stream`` -- four clients read the live stream and one polls ``/api/state`` at 5 Hz
   (from this process: the console's own cost of serving, without a browser's CPU);
 * ``page``   -- Debian's headless Chromium shows the page (live Bokeh traces) for the
-  whole run. The browser runs at nice 19, as a lab PC's browser would on another core:
-  on a small shared machine its rendering otherwise takes the CPU from everything.
+  whole run. The browser runs at SCHED_IDLE / nice 19, as a lab PC's browser would on
+  another core: on a small shared machine its rendering otherwise takes the CPU from
+  everything (the loop included) and the figure measures the machine, not the console.
 
 Each run's ``--json`` summary gives the loop's lateness (cycle start against the ideal
 schedule); printed per run, then the median p99 of each kind and its ratio to ``none``
@@ -22,6 +23,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import signal
@@ -45,7 +47,7 @@ def _browser(url: str) -> tuple[Any, str]:
 
     profile = tempfile.mkdtemp(prefix="guidectl-bench-chromium-")
     niced = Path(profile) / "chromedriver-nice"
-    niced.write_text(f'#!/bin/sh\nexec nice -n 19 {CHROMEDRIVER} "$@"\n')
+    niced.write_text(f'#!/bin/sh\nexec chrt --idle 0 nice -n 19 {CHROMEDRIVER} "$@"\n')
     niced.chmod(0o755)
     opts = webdriver.ChromeOptions()
     opts.binary_location = CHROMIUM
@@ -64,7 +66,10 @@ def _clients(base: str, stop: threading.Event, counts: list[int]) -> list[thread
     import httpx
 
     def reader() -> None:
-        with httpx.stream("GET", base + "/api/stream", timeout=30.0) as r:
+        with (
+            contextlib.suppress(httpx.HTTPError),
+            httpx.stream("GET", base + "/api/stream", timeout=30.0) as r,
+        ):
             for line in r.iter_lines():
                 if line.startswith("data: "):
                     counts[0] += len(json.loads(line[6:]))
@@ -72,9 +77,10 @@ def _clients(base: str, stop: threading.Event, counts: list[int]) -> list[thread
                     return
 
     def poller() -> None:
-        while not stop.is_set():
-            httpx.get(base + "/api/state", timeout=30.0)
-            time.sleep(0.2)
+        with contextlib.suppress(httpx.HTTPError):  # the run has ended
+            while not stop.is_set():
+                httpx.get(base + "/api/state", timeout=30.0)
+                time.sleep(0.2)
 
     threads = [threading.Thread(target=reader, daemon=True) for _ in range(4)]
     threads.append(threading.Thread(target=poller, daemon=True))

@@ -316,7 +316,10 @@ class ConsoleBridge:
         return fut
 
     def history(self, since: int = 0) -> list[dict[str, Any]]:
-        """Samples with ``seq > since`` (oldest first)."""
+        """Samples with ``seq > since`` (oldest first; their ``seq`` are consecutive)."""
+        latest = self.latest
+        if latest is None or latest["seq"] <= since:
+            return []
         for _ in range(100):
             try:
                 items = list(self.samples)
@@ -324,8 +327,11 @@ class ConsoleBridge:
             except RuntimeError:  # the loop appended during the copy
                 time.sleep(0)
         else:  # pragma: no cover - a loop appending 100 times in a row
-            items = []
-        return [s for s in items if s["seq"] > since]
+            return []
+        if not items:
+            return []
+        n = items[-1]["seq"] - since
+        return items[-n:] if 0 < n < len(items) else (items if n > 0 else [])
 
     def state(self) -> dict[str, Any]:
         """The latest sample plus settings, limits, faults and the design (JSON-able)."""
@@ -370,7 +376,9 @@ class ConsoleBridge:
             self._n_events = len(loop.events)
         if done:
             self._cycles = 0  # sample now: the reply shows the change
-            self.latest = self._sample(loop)
+            s = self._sample(loop)
+            self.samples.append(s)
+            self.latest = s
             for p in done:
                 p.future.set_result(self.latest)
         self._cycles += 1
