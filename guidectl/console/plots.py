@@ -78,8 +78,10 @@ def live_plots(window_s: float = 30.0, guide_point_mm: float = 0.0) -> dict[str,
     pos.add_layout(gp)
 
     stroke = figure(title="Stroke: command and slider feedback", y_axis_label="mm", **common)
-    stroke.line("t", "command", source=source, color="#d62728", legend_label="command")
-    stroke.line("t", "stroke", source=source, color="#1f77b4", legend_label="slider")
+    cmd = stroke.line("t", "command", source=source, color="#d62728", legend_label="command")
+    fb = stroke.line("t", "stroke", source=source, color="#1f77b4", legend_label="slider")
+    # the axis follows the stroke; the limit lines come into view as the stroke nears them
+    stroke.y_range = DataRange1d(renderers=[cmd, fb], range_padding=0.3, min_interval=0.5)
     stroke.line("t", "lo", source=source, color="#999", line_dash="dashed", legend_label="limits")
     stroke.line("t", "hi", source=source, color="#999", line_dash="dashed")
 

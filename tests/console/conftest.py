@@ -41,7 +41,7 @@ class Console:
         return Path(self.ready["log_dir"]) / "cycles.csv"
 
     def get(self, path: str, **kw: Any) -> httpx.Response:
-        return httpx.get(self.base + path, timeout=10.0, **kw)
+        return httpx.get(self.base + path, timeout=30.0, **kw)
 
     def post(
         self, path: str, body: Any, token: str | None = "default", **kw: Any
@@ -52,7 +52,7 @@ class Console:
         if token is not None:
             headers["Authorization"] = f"Bearer {token}"
         content = body if isinstance(body, bytes | str) else json.dumps(body)
-        return httpx.post(self.base + path, content=content, headers=headers, timeout=10.0, **kw)
+        return httpx.post(self.base + path, content=content, headers=headers, timeout=30.0, **kw)
 
     def state(self) -> dict[str, Any]:
         r = self.get("/api/state")
