@@ -400,7 +400,6 @@ class ConsoleBridge:
             p.future.set_exception(GuidectlError("the guide loop has ended"))
 
     def _apply(self, loop: GuideLoop, command: Command, value: Any) -> None:
-        cfg = loop.config
         if command == Command.MODE:
             loop.set_mode(value)
         elif command == Command.GUIDE_POINT:
@@ -429,7 +428,6 @@ class ConsoleBridge:
             self.cycle_log.recording = bool(value)
             if not value:
                 self.cycle_log.flush()
-        del cfg
 
     @staticmethod
     def _set(loop: GuideLoop, setter: str, field: str, value: float) -> None:

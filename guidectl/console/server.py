@@ -16,10 +16,12 @@ Starlette app served by uvicorn in its own thread (never the loop's). Routes:
 ``POST /api/log``         token  ``{"record": true|false}`` (cycle log start/stop)
 ========================  =====  ==========================================================
 
-A state-changing request needs the session token (``Authorization: Bearer TOKEN`` or
-``?token=TOKEN``): without it 401 and nothing changes. A bad value gets 422 with the
-reason. A change is answered after the loop applied it (the reply is the new state), or
-503 if the loop did not take it within a second (it has ended or stalled).
+Without ``allow_remote`` only requests naming a loopback host (``Host:`` header) are
+served (no DNS rebinding). A state-changing request needs the session token
+(``Authorization: Bearer TOKEN`` or ``?token=TOKEN``): without it 401 and nothing
+changes. A bad value gets 422 with the reason. A change is answered after the loop
+applied it (the reply is the new state), or 503 if the loop did not take it within a
+second (it has ended or stalled).
 
 The stream never queues per client: each client reads the bridge's bounded sample
 buffer from its own position; a client that does not read only blocks its own
@@ -44,6 +46,8 @@ from typing import Any
 
 import uvicorn
 from starlette.applications import Starlette
+from starlette.middleware import Middleware
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Mount, Route
@@ -149,6 +153,7 @@ class ConsoleServer:
         self.port = port
         self.token = token or new_token()
         self.window_s = window_s
+        self.allow_remote = allow_remote
         # the figures are made once, here, before the loop runs (not in a request)
         gp = bridge.guide_point_mm()
         self._plot = {"item": live_plots(window_s, gp), "window_s": window_s}
@@ -329,4 +334,9 @@ class ConsoleServer:
                 name="console",
             ),
         ]
-        return Starlette(routes=routes)
+        middleware = []
+        if not self.allow_remote:
+            # a page of another site that rebinds its name to 127.0.0.1 gets 400, not data
+            hosts = ["127.0.0.1", "localhost", "::1", "[::1]"]
+            middleware.append(Middleware(TrustedHostMiddleware, allowed_hosts=hosts))
+        return Starlette(routes=routes, middleware=middleware)

@@ -232,10 +232,10 @@ def test_survives_clients_that_never_read(console: Console) -> None:
             s = socket.socket()
             s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
             s.connect(("127.0.0.1", console.ready["port"]))
-            s.sendall(b"GET /api/stream HTTP/1.1\r\nHost: x\r\n\r\n")
+            s.sendall(b"GET /api/stream HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
             stalled.append(s)
         half = socket.create_connection(("127.0.0.1", console.ready["port"]))
-        half.sendall(b"POST /api/mode HTTP/1.1\r\nHost: x\r\nContent-Length: 100\r\n\r\n{")
+        half.sendall(b"POST /api/mode HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 100\r\n\r\n{")
         stalled.append(half)
         a = console.state()
         time.sleep(6.0)  # long enough for the streams to fill the sockets' buffers
@@ -251,6 +251,16 @@ def test_survives_clients_that_never_read(console: Console) -> None:
     finally:
         for s in stalled:
             s.close()
+
+
+def test_a_foreign_host_name_is_refused(console: Console) -> None:
+    # DNS rebinding: another site's name resolving to 127.0.0.1
+    r = console.get("/api/state", headers={"Host": "evil.example"})
+    assert r.status_code == 400
+    r = console.post("/api/mode", {"mode": "off"}, headers={"Host": "evil.example"})
+    assert r.status_code == 400
+    assert console.state()["mode"] == "auto"
+    assert console.get("/api/state", headers={"Host": "localhost"}).status_code == 200
 
 
 def test_non_loopback_bind_needs_allow_remote(tmp_path: object) -> None:
