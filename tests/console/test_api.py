@@ -75,7 +75,9 @@ def test_guide_point_and_deadband(console: Console) -> None:
         assert r.status_code == 200, r.text
         assert r.json()["guide_point_mm"] == pytest.approx(1.5)
         # automatic mode brings the web to the new guide point
-        console.wait_state(lambda s: abs(s["y_mm"] - 1.5) < 0.3, timeout=10)
+        console.wait_state(
+            lambda s: s["y_mm"] is not None and abs(s["y_mm"] - 1.5) < 0.3, timeout=10
+        )
         r = console.post("/api/deadband", {"mm": 0.05})
         assert r.status_code == 200, r.text
         assert console.state()["deadband_mm"] == pytest.approx(0.05)
