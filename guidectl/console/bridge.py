@@ -15,13 +15,15 @@ module; the HTTP server and the page only see :class:`ConsoleBridge`. The loop A
 * ``loop.link.latest(name)`` for the readings the status does not carry (the web
   position at each head, the slider feedback, the web state) -- already decoded by the
   link, so no signal is decoded here;
-* ``loop.controller`` (swapped for the controller choice, bumpless through manual).
+* ``loop.controller`` (swapped for the controller choice, bumpless through manual; the
+  new one gets ``limit(*loop.limits)`` and ``manual(command)``) and ``loop.event(name,
+  detail)`` to record the swap.
 
 Threads: :meth:`ConsoleBridge.on_cycle` runs in the loop's thread, once per cycle. It
-never blocks: commands arrive through a :class:`queue.SimpleQueue` (``get_nowait``),
-samples leave through a bounded :class:`collections.deque` (the oldest is dropped), and
-readers copy the deque without a lock (a copy that races an append is retried by the
-reader, never by the loop).
+never blocks: commands arrive through a :class:`queue.SimpleQueue` (``get_nowait``, at
+most :data:`COMMANDS_PER_CYCLE` a cycle), samples leave through a bounded
+:class:`collections.deque` (the oldest is dropped), and readers copy the deque without a
+lock (a copy that races an append is retried by the reader, never by the loop).
 """
 
 from __future__ import annotations
@@ -62,6 +64,9 @@ log = logging.getLogger(__name__)
 
 MODES = tuple(m.value for m in Mode)
 """Mode names the console accepts (off, manual, servo-centre, auto)."""
+
+COMMANDS_PER_CYCLE = 4
+"""Most operator commands one cycle applies (a flood of requests waits, the cycle not)."""
 
 HEADS = ("EdgeSensor1", "EdgeSensor2", "EdgeSensor3", "EdgeSensor4")
 """The four sensing heads: two at the entering span, two at the exiting span."""
@@ -358,7 +363,7 @@ class ConsoleBridge:
         """Apply queued commands and take a sample every few cycles (never blocks)."""
         self.running = True
         done: list[_Pending] = []
-        while True:
+        for _ in range(COMMANDS_PER_CYCLE):
             try:
                 p = self._commands.get_nowait()
             except queue.Empty:
