@@ -91,6 +91,10 @@ def console_command(args: argparse.Namespace) -> int:
     check_bind(args.bind, args.allow_remote)
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must lie in [0, 65535] (got {args.port})")
+    # guidectl run's --controller: "design" (its new name) or "pi-lead" is the design
+    first = "pi-lead" if args.controller in ("design", "pi-lead") else args.controller
+    if first not in CONTROLLERS:
+        raise ConfigError(f"--controller must be one of {', '.join(CONTROLLERS)} (got {first!r})")
     design = design_for_profile(profile, loop_rate=rate)
     controllers = {name: design.controller(which) for name, which in CONTROLLERS.items()}
     margins = {"pi-lead": design.design.to_dict(), "zn-pid": design.zn.to_dict()}
@@ -102,7 +106,7 @@ def console_command(args: argparse.Namespace) -> int:
         deadband=args.deadband * 1e-6,
         jog_speed=args.jog_speed * 1e-3,
         stale_action=args.stale_action,
-        controller=args.controller,
+        controller=first,
         lockstep=args.lockstep,
         sched_fifo=args.sched_fifo,
         cpu=args.cpu,
@@ -120,7 +124,7 @@ def console_command(args: argparse.Namespace) -> int:
             "rig": profile.rig_name,
             "rig_source": profile.source,
             "link": rig_info,
-            "controller": controllers[args.controller].name,
+            "controller": controllers[first].name,
             "speed_m_s": profile.machine_speed,
             "tension_N": profile.machine_tension,
             "web": {

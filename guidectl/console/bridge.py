@@ -15,9 +15,11 @@ module; the HTTP server and the page only see :class:`ConsoleBridge`. The loop A
 * ``loop.link.latest(name)`` for the readings the status does not carry (the web
   position at each head, the slider feedback, the web state) -- already decoded by the
   link, so no signal is decoded here;
-* ``loop.controller`` (swapped for the controller choice, bumpless through manual; the
-  new one gets ``limit(*loop.limits)`` and ``manual(command)``) and ``loop.event(name,
-  detail)`` to record the swap.
+* the controller choice: ``loop.set_controller(c)`` when the loop has it; otherwise
+  ``loop.controller`` is swapped (and ``loop.policy.controller`` / ``.engaged`` /
+  ``.command`` of a loop with a mode policy), the new controller getting
+  ``limit(*loop.limits)`` and ``manual(command)`` so that it engages bumpless; and
+  ``loop.event(name, detail)`` records the swap.
 
 Threads: :meth:`ConsoleBridge.on_cycle` runs in the loop's thread, once per cycle. It
 never blocks: commands arrive through a :class:`queue.SimpleQueue` (``get_nowait``, at
@@ -417,22 +419,40 @@ class ConsoleBridge:
             new = self.controllers[value]
             if new is loop.controller:
                 return
-            # bumpless: leave automatic with the old controller, enter it with the new one
-            was = Mode(loop.mode)
-            if was == Mode.AUTO:
-                loop.set_mode(Mode.MANUAL)
-            new.limit(*loop.limits)
-            new.manual(loop.status.get("command_mm", 0.0) * 1e-3)
-            loop.controller = new
+            self._swap_controller(loop, new)
             self.controller_name = value
-            if was == Mode.AUTO:
-                loop.set_mode(Mode.AUTO)
             loop.event("controller", f"-> {value}")
         elif command == Command.RECORD:
             assert self.cycle_log is not None
             self.cycle_log.recording = bool(value)
             if not value:
                 self.cycle_log.flush()
+
+    @staticmethod
+    def _swap_controller(loop: GuideLoop, new: Controller) -> None:
+        """Put ``new`` in charge, bumpless (it takes over from the present command)."""
+        setter = getattr(loop, "set_controller", None)
+        if callable(setter):  # the loop's own, when it has one
+            setter(new)
+            return
+        new.limit(*loop.limits)
+        policy = getattr(loop, "policy", None)
+        if policy is not None:
+            # a loop whose mode policy owns the controller: hand it over disengaged, the
+            # policy engages it next cycle from the present command and error
+            new.manual(policy.command)
+            policy.controller = new
+            policy.engaged = False
+            loop.controller = new
+            return
+        # leave automatic with the old controller, enter it with the new one
+        was = Mode(loop.mode)
+        if was == Mode.AUTO:
+            loop.set_mode(Mode.MANUAL)
+        new.manual(loop.status.get("command_mm", 0.0) * 1e-3)
+        loop.controller = new
+        if was == Mode.AUTO:
+            loop.set_mode(Mode.AUTO)
 
     @staticmethod
     def _set(loop: GuideLoop, setter: str, field: str, value: float) -> None:
