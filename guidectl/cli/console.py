@@ -117,7 +117,9 @@ def console_command(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else float("inf")
     link_args = copy.copy(args)
     link_args.port = args.can_port  # the socketcand port of guidectl run's --link can
-    with _rig_links(link_args, profile) as (factory, rig_info):
+    if link_args.virtual_link is None:  # as guidectl run: in-process in lockstep
+        link_args.virtual_link = "inproc" if args.lockstep else "socketcand"
+    with _rig_links(link_args, profile) as (factory, rig_info, rig_clock):
         span = profile.entering_span()
         header: dict[str, Any] = {
             "kind": "guidectl console",
@@ -143,7 +145,9 @@ def console_command(args: argparse.Namespace) -> int:
         link = factory()
         cycle_log = GatedCycleLog(CycleLog(out / "cycles.csv", log_columns(), header))
         frame_log = None if args.can_log == "none" else FrameRecorder(out / f"can.{args.can_log}")
-        loop = build_loop(link, profile, controllers, settings, cycle_log, frame_log, factory)
+        loop = build_loop(
+            link, profile, controllers, settings, cycle_log, frame_log, factory, rig_clock
+        )
         bridge = ConsoleBridge(
             loop,
             profile,

@@ -46,8 +46,15 @@ from typing import Any
 from guidectl.design.controller import Controller
 from guidectl.errors import ConfigError, GuidectlError
 from guidectl.link.base import RigLink
-from guidectl.loop.clock import LockstepClock
-from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, GuideSource, LoopConfig, Mode
+from guidectl.loop.clock import Clock, LockstepClock
+from guidectl.loop.engine import (
+    LOG_COLUMNS,
+    GuideLoop,
+    GuideSource,
+    LoopConfig,
+    Mode,
+    StaleAction,
+)
 from guidectl.loop.recorder import CycleLog, FrameRecorder
 from guidectl.loop.timing import RealtimeClock
 from guidectl.rig.profile import RigProfile
@@ -149,6 +156,7 @@ def build_loop(
     cycle_log: GatedCycleLog | None,
     frame_log: FrameRecorder | None,
     link_factory: Callable[[], RigLink] | None,
+    rig_clock: Clock | None = None,
 ) -> GuideLoop:
     """Make the guide loop the way ``guidectl run`` does (the one place that does it
     for the console)."""
@@ -159,10 +167,10 @@ def build_loop(
         guide_point=settings.guide_point,
         deadband=settings.deadband,
         jog_speed=settings.jog_speed,
-        stale_action=settings.stale_action,
+        stale_action=StaleAction(settings.stale_action),
         sensor_timeout=profile.sensors_timeout,
     )
-    clock: RealtimeClock | LockstepClock = (
+    clock: Clock = rig_clock or (
         LockstepClock(link, cycle_us=round(1e6 / settings.rate_hz))
         if settings.lockstep
         else RealtimeClock(settings.rate_hz, sched_fifo=settings.sched_fifo, cpu=settings.cpu)
@@ -173,7 +181,7 @@ def build_loop(
         controllers[settings.controller],
         config,
         clock=clock,
-        cycle_log=cycle_log,  # type: ignore[arg-type]  # duck-typed CycleLog
+        cycle_log=cycle_log,
         frame_log=frame_log,
         link_factory=None if settings.lockstep else link_factory,
     )

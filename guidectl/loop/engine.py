@@ -210,6 +210,11 @@ class GuideLoop:
         """Change mode (bumpless: see :mod:`guidectl.loop.policy`)."""
         self._request("mode", Mode(mode))
 
+    def set_controller(self, controller: Controller) -> None:
+        """Put another controller in charge, bumpless (it takes over from the present
+        command and error on the next cycle)."""
+        self._request("controller", controller)
+
     def set_guide_point(self, metres: float) -> None:
         """Move the guide point (wanted web position at the guiding head), m."""
         self._request("guide_point", _finite("guide point", metres))
@@ -229,6 +234,13 @@ class GuideLoop:
             if value != self.mode:
                 self.event("mode", f"{self.mode} -> {value}")
                 self.mode = value
+        elif what == "controller":
+            if value is not self.controller:
+                value.limit(*self.limits)
+                value.manual(self.policy.command)
+                self.policy.controller = self.controller = value
+                self.policy.engaged = False  # engages next cycle: automatic(command, error)
+                self.event("controller", value.name)
         else:
             setattr(self.config, what, value)
 
