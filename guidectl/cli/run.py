@@ -12,16 +12,20 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from guidectl.canopen import Cia402Config, load_canopen_config, open_cia402_actuator
+from guidectl.canopen.port import Cia402Port
 from guidectl.cli.common import emit_json
 from guidectl.design import design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
-from guidectl.loop.clock import Clock, LockstepClock, SampleTriggeredClock
+from guidectl.link.port import LinkPort, Plausibility
+from guidectl.loop.clock import RIG_CYCLE_US, Clock, LockstepClock, SampleTriggeredClock
 from guidectl.loop.config import SOURCE_HEADS
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, GuideSource, LoopConfig, Mode
 from guidectl.loop.recorder import CycleLog, FrameRecorder
 from guidectl.loop.timing import MAX_LOOP_RATE, RealtimeClock
+from guidectl.port import RigPort
 from guidectl.protocol.messages import EDGE_SENSOR_MESSAGES
 from guidectl.rig import DEFAULT_PROFILE, RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
@@ -75,6 +79,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--seed", type=int, help="virtual rig: seed of its noise, disturbance phases and truth draw"
     )
     p.add_argument(
+        "--actuator",
+        choices=["native", "cia402"],
+        default="native",
+        help="the slider: the rig's own ActuatorCommand (default) or a CiA 402 drive over "
+        "CANopen on the same CAN bus (the virtual rig then simulates one)",
+    )
+    p.add_argument("--node-id", type=int, default=5, help="the CiA 402 drive's node ID (1-127)")
+    p.add_argument(
+        "--canopen", metavar="TOML", help="[cia402] settings of the drive (scaling, mode, ...)"
+    )
+    p.add_argument(
         "--trigger",
         choices=["clock", "sensor"],
         default="clock",
@@ -98,7 +113,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run_command)
 
 
-def _real_link_factory(args: argparse.Namespace) -> Callable[[], RigLink]:
+def _real_link_config(args: argparse.Namespace) -> dict[str, Any]:
     if args.link == "serial":
         if not args.url:
             raise ConfigError("--link serial needs --url")
@@ -111,7 +126,12 @@ def _real_link_factory(args: argparse.Namespace) -> Callable[[], RigLink]:
         }
         if cfg.get("interface") == "slcan":
             cfg.setdefault("sleep_after_open", 0)
-    kind = args.link
+    return {"kind": args.link, **cfg}
+
+
+def _factory(cfg: dict[str, Any]) -> Callable[[], RigLink]:
+    cfg = dict(cfg)
+    kind = cfg.pop("kind")
 
     def factory() -> RigLink:
         return open_link(kind, **cfg)
@@ -126,7 +146,8 @@ def _rig_links(
     """The rig: a factory of links to it, what it says of itself, and its own clock
     (the in-process rig's lockstep; ``None``: the loop makes one)."""
     if args.link is not None:
-        yield _real_link_factory(args), {"rig": "real", "link": args.link}, None
+        cfg = _real_link_config(args)
+        yield _factory(cfg), {"rig": "real", "link": args.link, "bus": cfg}, None
         return
     seed = 0 if args.seed is None else args.seed
     if args.virtual_link == "inproc":
@@ -135,21 +156,41 @@ def _rig_links(
         with open_inproc_rig(profile, seed=seed, fidelity=args.fidelity) as ip:
             yield (lambda: ip.link), {"rig": "virtual", **ip.info}, ip.clock
         return
+    extra = ["--seed", str(seed)]
+    if getattr(args, "actuator", "native") == "cia402":
+        extra += ["--drive", "cia402", "--node-id", str(args.node_id)]
     rig = VirtualRig(
         args.virtual_link,
         rig=args.rig,
         clock="lockstep" if args.lockstep else "realtime",
         fidelity=args.fidelity,
-        extra_args=["--seed", str(seed)],
+        extra_args=extra,
     )
     with rig:
         cfg = rig.link_config()
-        kind = cfg.pop("kind")
+        info = {"rig": "virtual", "link": args.virtual_link, **rig.info, "bus": cfg}
+        yield _factory(cfg), info, None
 
-        def factory() -> RigLink:
-            return open_link(kind, **cfg)
 
-        yield factory, {"rig": "virtual", "link": args.virtual_link, **rig.info}, None
+def _port(
+    args: argparse.Namespace,
+    profile: RigProfile,
+    link: RigLink,
+    factory: Callable[[], RigLink] | None,
+    rig_info: dict[str, Any],
+    rate: float,
+) -> RigPort:
+    """The rig port: the link, and with ``--actuator cia402`` the slider on the drive."""
+    sensors = LinkPort(link, Plausibility.for_profile(profile, RIG_CYCLE_US * 1e-6), factory)
+    if args.actuator != "cia402":
+        return sensors
+    drive_cfg = Cia402Config(node_id=args.node_id)
+    if args.canopen:
+        drive_cfg = load_canopen_config(args.canopen)[0] or drive_cfg
+    drive = open_cia402_actuator(
+        drive_cfg, rig_info["bus"], loop_rate_hz=rate, travel_m=profile.guide_max_stroke
+    )
+    return Cia402Port(sensors, drive)
 
 
 def _loop_config(args: argparse.Namespace, profile: RigProfile, rate: float) -> LoopConfig:
@@ -215,6 +256,17 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
         args.virtual_link = "inproc" if args.lockstep else "socketcand"
     if args.virtual_link == "inproc" and not args.lockstep:
         raise ConfigError("--virtual-link inproc runs in lockstep only: add --lockstep")
+    if args.actuator == "cia402":
+        if args.lockstep:
+            raise ConfigError("--actuator cia402 runs in real time (SYNC-driven), not --lockstep")
+        if args.link is None and args.virtual_link != "socketcand":
+            raise ConfigError(
+                "--actuator cia402 on the virtual rig needs --virtual-link socketcand"
+            )
+        if args.link == "serial":
+            raise ConfigError("--actuator cia402 needs a CAN bus, not --link serial")
+        if not 1 <= args.node_id <= 127:
+            raise ConfigError(f"--node-id must lie in 1..127 (got {args.node_id})")
     if args.trigger == "sensor" and args.lockstep:
         raise ConfigError(
             "--trigger sensor runs on the sensor's frames in real time, not --lockstep"
@@ -237,18 +289,26 @@ def run_command(args: argparse.Namespace) -> int:
         header = _header(profile, rig_info, controller, design, config)
         cycle_log = CycleLog(out / "cycles.csv", LOG_COLUMNS, header)
         frame_log = None if args.can_log == "none" else FrameRecorder(out / f"can.{args.can_log}")
+        port = _port(args, profile, link, None if args.lockstep else factory, rig_info, rate)
         loop = GuideLoop(
-            link,
+            port,
             profile,
             controller,
             config,
             clock=rig_clock or _clock(args, link, config),
             cycle_log=cycle_log,
             frame_log=frame_log,
-            link_factory=None if args.lockstep else factory,
         )
         _run(loop, args)
         summary = loop.summary(out / "cycles.csv")
+        if isinstance(port, Cia402Port):
+            summary["actuator"] = {
+                "kind": "cia402",
+                "node_id": port.drive.config.node_id,
+                "mode": str(port.drive.mode),
+                "tpdo_to_rpdo": port.timing(),
+                "events": port.drive_events,
+            }
         summary["can_log"] = None if frame_log is None else str(frame_log.path)
         summary["rig"] = rig_info
     return _report(summary, args, config, out)

@@ -289,12 +289,22 @@ class LinkPort:
                 "ActuatorCommand",
                 ActuatorCommand(command.stroke, 0.0, enable=command.enable, mode=command.mode),
             )
-            now = time.monotonic()
-            if now >= self._hb_next:
-                self._hb_next = now + self._hb_period
-                self.link.send("CtrlHeartbeat", Heartbeat(NodeState.RUNNING, now - self._t0))
         except GuidectlError as exc:
             log.debug("send failed: %s", exc)
+        self.heartbeat(t)
+
+    def heartbeat(self, t: float) -> None:
+        """Send the ``CtrlHeartbeat`` if it is due (every DBC cycle time, wall clock)."""
+        if self._closed or self.link.closed:
+            return
+        now = time.monotonic()
+        if now < self._hb_next:
+            return
+        self._hb_next = now + self._hb_period
+        try:
+            self.link.send("CtrlHeartbeat", Heartbeat(NodeState.RUNNING, now - self._t0))
+        except GuidectlError as exc:
+            log.debug("heartbeat not sent: %s", exc)
 
     def heartbeat_due_in(self) -> float:
         """Seconds until the next heartbeat is due (for tests and diagnostics)."""
