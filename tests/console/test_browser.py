@@ -149,8 +149,11 @@ def test_manual_key_changes_the_loop_mode(browser: Any, console: Console) -> Non
                 break
             assert time.monotonic() < deadline, "no manual row in the cycle log"
             time.sleep(0.3)
-        # the first manual row is the cycle right after the mode event
-        assert float(manual[0][cols.index("t_s")]) == pytest.approx(t_manual, abs=0.1)
+        # the first manual row is the first cycle after the mode event (a loaded machine
+        # may skip cycles there, so compare with the rows, not with a fixed time)
+        times = [float(r[cols.index("t_s")]) for r in rows]
+        first_after = min(t for t in times if t > t_manual - 1e-9)
+        assert float(manual[0][cols.index("t_s")]) == pytest.approx(first_after, abs=1.5e-3)
     finally:
         browser.find_element(By.ID, "mode-auto").click()
         console.wait_state(lambda s: s["mode"] == "auto", timeout=5)
