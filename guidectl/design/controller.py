@@ -22,6 +22,19 @@ change. The gains follow the measured speed through a :class:`GainSchedule`
   integrator tracks it (``I = u_manual - Kp (v + dd)``) while the filters keep
   following the error, so switching to automatic continues from the actuator's
   command. :meth:`automatic` may also be given the current actuator command.
+* **Feed-forward** (optional, :class:`~guidectl.design.feedforward.FeedForward`): the
+  measured upstream web ``y0`` (head 1) passes through ``F(z)``, Tustin of
+  ``-(tau s + 1) W_e0 / (y_L/d)`` rescheduled on ``T1 = L/V``, and adds to the output.
+  When ``upstream`` is ``None`` (head unavailable) the feed-forward's last contribution
+  is moved into the integrator and the filter stops (no bump); when the head comes back
+  the filter restarts at rest on it and the integrator absorbs its first output.
+* **Reduced-gain dead band** (``soft_deadband``, ``deadband_gain``), as commercial
+  guides have it: inside ``+-b`` the error is scaled by ``g``, outside it is
+  ``e - sign(e) (1 - g) b`` (continuous, slope 1). The loop's hard dead band is separate.
+* **Standstill inhibit**: below ``standstill_speed`` the output is held, the
+  integrator and the feed-forward frozen, the filters keep following the error; when
+  the web moves again the controller resumes from the held command with the filters at
+  rest on the present error (bumpless, like :meth:`automatic`).
 * **Anti-windup** by back-calculation: when the output is clipped,
   ``I += min(1, dt/Tt)(u_sat - u)`` (``Tt`` = ``Ti`` for PI-lead,
   ``sqrt(Ti Td)`` for PID, or ``tracking_time``). :meth:`track` applies the same
@@ -33,6 +46,7 @@ from __future__ import annotations
 import math
 
 from guidectl.design.compensator import Compensator
+from guidectl.design.feedforward import FeedForward
 from guidectl.design.schedule import GainSchedule
 from guidectl.errors import ConfigError
 
@@ -53,7 +67,15 @@ class Controller:
     speed_deadband : float, optional
         Relative speed change that triggers a gain update (default 0.2 %).
     name : str, optional
-        Label (e.g. ``"pi-lead"``, ``"zn-pid"``).
+        Label (e.g. ``"design"``, ``"zn-pid"``).
+    feedforward : FeedForward, optional
+        Upstream feed-forward (default none); see :meth:`update`'s ``upstream``.
+    soft_deadband : float, optional
+        Half-width ``b`` of the reduced-gain band, m (default 0: none).
+    deadband_gain : float, optional
+        Gain ``g`` inside it, in ``[0, 1]`` (default 0.25).
+    standstill_speed : float, optional
+        Below this web speed (m/s) the controller holds (default 0: never).
 
     Examples
     --------
@@ -71,6 +93,10 @@ class Controller:
         tracking_time: float | None = None,
         speed_deadband: float = 2e-3,
         name: str = "",
+        feedforward: FeedForward | None = None,
+        soft_deadband: float = 0.0,
+        deadband_gain: float = 0.25,
+        standstill_speed: float = 0.0,
     ) -> None:
         if isinstance(schedule, Compensator):
             schedule = GainSchedule(schedule.kind, (1.0,), (schedule,))
@@ -80,6 +106,25 @@ class Controller:
             raise ConfigError(f"tracking_time: must be finite and > 0 s (got {tracking_time!r})")
         self._tt_fixed = tracking_time
         self._deadband = float(speed_deadband)
+        if not (math.isfinite(soft_deadband) and soft_deadband >= 0.0):
+            raise ConfigError(f"soft_deadband: must be finite and >= 0 m (got {soft_deadband!r})")
+        if not 0.0 <= deadband_gain <= 1.0:
+            raise ConfigError(f"deadband_gain: must lie in [0, 1] (got {deadband_gain!r})")
+        if not (math.isfinite(standstill_speed) and standstill_speed >= 0.0):
+            raise ConfigError(
+                f"standstill_speed: must be finite and >= 0 m/s (got {standstill_speed!r})"
+            )
+        self.feedforward = feedforward
+        self.soft_deadband = float(soft_deadband)
+        self.deadband_gain = float(deadband_gain)
+        self.standstill_speed = float(standstill_speed)
+        # feed-forward filter (direct form II transposed), its output and state
+        self._ff_b: tuple[float, ...] = ()
+        self._ff_a: tuple[float, ...] = ()
+        self._ff_z: list[float] = []
+        self._ff_u = 0.0
+        self._ff_live = False
+        self._standstill = False
         self._lo, self._hi = -math.inf, math.inf
         self.limit(*limits)
         # gains in use
@@ -126,6 +171,8 @@ class Controller:
         self._u_unsat = float(command)
         self._i = float(command) - self._kp * self._v1
         self._saturated = False
+        self._ff_u = 0.0
+        self._ff_live = False
 
     # -- state ----------------------------------------------------------------------------
     @property
@@ -142,6 +189,16 @@ class Controller:
     def saturated(self) -> bool:
         """True if the last output was clipped by the limits."""
         return self._saturated
+
+    @property
+    def standstill(self) -> bool:
+        """True while the standstill inhibit holds the output."""
+        return self._standstill
+
+    @property
+    def feedforward_command(self) -> float:
+        """The feed-forward's part of the last output, m."""
+        return self._ff_u
 
     @property
     def integrator(self) -> float:
@@ -161,6 +218,7 @@ class Controller:
             "c0": self._c0,
             "c1": self._c1,
             "kt": self._kt,
+            "ff_order": float(max(len(self._ff_a) - 1, 0)),
         }
 
     # -- modes ----------------------------------------------------------------------------
@@ -187,7 +245,7 @@ class Controller:
             self._d1 = 0.0
         u = self._u if command is None else float(command)
         self._u = self._u_unsat = u
-        self._i = u - self._kp * (self._v1 + self._d1)
+        self._i = u - self._kp * (self._v1 + self._d1) - self._ff_u
         self._auto = True
 
     def track(self, applied: float) -> None:
@@ -200,7 +258,7 @@ class Controller:
         applied = float(applied)
         if self._auto and applied != self._u:
             self._i += self._kt * (applied - self._u)
-            self._u_unsat = self._kp * (self._v1 + self._d1) + self._i
+            self._u_unsat = self._kp * (self._v1 + self._d1) + self._i + self._ff_u
             self._saturated = True
         self._u = applied
 
@@ -236,7 +294,14 @@ class Controller:
             # bumpless: the new gains reproduce the last (unclipped) output
             self._i += (self._kp - kp) * (self._v1 + self._d1)
         elif not self._has_gains:
-            self._i = self._u - kp * (self._v1 + self._d1)
+            self._i = self._u - kp * (self._v1 + self._d1) - self._ff_u
+        if self.feedforward is not None:
+            b, a = self.feedforward.coefficients(speed, dt)
+            self._ff_b = tuple(float(x) for x in b)
+            self._ff_a = tuple(float(x) for x in a)
+            if len(self._ff_z) != len(b) - 1:
+                self._ff_z = [0.0] * (len(b) - 1)
+                self._ff_live = False
         self._kp, self._ki_h = kp, ki_h
         self._b0, self._b1, self._a1 = b0, b1, a1
         self._c0, self._c1 = c0, c1
@@ -244,8 +309,59 @@ class Controller:
         self._speed_used, self._dt_used = speed, dt
         self._has_gains = True
 
+    # -- feed-forward filter ----------------------------------------------------------------
+    def _ff_rest(self, x: float) -> float:
+        """Put the filter at rest on a constant input ``x``; return its output."""
+        b, a = self._ff_b, self._ff_a
+        y = x * sum(b) / sum(a)
+        n = len(b) - 1
+        z = [0.0] * n
+        acc = 0.0
+        for i in range(n, 0, -1):
+            acc = b[i] * x - a[i] * y + acc
+            z[i - 1] = acc
+        self._ff_z = z
+        return y
+
+    def _ff_step(self, x: float) -> float:
+        b, a, z = self._ff_b, self._ff_a, self._ff_z
+        n = len(z)
+        if n == 0:
+            return b[0] * x
+        y = b[0] * x + z[0]
+        for i in range(n - 1):
+            z[i] = b[i + 1] * x - a[i + 1] * y + z[i + 1]
+        z[n - 1] = b[n] * x - a[n] * y
+        return y
+
+    def _feedforward(self, upstream: float | None) -> None:
+        """Advance the feed-forward; hand its part to the integrator when it starts/stops."""
+        if self.feedforward is not None and upstream is not None and math.isfinite(upstream):
+            x = float(upstream)
+            if self._ff_live:
+                self._ff_u = self._ff_step(x)
+            else:
+                self._ff_u = self._ff_rest(x)
+                self._i -= self._ff_u
+                self._ff_live = True
+        elif self._ff_live or self._ff_u != 0.0:
+            self._i += self._ff_u
+            self._ff_u = 0.0
+            self._ff_live = False
+
+    def _shape(self, e: float) -> float:
+        """The reduced-gain dead band."""
+        b = self.soft_deadband
+        if b <= 0.0:
+            return e
+        if abs(e) <= b:
+            return self.deadband_gain * e
+        return e - math.copysign((1.0 - self.deadband_gain) * b, e)
+
     # -- the loop -------------------------------------------------------------------------
-    def update(self, error: float, speed: float, dt: float) -> float:
+    def update(
+        self, error: float, speed: float, dt: float, upstream: float | None = None
+    ) -> float:
         """One loop step: the stroke command for the current web error.
 
         Parameters
@@ -253,9 +369,15 @@ class Controller:
         error : float
             Guide-point minus sensed web position (``r - y2``), m.
         speed : float
-            Measured web speed, m/s (clamped to the schedule's range; nan keeps the gains).
+            Measured web speed, m/s (clamped to the schedule's range for the gains;
+            below ``standstill_speed`` the output is held; nan keeps the gains and the
+            standstill state).
         dt : float
             Time since the last update, s (> 0).
+        upstream : float, optional
+            The web position measured at the upstream head (EdgeSensor1), m, same sign
+            convention as the guided position; ``None`` (or nan): unavailable, no
+            feed-forward this cycle.
 
         Returns
         -------
@@ -270,7 +392,10 @@ class Controller:
         if not (dt > 0.0 and dt < math.inf):
             raise ConfigError(f"dt: must be finite and > 0 s (got {dt!r})")
         if speed != speed:  # nan: keep the gains in use
+            moving = not self._standstill
             speed = self._speed_used if self._has_gains else self.schedule.speeds[0]
+        else:
+            moving = speed >= self.standstill_speed
         lo_v, hi_v = self.schedule.speeds[0], self.schedule.speeds[-1]
         speed = lo_v if speed < lo_v else (hi_v if speed > hi_v else speed)
         su = self._speed_used
@@ -281,13 +406,28 @@ class Controller:
             or (speed != su and speed in (lo_v, hi_v))
         ):
             self._set_gains(speed, dt)
-        e = float(error)
+        e = self._shape(float(error))
+        kp = self._kp
+        if self._auto and not moving:
+            # standstill: hold; the filters rest on the error, the feed-forward stops
+            self._standstill = True
+            self._feedforward(None)
+            self._e1, self._v1, self._d1 = e, e, 0.0
+            self._i = self._u - kp * e
+            self._saturated = False
+            return self._u
+        if self._standstill:
+            # the web moves again: continue from the held command, no kick
+            self._standstill = False
+            self._e1, self._v1, self._d1 = e, e, 0.0
+            self._i = self._u - kp * e - self._ff_u
+        self._feedforward(upstream)
         v = self._b0 * e + self._b1 * self._e1 - self._a1 * self._v1
         d = self._c0 * (e - self._e1) - self._c1 * self._d1
-        kp = self._kp
+        ff = self._ff_u
         if self._auto:
             i = self._i + self._ki_h * (v + self._v1)
-            u_unsat = kp * (v + d) + i
+            u_unsat = kp * (v + d) + i + ff
             u = self._lo if u_unsat < self._lo else (self._hi if u_unsat > self._hi else u_unsat)
             self._saturated = u != u_unsat
             if self._saturated:
@@ -295,7 +435,7 @@ class Controller:
         else:
             u = self._lo if self._manual_u < self._lo else min(self._manual_u, self._hi)
             u_unsat = u
-            i = u - kp * (v + d)
+            i = u - kp * (v + d) - ff
             self._saturated = False
         self._i = i
         self._e1, self._v1, self._d1 = e, v, d
