@@ -423,15 +423,33 @@ def ultimate_gain(plant: LoopPlant, Ts: float | None = None) -> tuple[float, flo
     return float(ku), float(2.0 * math.pi / wu)
 
 
-def ziegler_nichols(plant: LoopPlant, Ts: float | None = None, N: float = 10.0) -> Compensator:
-    """Ziegler-Nichols ultimate-gain PID: ``Kp = 0.6 Ku, Ti = Pu/2, Td = Pu/8``.
+def ziegler_nichols(
+    plant: LoopPlant, Ts: float | None = None, N: float = 10.0, min_filter_samples: float = 2.0
+) -> Compensator:
+    """Ziegler-Nichols ultimate-gain PID with a derivative filter no faster than the sample.
+
+    Rule (Ziegler & Nichols 1942, "Optimum settings for automatic controllers",
+    Trans. ASME 64, 759-768; the filter as Astrom & Hagglund 1995, *PID Controllers*,
+    ch. 3.3)::
+
+        Kp = 0.6 Ku,  Ti = Pu/2,  Td = Pu/8
+        Tf = Td/N_eff = max(Td/N, min_filter_samples * Ts)
+
+    ``Ku, Pu`` from :func:`ultimate_gain` on the discrete loop (delay included). The
+    filter time ``Tf`` is at least two samples: Tustin then places the derivative
+    pole at ``z = (2 Tf - T')/(2 Tf + T') >= 0.6`` (positive real, no ringing; ``T'``
+    the warped period) and the high-frequency gain stays ``Kp (1 + N_eff)``. A plain
+    ``N = 10`` on this plant (``Pu`` of a few ms) gave ``Tf = 72 us``, a pole at
+    ``z ~ -0.77`` and a 100x noise gain.
 
     Parameters
     ----------
     plant : LoopPlant
     Ts : float, optional
     N : float
-        Derivative filter ratio (default 10).
+        Nominal derivative filter ratio (default 10).
+    min_filter_samples : float
+        Smallest ``Tf`` in samples (default 2).
 
     Returns
     -------
@@ -440,7 +458,9 @@ def ziegler_nichols(plant: LoopPlant, Ts: float | None = None, N: float = 10.0) 
     """
     ku, pu = ultimate_gain(plant, Ts)
     Ts = plant.Ts if Ts is None else float(Ts)
+    td = pu / 8.0
+    tf = max(td / float(N), float(min_filter_samples) * Ts)
     # Tustin cannot pre-warp at Nyquist itself (tan(pi/2)): a loop whose ultimate
     # frequency is Nyquist (no delay) is pre-warped at half of it
     prewarp = min(2.0 * math.pi / pu, 0.5 * math.pi / Ts)
-    return Compensator("pid", 0.6 * ku, pu / 2.0, Td=pu / 8.0, N=float(N), prewarp=prewarp)
+    return Compensator("pid", 0.6 * ku, pu / 2.0, Td=td, N=td / tf, prewarp=prewarp)
