@@ -20,21 +20,115 @@ from guidectl.design.analysis import (
     loop_margins,
     reference_step,
 )
+from guidectl.design.baselines import FOPDT, fit_fopdt, simc_pi
+from guidectl.design.budget import (
+    Budget,
+    PointBudgetDesign,
+    Tolerances,
+    design_budgeted,
+    robust_margins,
+)
 from guidectl.design.compensator import (
     Compensator,
     DesignSpec,
-    PointDesign,
-    design_pi_lead,
     ultimate_gain,
     ziegler_nichols,
 )
 from guidectl.design.controller import Controller
+from guidectl.design.feedforward import FeedForward
 from guidectl.design.plant import LoopPlant, build_plant, check_speed
 from guidectl.design.schedule import GainSchedule, ScheduleCheck, build_schedule
 from guidectl.errors import ConfigError
 from guidectl.rig.profile import RigProfile, load_profile
 
-__all__ = ["Design", "LoopResult", "design_for_profile", "design_schedules"]
+__all__ = [
+    "CONTROLLERS",
+    "Design",
+    "LoopResult",
+    "RobustCheck",
+    "design_for_profile",
+    "design_schedules",
+]
+
+CONTROLLERS: tuple[str, ...] = ("design", "pi-lead", "simc-pi", "zn-pid")
+"""Names :meth:`Design.controller` accepts (``pi-lead`` is an alias of ``design``)."""
+
+
+@dataclass(frozen=True)
+class RobustCheck:
+    """Worst margins of a schedule over speeds x tolerance corners.
+
+    Attributes
+    ----------
+    worst_pm_deg, worst_gm_db : float
+    worst_pm_speed, worst_gm_speed : float
+        m/s.
+    worst_pm_draw, worst_gm_draw : dict
+        Relative deviations of the corner.
+    all_stable : bool
+    cases : int
+        Speeds x corners checked.
+    passed : bool
+        PM >= target, GM >= target and stable everywhere.
+    """
+
+    worst_pm_deg: float
+    worst_gm_db: float
+    worst_pm_speed: float
+    worst_gm_speed: float
+    worst_pm_draw: dict[str, float]
+    worst_gm_draw: dict[str, float]
+    all_stable: bool
+    cases: int
+    passed: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able."""
+        return {
+            "worst_pm_deg": self.worst_pm_deg,
+            "worst_pm_speed_m_per_s": self.worst_pm_speed,
+            "worst_pm_draw": self.worst_pm_draw,
+            "worst_gm_db": self.worst_gm_db,
+            "worst_gm_speed_m_per_s": self.worst_gm_speed,
+            "worst_gm_draw": self.worst_gm_draw,
+            "all_stable": self.all_stable,
+            "cases": self.cases,
+            "passed": self.passed,
+        }
+
+
+def robust_check(
+    schedule: GainSchedule,
+    corners_at: Any,
+    speeds: list[float],
+    pm_deg: float,
+    gm_db: float,
+) -> RobustCheck:
+    """:func:`~guidectl.design.budget.robust_margins` of a schedule at each speed."""
+    wp: tuple[float, float, dict[str, float]] = (math.inf, math.nan, {})
+    wg: tuple[float, float, dict[str, float]] = (math.inf, math.nan, {})
+    stable = True
+    n = 0
+    for v in speeds:
+        corners = corners_at(v)
+        n += len(corners)
+        pm, gm, pd, gd, st = robust_margins(schedule.at(v), corners)
+        stable &= st
+        if pm < wp[0]:
+            wp = (pm, v, pd)
+        if gm < wg[0]:
+            wg = (gm, v, gd)
+    return RobustCheck(
+        worst_pm_deg=wp[0],
+        worst_gm_db=wg[0],
+        worst_pm_speed=wp[1],
+        worst_gm_speed=wg[1],
+        worst_pm_draw=wp[2],
+        worst_gm_draw=wg[2],
+        all_stable=stable,
+        cases=n,
+        passed=stable and wp[0] >= pm_deg and wg[0] >= gm_db,
+    )
 
 
 def _json_safe(obj: Any) -> Any:
@@ -104,7 +198,7 @@ def _evaluate(comp: Compensator, plant: LoopPlant, step: float, dist: float) -> 
 
 @dataclass(frozen=True)
 class Design:
-    """A complete guide-loop design for one rig at one speed, with its ZN baseline.
+    """A complete guide-loop design for one rig at one speed, with its baselines.
 
     Attributes
     ----------
@@ -112,49 +206,107 @@ class Design:
     plant : LoopPlant
         At the design speed.
     spec : DesignSpec
-    point : PointDesign
-        The rule's outcome at the design speed (crossover cap and its reason, rate check).
+    budget : Budget
+    tolerances : Tolerances
+    point : PointBudgetDesign
+        The budget rule's outcome at the design speed (crossover, what binds, budget use,
+        worst tolerance corner).
     design : LoopResult
-        The scheduled PI-lead compensator at the design speed.
+        The scheduled PI-lead compensator at the design speed (feedback only).
     zn : LoopResult
         The Ziegler-Nichols PID at the design speed.
+    simc : LoopResult
+        The SIMC PI at the design speed.
+    fopdt : FOPDT
+        The first-order-plus-delay fit SIMC is tuned on (design speed).
     Ku, Pu : float
         Ultimate gain and period of the discrete loop at the design speed.
-    schedule, zn_schedule : GainSchedule
-    schedule_check, zn_schedule_check : ScheduleCheck
-        Worst cases over the speed range (grid points and between them).
+    schedule, zn_schedule, simc_schedule : GainSchedule
+    schedule_check, zn_schedule_check, simc_schedule_check : ScheduleCheck
+        Worst cases over the speed range (grid points and between them), nominal plant.
+    robust : RobustCheck
+        The design schedule's worst margins over speeds x tolerance corners.
+    points : tuple of PointBudgetDesign
+        The budget outcome at each grid speed of the design schedule.
+    feedforward : FeedForward
+        The upstream feed-forward (nominal web).
+    standstill_speed : float
+        Below this speed the controllers hold, m/s.
     """
 
     profile: RigProfile
     plant: LoopPlant
     spec: DesignSpec
-    point: PointDesign
+    budget: Budget
+    tolerances: Tolerances
+    point: PointBudgetDesign
     design: LoopResult
     zn: LoopResult
+    simc: LoopResult
+    fopdt: FOPDT
     Ku: float
     Pu: float
     schedule: GainSchedule
     schedule_check: ScheduleCheck
     zn_schedule: GainSchedule
     zn_schedule_check: ScheduleCheck
+    simc_schedule: GainSchedule
+    simc_schedule_check: ScheduleCheck
+    robust: RobustCheck
+    points: tuple[PointBudgetDesign, ...]
+    feedforward: FeedForward
+    standstill_speed: float
 
     # -- controllers -----------------------------------------------------------------------
-    def controller(self, which: str = "design") -> Controller:
+    def controller(
+        self,
+        which: str = "design",
+        *,
+        feedforward: bool | None = None,
+        soft_deadband: float = 0.0,
+        deadband_gain: float = 0.25,
+    ) -> Controller:
         """A runtime :class:`Controller` limited to the slider's travel.
 
         Parameters
         ----------
-        which : {"design", "pi-lead", "zn-pid"}
-            The scheduled automatic design or the Ziegler-Nichols baseline.
+        which : {"design", "pi-lead", "simc-pi", "zn-pid"}
+            The scheduled automatic design (``pi-lead`` is its alias) or a baseline
+            (:data:`CONTROLLERS`).
+        feedforward : bool, optional
+            Upstream feed-forward on/off (default: on for the design, off for baselines,
+            which get none by construction; asking a baseline for it is an error).
+        soft_deadband, deadband_gain : float
+            Reduced-gain dead band (m, gain inside); default off.
+
+        Raises
+        ------
+        ConfigError
+            For an unknown name, or feed-forward on a baseline.
         """
         if which in ("design", "pi-lead"):
-            sched, name = self.schedule, "pi-lead"
-        elif which == "zn-pid":
-            sched, name = self.zn_schedule, "zn-pid"
+            sched, name = self.schedule, "design"
+            ff = True if feedforward is None else bool(feedforward)
+        elif which in ("zn-pid", "simc-pi"):
+            sched = self.zn_schedule if which == "zn-pid" else self.simc_schedule
+            name = which
+            if feedforward:
+                raise ConfigError(f"controller: the {which} baseline has no feed-forward")
+            ff = False
         else:
-            raise ConfigError(f"controller: expected 'design' or 'zn-pid' (got {which!r})")
+            raise ConfigError(
+                f"controller: expected one of {', '.join(CONTROLLERS)} (got {which!r})"
+            )
         ms = self.profile.guide_max_stroke
-        return Controller(sched, limits=(-ms, ms), name=name)
+        return Controller(
+            sched,
+            limits=(-ms, ms),
+            name=name,
+            feedforward=self.feedforward if ff else None,
+            soft_deadband=soft_deadband,
+            deadband_gain=deadband_gain,
+            standstill_speed=self.standstill_speed,
+        )
 
     # -- outputs ---------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -163,6 +315,8 @@ class Design:
         d = self.design.to_dict()
         zn = self.zn.to_dict()
         zn.update(Ku=self.Ku, Pu_s=self.Pu)
+        simc = self.simc.to_dict()
+        simc.update(fopdt=self.fopdt.to_dict(), tau_c_s=self.fopdt.theta)
         out: dict[str, Any] = {
             "profile": self.profile.rig_name,
             "speed_m_per_s": p.speed,
@@ -177,6 +331,7 @@ class Design:
             "loop_rate_hz": p.loop_rate,
             "delay_cycles": p.delay_cycles,
             "structure": "pi-lead",
+            "controllers": list(CONTROLLERS),
             **{k: d[k] for k in ("phase_margin_deg", "gain_margin_db", "crossover_hz")},
             "phase_crossover_hz": d["phase_crossover_hz"],
             "peak_sensitivity": d["peak_sensitivity"],
@@ -185,13 +340,21 @@ class Design:
             "step": d["step"],
             "disturbance": d["disturbance"],
             "rule": {
-                "crossover_cap_hz": self.point.crossover_cap / (2.0 * math.pi),
-                "cap_reason": self.point.cap_reason,
-                "crossover_limited_by": self.point.limited_by,
+                "crossover_hz": self.point.crossover / (2.0 * math.pi),
+                "ceiling_hz": self.point.ceiling / (2.0 * math.pi),
+                "binding": self.point.binding,
+                "crossover_limited_by": self.point.binding,
                 "pm_target_deg": self.spec.pm_deg,
                 "gm_target_db": self.spec.gm_db,
                 "max_lead_deg": self.spec.max_lead_deg,
+                "rejected": self.point.to_dict()["rejected"],
             },
+            "budget": {
+                **self.budget.to_dict(),
+                **self.point.budget.to_dict(),
+            },
+            "tolerances": self.tolerances.to_dict(),
+            "worst_case": self.robust.to_dict(),
             "rate_check": {
                 "upstream_step_m": self.spec.rate_step,
                 "peak_stroke_rate_m_per_s": self.design.disturbance.peak_stroke_rate,
@@ -200,15 +363,27 @@ class Design:
                 "reference_step_peak_rate_m_per_s": self.design.step.peak_stroke_rate,
                 "servo_linear_step_limit_m": p.linear_step_limit,
             },
+            "feedforward": {
+                **self.feedforward.to_dict(),
+                "T1_s": p.T1,
+                "scheduled_on": "T1 = L/V",
+            },
+            "standstill_speed_m_per_s": self.standstill_speed,
             "zn_pid": zn,
+            "simc_pi": simc,
             "schedule": {
                 "speeds_m_per_s": list(self.schedule.speeds),
                 "worst_phase_margin_deg": self.schedule_check.worst_phase_margin_deg,
                 "worst_gain_margin_db": self.schedule_check.worst_gain_margin_db,
                 **self.schedule_check.to_dict(),
                 "table": self.schedule.table(),
+                "points": [
+                    {"speed_m_per_s": v, **pt.to_dict()}
+                    for v, pt in zip(self.schedule.speeds, self.points, strict=False)
+                ],
             },
             "zn_schedule": self.zn_schedule_check.to_dict(),
+            "simc_schedule": self.simc_schedule_check.to_dict(),
             "plant": p.summary(),
         }
         return _json_safe(out)
@@ -233,6 +408,7 @@ class Design:
         pr = p.frequency_response(omega)
         curves = [
             ("PI-lead (design)", self.design, "C0"),
+            ("SIMC PI (baseline)", self.simc, "C2"),
             ("ZN PID (baseline)", self.zn, "C3"),
         ]
         fig = Figure(figsize=(12, 7.5), layout="constrained")
@@ -280,6 +456,17 @@ class Design:
         return out
 
 
+def _plant_at(
+    profile: RigProfile, loop_rate: float, delay_cycles: int, stroke: float, order: int
+) -> Any:
+    def plant_at(v: float) -> LoopPlant:
+        return build_plant(
+            profile, v, stroke=stroke, loop_rate=loop_rate, delay_cycles=delay_cycles, order=order
+        )
+
+    return plant_at
+
+
 @functools.lru_cache(maxsize=32)
 def _schedules(
     profile: RigProfile,
@@ -290,22 +477,37 @@ def _schedules(
     spec: DesignSpec,
     v_min: float,
     points: int,
-) -> tuple[GainSchedule, ScheduleCheck, GainSchedule, ScheduleCheck]:
-    def plant_at(v: float) -> LoopPlant:
-        return build_plant(
-            profile, v, stroke=stroke, loop_rate=loop_rate, delay_cycles=delay_cycles, order=order
-        )
+    budget: Budget,
+    tolerances: Tolerances,
+) -> tuple[
+    GainSchedule,
+    ScheduleCheck,
+    GainSchedule,
+    ScheduleCheck,
+    GainSchedule,
+    ScheduleCheck,
+    RobustCheck,
+    dict[float, PointBudgetDesign],
+]:
+    plant_at = _plant_at(profile, loop_rate, delay_cycles, stroke, order)
+    corner_profiles = tolerances.corners(profile)
+
+    def corners_at(v: float) -> list[tuple[dict[str, float], LoopPlant]]:
+        return [
+            (draw, _plant_at(q, loop_rate, delay_cycles, stroke, order)(v))
+            for draw, q in corner_profiles
+        ]
+
+    pts: dict[float, PointBudgetDesign] = {}
+
+    def design_at(pl: LoopPlant) -> Compensator:
+        pt = design_budgeted(pl, budget, corners_at(pl.speed), spec)
+        pts[pl.speed] = pt
+        return pt.compensator
 
     v_max = profile.machine_max_speed
     sched, check = build_schedule(
-        "pi-lead",
-        lambda pl: design_pi_lead(pl, spec).compensator,
-        plant_at,
-        v_min,
-        v_max,
-        points,
-        pm_deg=spec.pm_deg,
-        gm_db=spec.gm_db,
+        "pi-lead", design_at, plant_at, v_min, v_max, points, pm_deg=spec.pm_deg, gm_db=spec.gm_db
     )
     zn, zn_check = build_schedule(
         "pid",
@@ -318,7 +520,21 @@ def _schedules(
         pm_deg=spec.pm_deg,
         gm_db=spec.gm_db,
     )
-    return sched, check, zn, zn_check
+    simc, simc_check = build_schedule(
+        "simc-pi",
+        lambda pl: simc_pi(fit_fopdt(pl)),
+        plant_at,
+        v_min,
+        v_max,
+        points,
+        refine=False,
+        pm_deg=spec.pm_deg,
+        gm_db=spec.gm_db,
+    )
+    v = sched.speeds
+    check_speeds = sorted(set(v) | {math.sqrt(a * b) for a, b in zip(v, v[1:], strict=False)})
+    robust = robust_check(sched, corners_at, check_speeds, spec.pm_deg, spec.gm_db)
+    return sched, check, zn, zn_check, simc, simc_check, robust, pts
 
 
 def design_schedules(
@@ -332,6 +548,8 @@ def design_schedules(
     crawl_fraction: float = 0.1,
     points: int = 7,
     v_min: float | None = None,
+    budget: Budget | None = None,
+    tolerances: Tolerances | None = None,
 ) -> tuple[GainSchedule, ScheduleCheck, GainSchedule, ScheduleCheck]:
     """The design and ZN schedules over ``[crawl, max_speed]`` with their worst cases.
 
@@ -348,6 +566,10 @@ def design_schedules(
         Initial grid size.
     v_min : float, optional
         Lowest scheduled speed, m/s (overrides ``crawl_fraction``).
+    budget : Budget, optional
+        Default :meth:`Budget.from_profile`.
+    tolerances : Tolerances, optional
+        Default :class:`Tolerances` ().
 
     Returns
     -------
@@ -358,6 +580,35 @@ def design_schedules(
     ConfigError
         For a bad argument (named).
     """
+    return _all_schedules(
+        profile,
+        loop_rate=loop_rate,
+        delay_cycles=delay_cycles,
+        stroke=stroke,
+        order=order,
+        spec=spec,
+        crawl_fraction=crawl_fraction,
+        points=points,
+        v_min=v_min,
+        budget=budget,
+        tolerances=tolerances,
+    )[:4]
+
+
+def _all_schedules(
+    profile: RigProfile | str | None,
+    *,
+    loop_rate: float | None,
+    delay_cycles: int,
+    stroke: float,
+    order: int,
+    spec: DesignSpec | None,
+    crawl_fraction: float,
+    points: int,
+    v_min: float | None,
+    budget: Budget | None,
+    tolerances: Tolerances | None,
+) -> Any:
     prof = profile if isinstance(profile, RigProfile) else load_profile(profile)
     spec = DesignSpec() if spec is None else spec
     if not (math.isfinite(crawl_fraction) and 0.0 < crawl_fraction <= 1.0):
@@ -368,7 +619,16 @@ def design_schedules(
     rate = float(prof.loop_rate if loop_rate is None else loop_rate)
     build_plant(prof, lo, stroke=stroke, loop_rate=rate, delay_cycles=delay_cycles, order=order)
     return _schedules(
-        prof, rate, int(delay_cycles), float(stroke), int(order), spec, lo, int(points)
+        prof,
+        rate,
+        int(delay_cycles),
+        float(stroke),
+        int(order),
+        spec,
+        lo,
+        int(points),
+        Budget.from_profile(prof) if budget is None else budget,
+        Tolerances() if tolerances is None else tolerances,
     )
 
 
@@ -385,8 +645,11 @@ def design_for_profile(
     points: int = 7,
     step: float = 1e-3,
     disturbance: float | None = None,
+    budget: Budget | None = None,
+    tolerances: Tolerances | None = None,
+    standstill_fraction: float = 0.02,
 ) -> Design:
-    """Design the guide loop of a rig: schedule, the design at ``speed``, the ZN baseline.
+    """Design the guide loop of a rig: schedule, the design at ``speed``, the baselines.
 
     Parameters
     ----------
@@ -413,6 +676,12 @@ def design_for_profile(
         Guide-point step for the step metrics, m.
     disturbance : float, optional
         Upstream step, m (default ``spec.rate_step``, 1 mm).
+    budget : Budget, optional
+        Rate / noise budget (default from the profile's noise and disturbance).
+    tolerances : Tolerances, optional
+        Parameter tolerances for the robustness check (default :class:`Tolerances`).
+    standstill_fraction : float
+        Standstill threshold as a fraction of ``machine.max_speed`` (default 2 %).
 
     Returns
     -------
@@ -425,37 +694,62 @@ def design_for_profile(
     """
     prof = profile if isinstance(profile, RigProfile) else load_profile(profile)
     spec = DesignSpec() if spec is None else spec
+    budget = Budget.from_profile(prof) if budget is None else budget
+    tolerances = Tolerances() if tolerances is None else tolerances
     v = check_speed(prof, speed)
     if not (math.isfinite(crawl_fraction) and 0.0 < crawl_fraction <= 1.0):
         raise ConfigError(f"crawl_fraction: must lie in (0, 1] (got {crawl_fraction!r})")
+    if not (math.isfinite(standstill_fraction) and 0.0 <= standstill_fraction < crawl_fraction):
+        raise ConfigError(
+            f"standstill_fraction: must lie in [0, crawl_fraction) (got {standstill_fraction!r})"
+        )
     crawl = crawl_fraction * prof.machine_max_speed
-    sched, check, zn_sched, zn_check = design_schedules(
+    sched, check, zn_sched, zn_check, simc_sched, simc_check, robust, pts = _all_schedules(
         prof,
         loop_rate=loop_rate,
         delay_cycles=delay_cycles,
         stroke=stroke,
         order=order,
         spec=spec,
+        crawl_fraction=crawl_fraction,
         points=points,
         v_min=min(crawl, v),
+        budget=budget,
+        tolerances=tolerances,
     )
     plant = build_plant(
         prof, v, stroke=stroke, loop_rate=loop_rate, delay_cycles=delay_cycles, order=order
     )
     dist = spec.rate_step if disturbance is None else float(disturbance)
-    point = design_pi_lead(plant, spec)
+    rate = plant.loop_rate
+    corners = [
+        (draw, _plant_at(q, rate, delay_cycles, stroke, order)(v))
+        for draw, q in tolerances.corners(prof)
+    ]
+    point = pts.get(v) or design_budgeted(plant, budget, corners, spec)
     ku, pu = ultimate_gain(plant)
+    fop = fit_fopdt(plant)
     return Design(
         profile=prof,
         plant=plant,
         spec=spec,
+        budget=budget,
+        tolerances=tolerances,
         point=point,
         design=_evaluate(sched.at(v), plant, step, dist),
         zn=_evaluate(zn_sched.at(v), plant, step, dist),
+        simc=_evaluate(simc_sched.at(v), plant, step, dist),
+        fopdt=fop,
         Ku=ku,
         Pu=pu,
         schedule=sched,
         schedule_check=check,
         zn_schedule=zn_sched,
         zn_schedule_check=zn_check,
+        simc_schedule=simc_sched,
+        simc_schedule_check=simc_check,
+        robust=robust,
+        points=tuple(pts[s] for s in sched.speeds if s in pts),
+        feedforward=FeedForward.from_profile(prof, order=order, stroke=stroke),
+        standstill_speed=standstill_fraction * prof.machine_max_speed,
     )
