@@ -54,6 +54,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--delay-cycles", type=int, default=1, help="link delay in loop cycles (default 1)"
     )
+    p.add_argument(
+        "--from-sweep",
+        default=None,
+        metavar="DIR",
+        help="design for the web a `hil sweep` result directory measured (fitted by "
+        "`hil fit`) instead of the profile's nominal web",
+    )
     p.add_argument("--json", action="store_true", help="print the design as one JSON line")
     p.add_argument("--plot", default=None, help="write loop Bode + Nyquist to this PNG")
     p.set_defaults(func=_design)
@@ -74,10 +81,38 @@ def _um(x: float | None) -> float | None:
     return None if x is None else x * 1e6
 
 
+def _fit_sweep(directory: str) -> dict[str, Any]:
+    """``hil fit DIR --json`` in its own process (guidectl does not import hil)."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil.cli", "fit", str(directory), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise ConfigError(
+            f"from-sweep: hil fit {directory} failed: {proc.stderr.strip()[-500:] or proc.stdout}"
+        )
+    fit: dict[str, Any] = json.loads(lines[-1])
+    return fit
+
+
 def _design(args: argparse.Namespace) -> int:
     from guidectl.design.result import design_for_profile
 
     profile = load_profile(args.rig)
+    fit = None
+    if args.from_sweep is not None:
+        from guidectl.design.result import profile_from_fit
+
+        fit = _fit_sweep(args.from_sweep)
+        profile = profile_from_fit(profile, fit)
     speed = None if args.speed is None else parse_speed(args.speed)
     if args.delay_cycles < 0:
         raise ConfigError(f"delay_cycles: must be an integer >= 0 (got {args.delay_cycles!r})")
@@ -87,6 +122,14 @@ def _design(args: argparse.Namespace) -> int:
     if args.plot:
         design.plot(args.plot)
     d = design.to_dict()
+    if fit is not None:
+        d["from_sweep"] = {
+            "dir": str(args.from_sweep),
+            "web_modulus_Pa": profile.web_modulus,
+            "parameters": fit.get("parameters"),
+            "rms_db": fit.get("rms_db"),
+            "rms_deg": fit.get("rms_deg"),
+        }
     if args.plot:
         d["plot"] = str(args.plot)
     if args.json:
@@ -106,10 +149,25 @@ def _print_text(d: dict[str, Any]) -> None:
         f"KL = {d['KL']:.4g}, L/L1 = {d['L_over_L1']:.4g}, plant DC gain {d['dc_gain']:.4g}, "
         f"{d['loop_rate_hz']:g} Hz loop, {d['delay_cycles']} cycle delay"
     )
+    b = d["budget"]
+    w = d["worst_case"]
     print(
-        f"rule: crossover <= {rule['crossover_cap_hz']:.3g} Hz ({rule['cap_reason']}), "
-        f"limited by {rule['crossover_limited_by']}; PM >= {rule['pm_target_deg']:g} deg, "
-        f"GM >= {rule['gm_target_db']:g} dB"
+        f"rule: crossover {rule['crossover_hz']:.3g} Hz (ceiling {rule['ceiling_hz']:.3g} Hz), "
+        f"binding: {rule['binding']}; PM >= {rule['pm_target_deg']:g} deg, "
+        f"GM >= {rule['gm_target_db']:g} dB nominal and at every tolerance corner"
+    )
+    print(
+        f"budget: noise moves the true web {b['noise_y2_rms'] * 1e6:.3g} um rms "
+        f"(allowed {b['noise_allowed'] * 1e6:.3g}); stroke rate used "
+        f"{b['rate_used'] * 1e3:.3g} mm/s of {b['rate_allowed'] * 1e3:.3g} allowed "
+        f"(disturbances {b['disturbance_peak_rate'] * 1e3:.3g} + 3 sigma noise "
+        f"{3 * b['noise_rate_rms'] * 1e3:.3g})"
+    )
+    print(
+        f"worst case over {w['cases']} speed x tolerance cases: PM "
+        f"{_fmt(w['worst_pm_deg'], '.1f')} deg at {_fmt(w['worst_pm_speed_m_per_s'], '.3g')} m/s "
+        f"{w['worst_pm_draw']}, GM {_fmt(w['worst_gm_db'], '.1f')} dB at "
+        f"{_fmt(w['worst_gm_speed_m_per_s'], '.3g')} m/s ({'pass' if w['passed'] else 'FAIL'})"
     )
     print(
         f"design  PI-lead: Kp = {c['Kp']:.4g}, Ti = {c['Ti']:.4g} s (Ki = {c['Ki']:.4g}/s), "
@@ -127,7 +185,14 @@ def _print_text(d: dict[str, Any]) -> None:
         f"{'OS %':>8s}{'step ts s':>10s}{'dist pk um':>12s}{'dist IAE um.s':>15s}"
         f"{'dist ts s':>10s}"
     )
-    for label, r in (("design", d), ("zn-pid", d["zn_pid"])):
+    sc = d["simc_pi"]
+    f = sc["fopdt"]
+    print(
+        f"baseline SIMC PI: FOPDT k = {f['k']:.4g}, tau1 = {f['tau1'] * 1e3:.4g} ms, "
+        f"theta = {f['theta'] * 1e3:.3g} ms (tau_c = theta) -> Kc = "
+        f"{sc['compensator']['Kp']:.4g}, tau_I = {sc['compensator']['Ti'] * 1e3:.4g} ms"
+    )
+    for label, r in (("design", d), ("simc-pi", sc), ("zn-pid", d["zn_pid"])):
         st, di = r["step"], r["disturbance"]
         print(
             f"{label:10s}{_fmt(r['phase_margin_deg'], '9.1f')}{_fmt(r['gain_margin_db'], '9.1f')}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,7 @@ __all__ = [
     "RobustCheck",
     "design_for_profile",
     "design_schedules",
+    "profile_from_fit",
 ]
 
 CONTROLLERS: tuple[str, ...] = ("design", "pi-lead", "simc-pi", "zn-pid")
@@ -753,3 +754,38 @@ def design_for_profile(
         feedforward=FeedForward.from_profile(prof, order=order, stroke=stroke),
         standstill_speed=standstill_fraction * prof.machine_max_speed,
     )
+
+
+def profile_from_fit(profile: RigProfile, fit: dict[str, Any]) -> RigProfile:
+    """The profile with the web a sweep fit measured (``hil fit --json`` output).
+
+    The fitted ``KL`` gives ``EI = T (L/KL)^2`` and, with the profile's thickness and
+    width, the modulus ``E`` (``implied.E_Pa``); that replaces ``web.modulus``. The
+    fitted ``T1`` is reported by the fit as the implied speed and is not needed: the
+    design schedules on ``T1 = L/V`` from the measured speed.
+
+    Parameters
+    ----------
+    profile : RigProfile
+        The rig the sweep ran on.
+    fit : dict
+        :meth:`hil.fit.FitResult.to_dict` (the JSON line of ``hil fit --json``).
+
+    Returns
+    -------
+    RigProfile
+
+    Raises
+    ------
+    ConfigError
+        If the fit has no modulus (a first-order fit cannot identify ``KL``) or failed.
+    """
+    try:
+        e = float(fit["implied"]["E_Pa"]["value"])
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError(
+            "from-sweep: the fit gives no web modulus (a first-order fit cannot identify KL)"
+        ) from None
+    if not fit.get("success", False) or not (math.isfinite(e) and e > 0):
+        raise ConfigError(f"from-sweep: the fit did not converge (modulus {e!r} Pa)")
+    return replace(profile, web_modulus=e, rig_description=f"{profile.rig_description} [fitted]")

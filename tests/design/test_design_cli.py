@@ -39,7 +39,14 @@ def test_cli_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
         assert isinstance(d[k], float)
     assert d["profile"] == "shelton1968"
     assert d["phase_margin_deg"] >= 45 and d["gain_margin_db"] >= 6
-    assert d["crossover_hz"] == pytest.approx(5.0, rel=0.01)
+    # the crossover comes from the budget, which reports what binds there
+    assert d["crossover_hz"] == pytest.approx(d["rule"]["crossover_hz"], rel=0.02)
+    assert d["rule"]["binding"] in ("sampling", "margins", "robust", "rate", "noise")
+    assert d["worst_case"]["worst_pm_deg"] >= 45 and d["worst_case"]["worst_gm_db"] >= 6
+    assert set(d["worst_case"]["worst_pm_draw"]) == set(d["tolerances"])
+    assert d["budget"]["noise_ok"] and d["budget"]["rate_ok"]
+    assert set(d["controllers"]) == {"design", "pi-lead", "simc-pi", "zn-pid"}
+    assert d["simc_pi"]["fopdt"]["theta"] > 0
     assert {"Kp", "Ti", "Ki", "lead_phase_deg", "Ta", "alpha", "prewarp"} <= set(d["compensator"])
     assert {"Kp", "Ti", "Td", "N"} <= set(d["zn_pid"]["compensator"]) and "Ku" in d["zn_pid"]
     for metrics in (d["step"], d["disturbance"], d["zn_pid"]["step"], d["zn_pid"]["disturbance"]):
@@ -103,7 +110,12 @@ def test_design_object(tmp_path: Path) -> None:
     assert data["speed"] == 3.0
     assert d.design.margins.meets(45.0, 6.0)
     assert not d.zn.margins.meets(45.0, 6.0)
-    for which, name in (("design", "pi-lead"), ("zn-pid", "zn-pid")):
+    for which, name in (
+        ("design", "design"),
+        ("pi-lead", "design"),
+        ("zn-pid", "zn-pid"),
+        ("simc-pi", "simc-pi"),
+    ):
         ctrl = d.controller(which)
         assert isinstance(ctrl, Controller) and ctrl.name == name
         assert ctrl.limits == (-d.profile.guide_max_stroke, d.profile.guide_max_stroke)

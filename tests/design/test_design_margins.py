@@ -43,8 +43,8 @@ def test_scheduled_margins_hold_across_speed_range(
         assert m.stable, v
         assert m.phase_margin_deg >= 45.0, (v, m)
         assert m.gain_margin_db >= 6.0, (v, m)
-        # the crossover respects the actuator rule: <= servo corner / 3
-        assert m.crossover <= plant.servo_corner / 3.0 * 1.01
+        # the crossover stays under the sampling ceiling of the budget (omega_s / 20)
+        assert m.crossover <= 2 * math.pi * plant.loop_rate / 20.0 * 1.01
 
 
 def test_fast_margins_agree_with_python_control(profiles: dict[str, RigProfile], schedules) -> None:
@@ -75,7 +75,13 @@ def test_zn_baseline_is_ultimate_gain_pid_and_misses_the_spec(
     resp = complex(plant.frequency_response(np.array([wu]))[0]) * ku
     assert resp == pytest.approx(-1.0, abs=1e-6)
     zn = schedules[name][2].at(plant.speed)
-    assert (zn.Kp, zn.Ti, zn.Td, zn.N) == pytest.approx((0.6 * ku, pu / 2, pu / 8, 10.0), rel=1e-6)
+    assert (zn.Kp, zn.Ti, zn.Td) == pytest.approx((0.6 * ku, pu / 2, pu / 8), rel=1e-6)
+    # the derivative filter: Tf = Td/N = max(Td/10, 2 Ts), no faster than two samples
+    tf = zn.Td / zn.N
+    assert tf == pytest.approx(max(pu / 8 / 10.0, 2 * plant.Ts), rel=1e-9)
+    # and its Tustin pole is positive real (no ringing at Nyquist)
+    tp = zn.warped_period(plant.Ts)
+    assert (2 * tf - tp) / (2 * tf + tp) >= 0.59
     m = loop_margins(zn, plant)
     # honest: ZN is stable here but below both targets, crossing far above the servo
     assert m.stable
