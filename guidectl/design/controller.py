@@ -124,6 +124,8 @@ class Controller:
         self._ff_z: list[float] = []
         self._ff_u = 0.0
         self._ff_live = False
+        self._ff_speed = math.nan
+        self._ff_dt = math.nan
         self._standstill = False
         self._lo, self._hi = -math.inf, math.inf
         self.limit(*limits)
@@ -295,19 +297,24 @@ class Controller:
             self._i += (self._kp - kp) * (self._v1 + self._d1)
         elif not self._has_gains:
             self._i = self._u - kp * (self._v1 + self._d1) - self._ff_u
-        if self.feedforward is not None:
-            b, a = self.feedforward.coefficients(speed, dt)
-            self._ff_b = tuple(float(x) for x in b)
-            self._ff_a = tuple(float(x) for x in a)
-            if len(self._ff_z) != len(b) - 1:
-                self._ff_z = [0.0] * (len(b) - 1)
-                self._ff_live = False
+
         self._kp, self._ki_h = kp, ki_h
         self._b0, self._b1, self._a1 = b0, b1, a1
         self._c0, self._c1 = c0, c1
         self._kt = min(1.0, dt / tt)
         self._speed_used, self._dt_used = speed, dt
         self._has_gains = True
+
+    def _set_feedforward(self, speed: float, dt: float) -> None:
+        """Tustin coefficients of ``F`` at the measured speed (its own ``T1 = L/V``)."""
+        assert self.feedforward is not None
+        b, a = self.feedforward.coefficients(speed, dt)
+        self._ff_b = tuple(float(x) for x in b)
+        self._ff_a = tuple(float(x) for x in a)
+        if len(self._ff_z) != len(b) - 1:
+            self._ff_z = [0.0] * (len(b) - 1)
+            self._ff_live = False
+        self._ff_speed, self._ff_dt = speed, dt
 
     # -- feed-forward filter ----------------------------------------------------------------
     def _ff_rest(self, x: float) -> float:
@@ -394,8 +401,15 @@ class Controller:
         if speed != speed:  # nan: keep the gains in use
             moving = not self._standstill
             speed = self._speed_used if self._has_gains else self.schedule.speeds[0]
+            v_ff = self._ff_speed if self._ff_speed == self._ff_speed else speed
         else:
             moving = speed >= self.standstill_speed
+            v_ff = speed
+        if self.feedforward is not None and moving and v_ff > 0.0:
+            # the feed-forward follows T1 = L/V of the measured speed, not the grid's range
+            fs = self._ff_speed
+            if dt != self._ff_dt or not abs(v_ff - fs) <= self._deadband * fs:
+                self._set_feedforward(v_ff, dt)
         lo_v, hi_v = self.schedule.speeds[0], self.schedule.speeds[-1]
         speed = lo_v if speed < lo_v else (hi_v if speed > hi_v else speed)
         su = self._speed_used
