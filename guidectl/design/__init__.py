@@ -8,6 +8,10 @@
 * :mod:`~guidectl.design.schedule` -- the gain schedule on web speed and its check;
 * :mod:`~guidectl.design.controller` -- the 1 kHz :class:`Controller` (bumpless,
   anti-windup);
+* :mod:`~guidectl.design.budget` -- the crossover budget (margins nominal and over the
+  tolerance corners, stroke rate, sensor noise) and what binds;
+* :mod:`~guidectl.design.baselines` -- SIMC PI on a FOPDT fit (Skogestad 2003);
+* :mod:`~guidectl.design.feedforward` -- feed-forward from the upstream head, on ``T1 = L/V``;
 * :mod:`~guidectl.design.result` -- :class:`Design` and :func:`design_for_profile`.
 """
 
@@ -20,6 +24,8 @@ from guidectl.design.analysis import (
     loop_margins,
     reference_step,
 )
+from guidectl.design.baselines import FOPDT, fit_fopdt, simc_pi
+from guidectl.design.budget import Budget, Tolerances, design_budgeted
 from guidectl.design.compensator import (
     Compensator,
     DesignSpec,
@@ -29,11 +35,28 @@ from guidectl.design.compensator import (
     ziegler_nichols,
 )
 from guidectl.design.controller import Controller
+from guidectl.design.feedforward import FeedForward
 from guidectl.design.plant import LoopPlant, build_plant, check_speed
-from guidectl.design.result import Design, LoopResult, design_for_profile, design_schedules
+from guidectl.design.result import (
+    CONTROLLERS,
+    Design,
+    LoopResult,
+    design_for_profile,
+    design_schedules,
+    profile_from_fit,
+)
 from guidectl.design.schedule import GainSchedule, ScheduleCheck, build_schedule, verify_schedule
 
 __all__ = [
+    "CONTROLLERS",
+    "FOPDT",
+    "Budget",
+    "FeedForward",
+    "Tolerances",
+    "design_budgeted",
+    "fit_fopdt",
+    "profile_from_fit",
+    "simc_pi",
     "Compensator",
     "Controller",
     "Design",

@@ -366,9 +366,7 @@ class Controller:
         return e - math.copysign((1.0 - self.deadband_gain) * b, e)
 
     # -- the loop -------------------------------------------------------------------------
-    def update(
-        self, error: float, speed: float, dt: float, upstream: float | None = None
-    ) -> float:
+    def update(self, error: float, speed: float, dt: float, upstream: float | None = None) -> float:
         """One loop step: the stroke command for the current web error.
 
         Parameters

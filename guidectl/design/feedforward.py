@@ -158,7 +158,7 @@ class FeedForward:
 
         num = -self.gain * np.polymul(scaled(self.n_e0), [self.servo_tau, 1.0])
         den = scaled(self.num_yl)
-        return np.trim_zeros(num, "f"), den
+        return np.asarray(np.trim_zeros(np.asarray(num, dtype=float), "f"), dtype=float), den
 
     def continuous(self, speed: float) -> control.TransferFunction:
         """``F(s)`` at a speed as a python-control transfer function (y0 -> u)."""
