@@ -433,12 +433,12 @@ def ziegler_nichols(
     ch. 3.3)::
 
         Kp = 0.6 Ku,  Ti = Pu/2,  Td = Pu/8
-        Tf = Td/N_eff = max(Td/N, min_filter_samples * Ts)
+        Tf = Td/N_eff = max(Td/N, min_filter_samples * T')
 
-    ``Ku, Pu`` from :func:`ultimate_gain` on the discrete loop (delay included). The
-    filter time ``Tf`` is at least two samples: Tustin then places the derivative
-    pole at ``z = (2 Tf - T')/(2 Tf + T') >= 0.6`` (positive real, no ringing; ``T'``
-    the warped period) and the high-frequency gain stays ``Kp (1 + N_eff)``. A plain
+    ``Ku, Pu`` from :func:`ultimate_gain` on the discrete loop (delay included); ``T'``
+    is the Tustin period pre-warped at ``2 pi/Pu`` (``>= Ts``). The filter time ``Tf`` is
+    at least two (warped) samples: Tustin then places the derivative pole at
+    ``z = (2 Tf - T')/(2 Tf + T') >= 0.6`` (positive real, no ringing) and the high-frequency gain stays ``Kp (1 + N_eff)``. A plain
     ``N = 10`` on this plant (``Pu`` of a few ms) gave ``Tf = 72 us``, a pole at
     ``z ~ -0.77`` and a 100x noise gain.
 
@@ -459,8 +459,9 @@ def ziegler_nichols(
     ku, pu = ultimate_gain(plant, Ts)
     Ts = plant.Ts if Ts is None else float(Ts)
     td = pu / 8.0
-    tf = max(td / float(N), float(min_filter_samples) * Ts)
     # Tustin cannot pre-warp at Nyquist itself (tan(pi/2)): a loop whose ultimate
     # frequency is Nyquist (no delay) is pre-warped at half of it
     prewarp = min(2.0 * math.pi / pu, 0.5 * math.pi / Ts)
+    t_warped = 2.0 * math.tan(0.5 * prewarp * Ts) / prewarp
+    tf = max(td / float(N), float(min_filter_samples) * t_warped)
     return Compensator("pid", 0.6 * ku, pu / 2.0, Td=td, N=td / tf, prewarp=prewarp)

@@ -76,12 +76,13 @@ def test_zn_baseline_is_ultimate_gain_pid_and_misses_the_spec(
     assert resp == pytest.approx(-1.0, abs=1e-6)
     zn = schedules[name][2].at(plant.speed)
     assert (zn.Kp, zn.Ti, zn.Td) == pytest.approx((0.6 * ku, pu / 2, pu / 8), rel=1e-6)
-    # the derivative filter: Tf = Td/N = max(Td/10, 2 Ts), no faster than two samples
+    # the derivative filter: Tf = Td/N = max(Td/10, 2 T'), no faster than two samples
     tf = zn.Td / zn.N
-    assert tf == pytest.approx(max(pu / 8 / 10.0, 2 * plant.Ts), rel=1e-9)
-    # and its Tustin pole is positive real (no ringing at Nyquist)
     tp = zn.warped_period(plant.Ts)
-    assert (2 * tf - tp) / (2 * tf + tp) >= 0.59
+    assert tp >= plant.Ts
+    assert tf == pytest.approx(max(pu / 8 / 10.0, 2 * tp), rel=1e-9)
+    # and its Tustin pole is positive real (no ringing at Nyquist): z = 0.6 at the bound
+    assert (2 * tf - tp) / (2 * tf + tp) >= 0.6 - 1e-12
     m = loop_margins(zn, plant)
     # honest: ZN is stable here but below both targets, crossing far above the servo
     assert m.stable
