@@ -21,6 +21,7 @@ from typing import Any
 from guidectl.cli.common import add_common_options, emit_json, run_main
 from guidectl.errors import ConfigError
 from guidectl.rig import list_profiles
+from hil import autotune
 from hil.experiments import DEFAULT_PROFILES, sweep
 from hil.fit import fit_sweep
 from hil.plans import SweepSettings
@@ -431,6 +432,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sweep(sub)
     _add_fit(sub)
     _add_reproduce(sub)
+    autotune.add_parser(sub)
     b = sub.add_parser(
         "bench",
         help="run bench-test scenarios on the virtual rig (pass/fail, report, traces)",
