@@ -170,7 +170,8 @@ def _print_text(d: dict[str, Any]) -> None:
         f"{_fmt(w['worst_gm_speed_m_per_s'], '.3g')} m/s ({'pass' if w['passed'] else 'FAIL'})"
     )
     print(
-        f"design  PI-lead: Kp = {c['Kp']:.4g}, Ti = {c['Ti']:.4g} s (Ki = {c['Ki']:.4g}/s), "
+        f"design PI-lead (+ feed-forward from head 1): Kp = {c['Kp']:.4g}, "
+        f"Ti = {c['Ti']:.4g} s (Ki = {c['Ki']:.4g}/s), "
         f"lead {c['lead_phase_deg']:.0f} deg at {c['lead_frequency'] / (2 * math.pi):.3g} Hz, "
         f"Tustin prewarp {c['prewarp_hz']:.3g} Hz"
     )
@@ -180,17 +181,17 @@ def _print_text(d: dict[str, Any]) -> None:
         f"-> Kp = {zc['Kp']:.4g}, Ti = {zc['Ti'] * 1e3:.4g} ms, Td = {zc['Td'] * 1e3:.4g} ms, "
         f"N = {zc['N']:g}"
     )
-    print(
-        f"{'':10s}{'PM deg':>9s}{'GM dB':>9s}{'fc Hz':>9s}{'Ms':>7s}"
-        f"{'OS %':>8s}{'step ts s':>10s}{'dist pk um':>12s}{'dist IAE um.s':>15s}"
-        f"{'dist ts s':>10s}"
-    )
     sc = d["simc_pi"]
     f = sc["fopdt"]
     print(
         f"baseline SIMC PI: FOPDT k = {f['k']:.4g}, tau1 = {f['tau1'] * 1e3:.4g} ms, "
         f"theta = {f['theta'] * 1e3:.3g} ms (tau_c = theta) -> Kc = "
         f"{sc['compensator']['Kp']:.4g}, tau_I = {sc['compensator']['Ti'] * 1e3:.4g} ms"
+    )
+    print(
+        f"{'':10s}{'PM deg':>9s}{'GM dB':>9s}{'fc Hz':>9s}{'Ms':>7s}"
+        f"{'OS %':>8s}{'step ts s':>10s}{'dist pk um':>12s}{'dist IAE um.s':>15s}"
+        f"{'dist ts s':>10s}"
     )
     for label, r in (("design", d), ("simc-pi", sc), ("zn-pid", d["zn_pid"])):
         st, di = r["step"], r["disturbance"]
