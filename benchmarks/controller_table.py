@@ -6,12 +6,25 @@ guiding error (µm), its IAE (mm·s), the share of cycles in which the slider mo
 its rate limit (from the logged stroke), and the *true* web error (p99 / max / IAE) --
 the last only when the path used can see the true web (see :data:`PATH`).
 
-Path used on this branch (``PATH = "lockstep-subprocess"``): the virtual rig
+Paths (``--path``):
+
+``lockstep-subprocess`` (default, the rig): the virtual rig
 (firmware-sim) started as a subprocess in lockstep (:class:`guidectl.rig.virtual.VirtualRig`)
 and :class:`guidectl.loop.engine.GuideLoop` with a :class:`~guidectl.loop.clock.LockstepClock`,
 i.e. what ``guidectl run --lockstep --json`` does. That path logs only what the
 controller measures, so the true-error columns print ``-``. When the in-process
-lockstep rig exists, :func:`run_case` is the one function to re-point.
+lockstep rig exists, :func:`run_case` is the one function to re-point. The loop on
+this branch does not pass the upstream head to the controller yet, so ``design`` runs
+without its feed-forward there.
+
+``model`` (:func:`run_case_model`, an estimate, not a measurement): the run-time
+:class:`~guidectl.design.Controller` against the *linear* discrete loop plant of a
+parameter draw at the corner of the tolerance box (modulus +10 %, thickness -5 %,
+tension -10 %, servo corner -20 %), with the profile's default disturbance (through
+the error-input guide's lag) and white sensor noise on heads 1 and 3. It sees the true
+web, the upstream head (so ``design`` runs with feed-forward; ``design-noff`` without),
+and the commanded stroke rate (``at rate lim`` = share of cycles the linear servo is
+asked for more than ``servo.max_rate``), but none of the rig's nonlinearity.
 
 Usage::
 
@@ -63,9 +76,10 @@ def run_case(rig: str, controller: str, seed: int, duration: float) -> dict[str,
     design = design_for_profile(profile)
     ctrl = design.controller(controller)
     rate = profile.loop_rate
-    with tempfile.TemporaryDirectory() as tmp, VirtualRig(
-        "socketcand", rig=rig, clock="lockstep", extra_args=["--seed", str(seed)]
-    ) as vr:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        VirtualRig("socketcand", rig=rig, clock="lockstep", extra_args=["--seed", str(seed)]) as vr,
+    ):
         cfg = vr.link_config()
         link = open_link(cfg.pop("kind"), **cfg)
         log_path = Path(tmp) / "cycles.csv"
@@ -104,6 +118,78 @@ def run_case(rig: str, controller: str, seed: int, duration: float) -> dict[str,
     }
 
 
+def _upstream(profile: Any, t: np.ndarray, tau: float) -> np.ndarray:
+    """The profile's default disturbance program through the error-input guide's lag."""
+    p = profile
+    cmd = p.disturbance_upstream_step * ((t // p.disturbance_step_period) % 2)
+    cmd = cmd + p.disturbance_sine_amplitude * np.sin(2 * np.pi * p.disturbance_sine_frequency * t)
+    cmd = cmd + p.disturbance_camber_drift * np.sin(2 * np.pi * t / p.disturbance_camber_period)
+    splice_len = p.disturbance_splice_duration * p.machine_speed
+    pos = (p.machine_speed * t) % p.web_belt_length
+    cmd = cmd + np.where(
+        pos < splice_len, p.disturbance_splice_bump * np.sin(np.pi * pos / splice_len), 0.0
+    )
+    a = math.exp(-(t[1] - t[0]) / tau)
+    y = np.empty_like(cmd)
+    acc = 0.0
+    for i, c in enumerate(cmd):
+        acc = c + (acc - c) * a
+        y[i] = acc
+    return y
+
+
+def run_case_model(rig: str, controller: str, seed: int, duration: float) -> dict[str, Any]:
+    """The ``model`` path: same signature and metrics as :func:`run_case`."""
+    from guidectl.design import build_plant
+    from guidectl.design.budget import Tolerances
+
+    profile = load_profile(rig)
+    design = design_for_profile(profile)
+    if controller in ("design", "design-noff"):
+        ctrl = design.controller("design", feedforward=controller == "design")
+    else:
+        ctrl = design.controller(controller)
+    truth = Tolerances.apply(
+        profile, {"modulus": 0.1, "thickness": -0.05, "tension": -0.1, "servo_corner": -0.2}
+    )
+    plant = build_plant(truth)
+    P = plant.discrete_mimo()
+    A, B, C, D = (np.asarray(m) for m in (P.A, P.B, P.C, P.D))
+    dt = plant.Ts
+    n = int(round(duration / dt))
+    t = np.arange(n) * dt
+    y0 = _upstream(profile, t, plant.servo_tau)
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(0.0, profile.sensors_noise, size=(2, n))
+    x = np.zeros(A.shape[0])
+    true_e = np.empty(n)
+    meas_e = np.empty(n)
+    rate = np.empty(n)
+    v = profile.machine_speed
+    for k in range(n):
+        out = C @ x + D[:, 1] * y0[k]
+        y2 = float(out[0])
+        true_e[k] = -y2
+        meas_e[k] = -(y2 + noise[1, k])
+        u = ctrl.update(meas_e[k], v, dt, upstream=float(y0[k] + noise[0, k]))
+        rate[k] = float(out[3]) + float(D[3, 0]) * u
+        x = A @ x + B[:, 0] * u + B[:, 1] * y0[k]
+    skip = int(1.0 / dt)  # the first second (start-up) is not scored
+    te, me = true_e[skip:], meas_e[skip:]
+    return {
+        "controller": controller,
+        "seed": seed,
+        "measured_p99_um": float(np.percentile(np.abs(me), 99)) * 1e6,
+        "measured_max_um": float(np.max(np.abs(me))) * 1e6,
+        "measured_iae_mm_s": float(np.sum(np.abs(me)) * dt * 1e3),
+        "rate_limit_share": float(np.mean(np.abs(rate[skip:]) > profile.servo_max_rate)),
+        "true_p99_um": float(np.percentile(np.abs(te), 99)) * 1e6,
+        "true_max_um": float(np.max(np.abs(te))) * 1e6,
+        "true_iae_mm_s": float(np.sum(np.abs(te)) * dt * 1e3),
+        "path": "model",
+    }
+
+
 def _seeds(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-")
@@ -122,13 +208,15 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--seeds", default="1-5")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    ap.add_argument("--path", choices=["lockstep-subprocess", "model"], default=PATH)
     ap.add_argument("--out", type=Path, help="also write the rows as JSON")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     rows = []
     for name in args.controllers.split(","):
         for seed in _seeds(args.seeds):
-            rows.append(run_case(args.rig, name, seed, args.seconds))
+            case = run_case if args.path == PATH else run_case_model
+            rows.append(case(args.rig, name, seed, args.seconds))
     keys = (
         "measured_p99_um",
         "measured_max_um",
@@ -138,16 +226,14 @@ def main() -> None:
         "true_iae_mm_s",
         "rate_limit_share",
     )
-    print(f"{args.rig}, {args.seconds:g} s, seeds {args.seeds}, path {PATH} (mean over seeds)")
+    print(f"{args.rig}, {args.seconds:g} s, seeds {args.seeds}, path {args.path} (mean over seeds)")
     print(
         f"{'controller':12s}{'meas p99 um':>12s}{'meas max um':>12s}{'meas IAE mm.s':>14s}"
         f"{'true p99 um':>12s}{'true max um':>12s}{'true IAE mm.s':>14s}{'at rate lim':>12s}"
     )
     for name in args.controllers.split(","):
         rs = [r for r in rows if r["controller"] == name]
-        m = {
-            k: (None if rs[0][k] is None else float(np.mean([r[k] for r in rs]))) for k in keys
-        }
+        m = {k: (None if rs[0][k] is None else float(np.mean([r[k] for r in rs]))) for k in keys}
         print(
             f"{name:12s}{_fmt(m['measured_p99_um'], '12.1f')}{_fmt(m['measured_max_um'], '12.1f')}"
             f"{_fmt(m['measured_iae_mm_s'], '14.3f')}{_fmt(m['true_p99_um'], '12.1f')}"

@@ -55,6 +55,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--delay-cycles", type=int, default=1, help="link delay in loop cycles (default 1)"
     )
     p.add_argument(
+        "--noise-share",
+        type=float,
+        default=0.25,
+        help="largest rms true-web motion from sensor noise, as a share of the sensor's "
+        "noise (default 0.25); lower it when the feed-forward carries the disturbance",
+    )
+    p.add_argument(
+        "--rate-share",
+        type=float,
+        default=0.5,
+        help="share of servo.max_rate the disturbances + 3 sigma noise may use (default 0.5)",
+    )
+    p.add_argument(
+        "--tolerances",
+        default=None,
+        metavar="K=V,...",
+        help="relative tolerances for the robustness check, e.g. "
+        "modulus=0.1,thickness=0.05,tension=0.1,servo_corner=0.2 (the defaults)",
+    )
+    p.add_argument(
         "--from-sweep",
         default=None,
         metavar="DIR",
@@ -79,6 +99,30 @@ def _fmt(x: Any, spec: str = ".4g") -> str:
 
 def _um(x: float | None) -> float | None:
     return None if x is None else x * 1e6
+
+
+def _tolerances(text: str | None) -> Any:
+    """``"modulus=0.1,servo_corner=0.2"`` -> :class:`~guidectl.design.budget.Tolerances`."""
+    from dataclasses import fields
+
+    from guidectl.design.budget import Tolerances
+
+    if text is None:
+        return None
+    names = {f.name for f in fields(Tolerances)}
+    kw: dict[str, float] = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        key, sep, val = item.partition("=")
+        key = key.strip()
+        if not sep or key not in names:
+            raise ConfigError(
+                f"tolerances: expected K=V with K one of {', '.join(sorted(names))} (got {item!r})"
+            )
+        try:
+            kw[key] = float(val)
+        except ValueError:
+            raise ConfigError(f"tolerances: {key} needs a number (got {val!r})") from None
+    return Tolerances(**kw)
 
 
 def _fit_sweep(directory: str) -> dict[str, Any]:
@@ -116,8 +160,21 @@ def _design(args: argparse.Namespace) -> int:
     speed = None if args.speed is None else parse_speed(args.speed)
     if args.delay_cycles < 0:
         raise ConfigError(f"delay_cycles: must be an integer >= 0 (got {args.delay_cycles!r})")
+    from guidectl.design.budget import Budget
+
+    for name in ("noise_share", "rate_share"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(f"{name}: must be finite and > 0 (got {v!r})")
     design = design_for_profile(
-        profile, speed, loop_rate=args.loop_rate, delay_cycles=args.delay_cycles
+        profile,
+        speed,
+        loop_rate=args.loop_rate,
+        delay_cycles=args.delay_cycles,
+        budget=Budget.from_profile(
+            profile, rate_share=args.rate_share, noise_share=args.noise_share
+        ),
+        tolerances=_tolerances(args.tolerances),
     )
     if args.plot:
         design.plot(args.plot)

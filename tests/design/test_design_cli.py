@@ -127,3 +127,12 @@ def test_design_object(tmp_path: Path) -> None:
     slow = design_for_profile("shelton1968", 0.5, points=3)
     assert slow.schedule.speeds[0] == pytest.approx(0.5)
     assert slow.design.margins.meets(45.0, 6.0)
+
+
+def test_cli_bad_tolerances_and_shares_are_named(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["design", "--tolerances", "modulus=0.1,bogus=2"]) == 2
+    assert "tolerances:" in capsys.readouterr().err
+    assert main(["design", "--tolerances", "modulus=1.5"]) == 2
+    assert "tolerances.modulus" in capsys.readouterr().err
+    assert main(["design", "--noise-share", "0"]) == 2
+    assert "noise_share" in capsys.readouterr().err
