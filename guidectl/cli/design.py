@@ -57,9 +57,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--noise-share",
         type=float,
-        default=0.25,
+        default=0.15,
         help="largest rms true-web motion from sensor noise, as a share of the sensor's "
-        "noise (default 0.25); lower it when the feed-forward carries the disturbance",
+        "noise (default 0.15, chosen with the feed-forward on: it carries the measured "
+        "disturbance, so the feedback is set by the noise; 0.25 suits a loop without it)",
     )
     p.add_argument(
         "--rate-share",

@@ -438,8 +438,9 @@ def ziegler_nichols(
     ``Ku, Pu`` from :func:`ultimate_gain` on the discrete loop (delay included); ``T'``
     is the Tustin period pre-warped at ``2 pi/Pu`` (``>= Ts``). The filter time ``Tf`` is
     at least two (warped) samples: Tustin then places the derivative pole at
-    ``z = (2 Tf - T')/(2 Tf + T') >= 0.6`` (positive real, no ringing) and the high-frequency gain stays ``Kp (1 + N_eff)``. A plain
-    ``N = 10`` on this plant (``Pu`` of a few ms) gave ``Tf = 72 us``, a pole at
+    ``z = (2 Tf - T')/(2 Tf + T') >= 0.6`` (positive real, no ringing) and the
+    high-frequency gain stays ``Kp (1 + N_eff)``. A plain ``N = 10`` on this plant
+    (``Pu`` of a few ms) gave ``Tf = 72 us``, a pole at
     ``z ~ -0.77`` and a 100x noise gain.
 
     Parameters
