@@ -197,7 +197,9 @@ def _h2(cl: control.StateSpace, out: int, inp: int, gram: np.ndarray | None = No
     return math.sqrt(max(float((C @ gram @ C.T)[0, 0]) + D * D, 0.0))
 
 
-def evaluate_budget(comp: Compensator, plant: LoopPlant, budget: Budget) -> BudgetReport:
+def evaluate_budget(
+    comp: Compensator, plant: LoopPlant, budget: Budget, noise_only: bool = False
+) -> BudgetReport:
     """Noise H2 norms and the disturbance's peak stroke rate of one loop.
 
     Parameters
@@ -205,6 +207,8 @@ def evaluate_budget(comp: Compensator, plant: LoopPlant, budget: Budget) -> Budg
     comp : Compensator
     plant : LoopPlant
     budget : Budget
+    noise_only : bool
+        Skip the disturbance simulations (the rate figures are then nan).
 
     Returns
     -------
@@ -222,6 +226,22 @@ def evaluate_budget(comp: Compensator, plant: LoopPlant, budget: Budget) -> Budg
     ny = s * _h2(cl, 0, 0, gram)
     nd = s * _h2(cl, 2, 0, gram)
     nr = s * _h2(cl, 3, 0, gram)
+    rate_allowed = budget.rate_share * plant.servo_max_rate
+    noise_allowed = budget.noise_share * budget.noise_sigma
+    peak = _disturbance_peak_rate(cl, plant, budget) if not noise_only else math.nan
+    return BudgetReport(
+        noise_y2_rms=ny,
+        noise_stroke_rms=nd,
+        noise_rate_rms=nr,
+        disturbance_peak_rate=peak,
+        rate_used=peak + 3.0 * nr,
+        rate_allowed=rate_allowed,
+        noise_allowed=noise_allowed,
+    )
+
+
+def _disturbance_peak_rate(cl: control.StateSpace, plant: LoopPlant, budget: Budget) -> float:
+    """Peak stroke rate of the profile's disturbances (step, sine, splice; peaks added)."""
     Ts = plant.Ts
     peak = 0.0
     if budget.upstream_step > 0:
@@ -242,15 +262,7 @@ def evaluate_budget(comp: Compensator, plant: LoopPlant, budget: Budget) -> Budg
         bump = np.where(t < dur, budget.splice_bump * np.sin(np.pi * t / dur), 0.0)
         r = control.forced_response(cl, t, np.vstack([np.zeros(n), bump]))
         peak += float(np.max(np.abs(r.outputs[3])))
-    return BudgetReport(
-        noise_y2_rms=ny,
-        noise_stroke_rms=nd,
-        noise_rate_rms=nr,
-        disturbance_peak_rate=peak,
-        rate_used=peak + 3.0 * nr,
-        rate_allowed=budget.rate_share * plant.servo_max_rate,
-        noise_allowed=budget.noise_share * budget.noise_sigma,
-    )
+    return peak
 
 
 def robust_margins(
@@ -397,7 +409,9 @@ def design_budgeted(
         if comp is None:
             why = "margins"
         else:
-            rep = evaluate_budget(comp, plant, budget)
+            rep = evaluate_budget(comp, plant, budget, noise_only=True)
+            if rep.noise_ok:
+                rep = evaluate_budget(comp, plant, budget)
             if not rep.noise_ok:
                 why = "noise"
             elif not rep.rate_ok:

@@ -74,6 +74,7 @@ plant: ``Kp = 0.6 Ku, Ti = Pu/2, Td = Pu/8``, derivative filter ``N = 10``.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import asdict, dataclass, replace
@@ -183,10 +184,8 @@ class Compensator:
         return control.tf(c.num[0][0], c.den[0][0], inputs=["e"], outputs=["u"], name=self.kind)
 
     def discrete(self, Ts: float) -> control.TransferFunction:
-        """Tustin with pre-warping at :attr:`prewarp` (exact match there)."""
-        return control.sample_system(
-            self.continuous(), Ts, method="tustin", prewarp_frequency=self.prewarp
-        )
+        """Tustin with pre-warping at :attr:`prewarp` (exact match there); cached."""
+        return _tustin(self, float(Ts))
 
     def warped_period(self, Ts: float) -> float:
         """``T' = 2 tan(w Ts/2)/w``: Tustin at ``Ts`` pre-warped at ``w`` is Tustin at ``T'``."""
@@ -217,6 +216,13 @@ class Compensator:
         d = asdict(self)
         d.update(Ki=self.Ki, alpha=self.alpha, Ta=self.Ta, prewarp_hz=self.prewarp / (2 * math.pi))
         return d
+
+
+@functools.lru_cache(maxsize=512)
+def _tustin(comp: Compensator, Ts: float) -> control.TransferFunction:
+    return control.sample_system(
+        comp.continuous(), Ts, method="tustin", prewarp_frequency=comp.prewarp
+    )
 
 
 @dataclass(frozen=True)
