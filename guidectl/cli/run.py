@@ -15,7 +15,7 @@ from typing import Any
 from guidectl.canopen import Cia402Config, load_canopen_config, open_cia402_actuator
 from guidectl.canopen.port import Cia402Port
 from guidectl.cli.common import emit_json
-from guidectl.design import design_for_profile
+from guidectl.design import CONTROLLERS, design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
@@ -71,9 +71,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
     p.add_argument(
         "--controller",
-        choices=["design", "pi-lead", "zn-pid"],
+        choices=list(CONTROLLERS),
         default="design",
-        help="the design (default; pi-lead is its old name) or a baseline",
+        help="the design (default; pi-lead is its old name) or a baseline: simc-pi "
+        "(Skogestad's SIMC PI) or zn-pid (Ziegler-Nichols PID)",
+    )
+    p.add_argument(
+        "--no-feedforward",
+        action="store_true",
+        help="the design without its feed-forward from the upstream head",
+    )
+    p.add_argument(
+        "--soft-deadband",
+        type=float,
+        default=0.0,
+        help="reduced-gain dead band, um (the gain inside is 0.25)",
     )
     p.add_argument(
         "--seed", type=int, help="virtual rig: seed of its noise, disturbance phases and truth draw"
@@ -279,7 +291,11 @@ def run_command(args: argparse.Namespace) -> int:
     profile = load_profile(args.rig)
     rate = _check_args(args, profile)
     design = design_for_profile(profile, loop_rate=rate)
-    controller = design.controller("design" if args.controller == "pi-lead" else args.controller)
+    controller = design.controller(
+        args.controller,
+        feedforward=False if args.no_feedforward else None,
+        soft_deadband=args.soft_deadband * 1e-6,
+    )
     config = _loop_config(args, profile, rate)
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     out = Path(args.log_dir) / f"run-{stamp}"

@@ -74,6 +74,7 @@ plant: ``Kp = 0.6 Ku, Ti = Pu/2, Td = Pu/8``, derivative filter ``N = 10``.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import asdict, dataclass, replace
@@ -183,10 +184,8 @@ class Compensator:
         return control.tf(c.num[0][0], c.den[0][0], inputs=["e"], outputs=["u"], name=self.kind)
 
     def discrete(self, Ts: float) -> control.TransferFunction:
-        """Tustin with pre-warping at :attr:`prewarp` (exact match there)."""
-        return control.sample_system(
-            self.continuous(), Ts, method="tustin", prewarp_frequency=self.prewarp
-        )
+        """Tustin with pre-warping at :attr:`prewarp` (exact match there); cached."""
+        return _tustin(self, float(Ts))
 
     def warped_period(self, Ts: float) -> float:
         """``T' = 2 tan(w Ts/2)/w``: Tustin at ``Ts`` pre-warped at ``w`` is Tustin at ``T'``."""
@@ -217,6 +216,13 @@ class Compensator:
         d = asdict(self)
         d.update(Ki=self.Ki, alpha=self.alpha, Ta=self.Ta, prewarp_hz=self.prewarp / (2 * math.pi))
         return d
+
+
+@functools.lru_cache(maxsize=512)
+def _tustin(comp: Compensator, Ts: float) -> control.TransferFunction:
+    return control.sample_system(
+        comp.continuous(), Ts, method="tustin", prewarp_frequency=comp.prewarp
+    )
 
 
 @dataclass(frozen=True)
@@ -423,15 +429,34 @@ def ultimate_gain(plant: LoopPlant, Ts: float | None = None) -> tuple[float, flo
     return float(ku), float(2.0 * math.pi / wu)
 
 
-def ziegler_nichols(plant: LoopPlant, Ts: float | None = None, N: float = 10.0) -> Compensator:
-    """Ziegler-Nichols ultimate-gain PID: ``Kp = 0.6 Ku, Ti = Pu/2, Td = Pu/8``.
+def ziegler_nichols(
+    plant: LoopPlant, Ts: float | None = None, N: float = 10.0, min_filter_samples: float = 2.0
+) -> Compensator:
+    """Ziegler-Nichols ultimate-gain PID with a derivative filter no faster than the sample.
+
+    Rule (Ziegler & Nichols 1942, "Optimum settings for automatic controllers",
+    Trans. ASME 64, 759-768; the filter as Astrom & Hagglund 1995, *PID Controllers*,
+    ch. 3.3)::
+
+        Kp = 0.6 Ku,  Ti = Pu/2,  Td = Pu/8
+        Tf = Td/N_eff = max(Td/N, min_filter_samples * T')
+
+    ``Ku, Pu`` from :func:`ultimate_gain` on the discrete loop (delay included); ``T'``
+    is the Tustin period pre-warped at ``2 pi/Pu`` (``>= Ts``). The filter time ``Tf`` is
+    at least two (warped) samples: Tustin then places the derivative pole at
+    ``z = (2 Tf - T')/(2 Tf + T') >= 0.6`` (positive real, no ringing) and the
+    high-frequency gain stays ``Kp (1 + N_eff)``. A plain ``N = 10`` on this plant
+    (``Pu`` of a few ms) gave ``Tf = 72 us``, a pole at
+    ``z ~ -0.77`` and a 100x noise gain.
 
     Parameters
     ----------
     plant : LoopPlant
     Ts : float, optional
     N : float
-        Derivative filter ratio (default 10).
+        Nominal derivative filter ratio (default 10).
+    min_filter_samples : float
+        Smallest ``Tf`` in samples (default 2).
 
     Returns
     -------
@@ -440,7 +465,10 @@ def ziegler_nichols(plant: LoopPlant, Ts: float | None = None, N: float = 10.0) 
     """
     ku, pu = ultimate_gain(plant, Ts)
     Ts = plant.Ts if Ts is None else float(Ts)
+    td = pu / 8.0
     # Tustin cannot pre-warp at Nyquist itself (tan(pi/2)): a loop whose ultimate
     # frequency is Nyquist (no delay) is pre-warped at half of it
     prewarp = min(2.0 * math.pi / pu, 0.5 * math.pi / Ts)
-    return Compensator("pid", 0.6 * ku, pu / 2.0, Td=pu / 8.0, N=float(N), prewarp=prewarp)
+    t_warped = 2.0 * math.tan(0.5 * prewarp * Ts) / prewarp
+    tf = max(td / float(N), float(min_filter_samples) * t_warped)
+    return Compensator("pid", 0.6 * ku, pu / 2.0, Td=td, N=td / tf, prewarp=prewarp)

@@ -199,11 +199,8 @@ class ModePolicy:
         if source == Source.MANUAL:
             return self.command + self.config.jog_speed * dt
         if source == Source.AUTO and fresh and error is not None:
-            if upstream is not None and getattr(self.controller, "feedforward", False):
-                return self.controller.update(  # type: ignore[call-arg]
-                    error, speed, dt, upstream=upstream
-                )
-            return self.controller.update(error, speed, dt)
+            # the upstream head (y0) feeds the design's feed-forward (None: not fresh)
+            return self.controller.update(error, speed, dt, upstream=upstream)
         # hold; or automatic without a new sample: hold rather than integrate an old error
         return self.command
 
