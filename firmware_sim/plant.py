@@ -18,6 +18,25 @@ What is simulated, in the order the web meets it:
 * **sensing heads** at the input span (``y0``), at the guide roller (``y_L``) and on
   both edges of the exiting span (``y_2``): a proportional band (saturating), noise.
 
+Fidelities
+----------
+``first``, ``second``, ``numeric`` are the thesis' ideal models (what the design
+linearises; ``hil reproduce`` runs them on the nominal profile). ``machine`` (the
+default) is the adversary the controller does not assume (:mod:`firmware_sim.machine`):
+
+* the web from the numeric beam model with shear (``web.poisson_ratio``), the
+  velocity-corrected tension and the web-mass correction of Ch. V;
+* the slider as a real drive: position loop with an acceleration limit, Coulomb
+  friction, backlash and end stops (``[servo]`` fields);
+* heads with their own first-order lag and mounting offset (``[sensors]``); head 4 sees
+  the opposite edge, whose distance from head 3's edge varies along the belt
+  (``web.width_variation``), with its own noise, lag and offset;
+* disturbances on the web, not on the clock: the splice once per belt length and the
+  camber as a drift per metre travelled (so they scale with speed, and stop with it);
+  speed 0 is valid: the web then does not move laterally, the heads still report;
+* the truth drawn from the profile's ``[tolerances]`` with the seed
+  (:mod:`firmware_sim.truth`, :meth:`Plant.truth`).
+
 Physics comes from :mod:`guidectl.web` (transfer functions, numeric beam) and
 :mod:`guidectl.kinematics`; this module only connects the blocks and integrates
 them. The linear blocks are realised with states that keep their meaning when the
@@ -29,6 +48,7 @@ from __future__ import annotations
 
 import logging
 import math
+import random
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Literal
@@ -46,6 +66,8 @@ from guidectl.protocol.messages import (
     ExciterTarget,
     SliderStatus,
 )
+from firmware_sim.machine import MachineWeb, ServoDrive
+from firmware_sim.truth import Truth, draw_truth, seed_streams
 from guidectl.rig.profile import RigProfile
 from guidectl.web import dynamics
 from guidectl.web.numeric import NumericSpan
@@ -54,8 +76,13 @@ __all__ = ["FIDELITIES", "Fidelity", "Plant", "PlantOutputs", "SensorReading"]
 
 log = logging.getLogger(__name__)
 
-Fidelity = Literal["first", "second", "numeric"]
-FIDELITIES: tuple[str, ...] = ("first", "second", "numeric")
+Fidelity = Literal["machine", "first", "second", "numeric"]
+FIDELITIES: tuple[str, ...] = ("machine", "first", "second", "numeric")
+IDEAL_FIDELITIES: tuple[str, ...] = ("first", "second", "numeric")
+"""The thesis' models: nominal truth unless asked otherwise, ideal servo and heads."""
+DEFAULT_FIDELITY = "machine"
+WIDTH_WAVES_PER_BELT = 3
+"""Periods of the web-width variation along one belt length."""
 DISTURBANCES: tuple[str, ...] = ("steps", "sine", "splice", "camber")
 N_SENSORS = len(EDGE_SENSOR_MESSAGES)
 LIMIT_SWITCH_BAND = 0.1e-3
@@ -82,7 +109,8 @@ class PlantOutputs:
     slider_status: SliderStatus
     speed: float
     tension: float
-    # true (noise-free) values, not on the wire
+    # true (noise-free) values; true_heads goes out only in SimTruth
+    true_heads: tuple[float, float, float, float]
     y0: float
     yL: float
     y2: float
@@ -164,13 +192,18 @@ class Plant:
     ----------
     profile : RigProfile
         The rig (see :func:`guidectl.rig.load_profile`).
-    fidelity : {"first", "second", "numeric"}
-        Web model: Ch. III, Ch. IV (massless, with shear when the profile gives a shear
-        modulus), or the numeric beam model of :mod:`guidectl.web.numeric`.
+    fidelity : {"machine", "first", "second", "numeric"}
+        ``machine`` (default): the richer model of the module notes. The ideal ones:
+        Ch. III, Ch. IV (massless, with shear when the profile gives a shear modulus),
+        or the numeric beam model of :mod:`guidectl.web.numeric`.
     dt : float
         Plant integration step in s (default 0.5 ms).
     seed : int
-        Seed of the sensor-noise generator (deterministic runs).
+        Seeds the truth draw, the sensor noise and the disturbance phases (independent
+        streams, :func:`firmware_sim.truth.seed_streams`).
+    nominal : bool, optional
+        Run the nominal profile instead of a truth drawn from its tolerances. Default:
+        False for ``machine``, True for the ideal fidelities.
     disturbances : bool or iterable of str
         Apply the profile's disturbance program: True (all), False (none), or a subset of
         ``{"steps", "sine", "splice", "camber"}``.
@@ -181,11 +214,12 @@ class Plant:
     def __init__(
         self,
         profile: RigProfile,
-        fidelity: str = "second",
+        fidelity: str = DEFAULT_FIDELITY,
         dt: float = 5e-4,
         seed: int = 0,
         disturbances: bool | Iterable[str] = True,
         noise: bool = True,
+        nominal: bool | None = None,
     ) -> None:
         if fidelity not in FIDELITIES:
             raise ConfigError(f"fidelity must be one of {', '.join(FIDELITIES)} (got {fidelity!r})")
@@ -207,19 +241,35 @@ class Plant:
                 )
         self.disturbances = frozenset(chosen)
         self.noise = noise
-        self._rng = np.random.default_rng(seed)
-        self.guide = profile.guide()
-        self._servo_tau = 1.0 / (2.0 * math.pi * profile.servo_corner_frequency)
-        self._error_guide_tau = self._servo_tau  # the error-input guide's hydraulic servo
+        self.seed = int(seed)
+        if nominal is None:
+            nominal = fidelity in IDEAL_FIDELITIES
+        self.machine = fidelity == "machine"
+        self.true: Truth = draw_truth(profile, self.seed, nominal=nominal)
+        tp = self.true.profile
+        _, noise_seed, phase_seed = seed_streams(self.seed)
+        self._noise_seed = noise_seed
+        phases = random.Random(phase_seed)
+        self._camber_phase = phases.uniform(0.0, 2.0 * math.pi)
+        self._width_phase = phases.uniform(0.0, 2.0 * math.pi)
+        self._belt_start = phases.uniform(0.0, profile.web_belt_length) if self.machine else 0.0
+        self.guide = tp.guide()
+        self._servo_tau = tp.servo_tau
+        self._error_guide_tau = profile.servo_tau  # the error-input guide's hydraulic servo
         self.reset()
 
     # -- state ----------------------------------------------------------------------------
     def reset(self) -> None:
         """Return to power-on state (rig restart): web centred, slider centred, t = 0."""
         p = self.profile
+        if self.machine:
+            self._gauss = random.Random(self._noise_seed).gauss
+        else:  # the ideal fidelities keep their historical noise stream (seed as given)
+            rng = np.random.default_rng(self.seed)
+            self._gauss = lambda mu, sigma: float(rng.normal(mu, sigma))
         self.time = 0.0
-        self.speed = p.machine_speed
-        self.tension = p.machine_tension
+        self.speed = p.machine_speed * self.true.speed_factor
+        self.tension = p.machine_tension * self.true.tension_factor
         self.stroke = 0.0
         self.stroke_rate = 0.0
         self.mode = ActuatorMode.OFF
@@ -238,22 +288,48 @@ class Plant:
         self.exciter_wT1: float | None = None
         self.exciter_phase = 0.0
         self.extra_offset = 0.0  # scenario-driven upstream error
-        self._belt_pos = 0.0
+        self._belt_pos = self._belt_start
         self._theta, self._z, _, _ = self.guide.pose(0.0)
         self._num_ent: NumericSpan | None = None
         self._f_e0: _Filter2 | None = None
+        self._mweb: MachineWeb | None = None
         self._w_state = (0.0, 0.0)
         self._e_state = (0.0, 0.0)
+        tp = self.true.profile
+        self._drive = ServoDrive(
+            tp.servo_corner_frequency,
+            tp.servo_max_rate,
+            tp.servo_max_acceleration,
+            (tp.servo_friction or 0.0) / tp.servo_moving_mass if tp.servo_moving_mass else 0.0,
+            tp.servo_backlash or 0.0,
+        )
+        self._heads = [0.0] * N_SENSORS  # lagged head outputs
+        self._head_alpha = tuple(
+            1.0 - math.exp(-self.dt / lag) if lag > 0 else 1.0 for lag in self.true.head_lags
+        )
+        self._true_heads = (0.0, 0.0, 0.0, 0.0)
+        self._built_for = (-1.0, -1.0)
         self._build_web()
 
     def _build_web(self) -> None:
         """(Re)build the span models for the current speed and tension."""
-        p = self.profile
+        self._built_for = (self.speed, self.tension)
+        if self.speed <= 0.0:  # a standing web: nothing to build, states are kept
+            self._T1 = math.inf
+            return
+        p = self.true.profile
+        if self.machine:
+            ent = self.true.span(p.spans_entering, self.speed, self.tension)
+            ext = self.true.span(p.spans_exiting, self.speed, self.tension)
+            self._L, self._T1 = ent.length, ent.T1
+            old, self._mweb = self._mweb, MachineWeb(ent, ext, p.exit_sensor_fraction, self.dt)
+            if old is not None:
+                self._mweb.carry_state(old)
+            return
         ent = p.entering_span(speed=self.speed, tension=self.tension)
         ext = p.exiting_span(speed=self.speed, tension=self.tension)
         self._L = ent.length
         self._T1 = ent.T1
-        self._built_for = (self.speed, self.tension)
         order = 1 if self.fidelity == "first" else 2
         if self.fidelity == "numeric":
             old = self._num_ent
@@ -317,20 +393,46 @@ class Plant:
     def exciter_omega(self) -> float:
         """Current oscillator angular frequency, rad/s."""
         if self.exciter_wT1 is not None:
-            return self.exciter_wT1 / self._T1
+            return self.exciter_wT1 / self._T1  # 0 for a standing web (T1 = inf)
         return 2.0 * math.pi * (self.exciter_hz or 0.0)
 
     def set_speed(self, speed: float) -> None:
-        """Change the web speed (m/s); models are rebuilt, states carried over."""
-        if not (math.isfinite(speed) and 0 < speed <= self.profile.machine_max_speed * 1.0001):
-            raise ConfigError(f"speed must lie in (0, max_speed] (got {speed!r} m/s)")
-        self.speed = float(speed)
+        """Set the web speed (m/s; 0 stops the belt); models are rebuilt, states carried
+        over. The belt runs at the set speed times the drawn speed factor."""
+        if not (math.isfinite(speed) and 0 <= speed <= self.profile.machine_max_speed * 1.0001):
+            raise ConfigError(f"speed must lie in [0, max_speed] (got {speed!r} m/s)")
+        self.speed = float(speed) * self.true.speed_factor
 
     def set_tension(self, tension: float) -> None:
-        """Change the web tension (N)."""
+        """Set the web tension (N); the true tension is this times the drawn factor."""
         if not (math.isfinite(tension) and tension > 0):
             raise ConfigError(f"tension must be > 0 N (got {tension!r})")
-        self.tension = float(tension)
+        self.tension = float(tension) * self.true.tension_factor
+
+    def truth(self) -> dict[str, object]:
+        """The true machine now (drawn parameters at the current speed and tension).
+
+        Returns
+        -------
+        dict
+            JSON-able: ``KL``, ``KeL``, ``shear_parameter``, ``T1_s``, ``W4``,
+            ``L_over_L1``, ``speed_m_s``, ``tension_N``, ``modulus_Pa``, ``thickness_m``,
+            ``width_m``, ``servo_corner_hz``, ``servo_tau_s``,
+            ``servo_max_acceleration_m_s2``, ``servo_friction_N``, ``servo_backlash_m``,
+            ``head_offsets_m``, ``head_lags_s``, ``factors`` (1 + delta per tolerance
+            key), ``nominal``, ``seed``, ``fidelity``.
+        """
+        out = self.true.describe(self.speed, self.tension)
+        out["fidelity"] = self.fidelity
+        if not self.machine:  # the ideal models: ideal drive and heads
+            out.update(
+                servo_max_acceleration_m_s2=None,
+                servo_friction_N=0.0,
+                servo_backlash_m=0.0,
+                head_offsets_m=[0.0] * N_SENSORS,
+                head_lags_s=[0.0] * N_SENSORS,
+            )
+        return out
 
     def inject(self, fault: str, channel: int = 0, active: bool = True) -> None:
         """Start (or clear) a plant-level fault.
@@ -362,7 +464,7 @@ class Plant:
         elif fault == "actuator_saturation":
             f.actuator_saturation = 0.2 * self.guide_travel if active else None
         elif fault == "sensor_stuck":
-            true = self._true_positions()
+            true = self._head_values()
             for ch in channels:
                 if active:
                     f.sensor_stuck[ch] = true[ch - 1]
@@ -398,11 +500,18 @@ class Plant:
                 2 * math.pi * p.disturbance_sine_frequency * t
             )
         if "camber" in d:
-            e += p.disturbance_camber_drift * math.sin(
-                2 * math.pi * t / p.disturbance_camber_period
-            )
+            if self.machine:  # a drift per metre travelled: the camber lives on the web
+                wavelength = p.disturbance_camber_period * p.machine_speed
+                e += p.disturbance_camber_drift * math.sin(
+                    2 * math.pi * self._belt_pos / wavelength + self._camber_phase
+                )
+            else:
+                e += p.disturbance_camber_drift * math.sin(
+                    2 * math.pi * t / p.disturbance_camber_period
+                )
         if "splice" in d:
             # the splice travels with the belt: once per revolution of the belt length
+            # (its length on the belt: the profile's duration at the nominal speed)
             splice_len = p.disturbance_splice_duration * p.machine_speed
             pos = self._belt_pos % p.web_belt_length
             if pos < splice_len:
@@ -439,6 +548,57 @@ class Plant:
         self.stroke_rate = (new - self.stroke) / dt
         self.stroke = new
 
+    def _drive_target(self, travel: float) -> float:
+        """The drive's position target (mode, exciter) within ``travel``."""
+        target = self._drive.position
+        if self.enable:
+            if self.mode == ActuatorMode.POSITION:
+                target = self.setpoint
+            elif self.mode == ActuatorMode.CENTRE:
+                target = 0.0
+            elif self.mode == ActuatorMode.VELOCITY:
+                self.setpoint = min(
+                    max(self.setpoint + self.velocity_cmd * self.dt, -travel), travel
+                )
+                target = self.setpoint
+        if self.exciter_on and self.exciter_target == ExciterTarget.STEERING_GUIDE:
+            target = target + self.exciter_amplitude * math.sin(self.exciter_phase)
+        return min(max(target, -travel), travel)
+
+    def _machine_step(self) -> None:
+        """One step of the ``machine`` plant (plain floats)."""
+        dt = self.dt
+        travel = self.guide_travel
+        if self.faults.actuator_saturation is not None:
+            travel = self.faults.actuator_saturation
+        drive = self._drive
+        if self.faults.slider_stall:
+            drive.stall()
+        else:
+            drive.step(dt, self._drive_target(travel), self.enable, travel)
+        self.stroke, self.stroke_rate = drive.position, drive.load_velocity
+        theta, z, dth, dzd = self.guide.pose(self.stroke)
+        self._theta, self._z = theta, z
+        web = self._mweb
+        if self.speed > 0.0 and web is not None:
+            z_rate = dzd * self.stroke_rate
+            self.yL, self.y2 = web.step(
+                self.y0 - z, self.y0_rate - z_rate, theta, dth * self.stroke_rate, z, z_rate
+            )
+        p = self.profile
+        half_w = 0.5 * (p.web_width_variation or 0.0)
+        edge4 = self.y2
+        if half_w:
+            edge4 += half_w * math.sin(
+                2 * math.pi * WIDTH_WAVES_PER_BELT * self._belt_pos / p.web_belt_length
+                + self._width_phase
+            )
+        true = (self.y0, self.yL, self.y2, edge4)
+        self._true_heads = true
+        h, alpha = self._heads, self._head_alpha
+        for i in range(N_SENSORS):
+            h[i] += (true[i] - h[i]) * alpha[i]
+
     def _step(self) -> None:
         dt = self.dt
         if (self.speed, self.tension) != self._built_for:
@@ -446,12 +606,26 @@ class Plant:
         self.exciter_phase = (self.exciter_phase + self.exciter_omega() * dt) % (2 * math.pi)
         t = self.time + dt
         self._belt_pos += self.speed * dt
+        if self.speed <= 0.0:
+            # a standing web does not move laterally: only the slider moves
+            self.y0_rate = 0.0
+            if self.machine:
+                self._machine_step()
+            else:
+                self._servo(dt)
+                self._theta, self._z, _, _ = self.guide.pose(self.stroke)
+            self.time = t
+            return
         # error-input guide (first-order hydraulic servo)
         cmd = self._upstream_command(t)
         a = math.exp(-dt / self._error_guide_tau)
         y0_new = cmd + (self.y0 - cmd) * a
         self.y0_rate = (y0_new - self.y0) / dt
         self.y0 = y0_new
+        if self.machine:
+            self._machine_step()
+            self.time = t
+            return
         # test steering guide
         self._servo(dt)
         theta, z, dth, dzd = self.guide.pose(self.stroke)
@@ -477,20 +651,31 @@ class Plant:
     # -- outputs ----------------------------------------------------------------------------
     def _true_positions(self) -> tuple[float, float, float, float]:
         # heads: input span, guide roller, exiting span edge 1, exiting span edge 2
+        if self.machine:
+            return self._true_heads
         return (self.y0, self.yL, self.y2, self.y2)
+
+    def _head_values(self) -> tuple[float, ...]:
+        """What each head measures before noise: its lagged view plus its offset."""
+        if not self.machine:
+            return self._true_positions()
+        off = self.true.head_offsets
+        h = self._heads
+        return (h[0] + off[0], h[1] + off[1], h[2] + off[2], h[3] + off[3])
 
     def outputs(self) -> PlantOutputs:
         """Sensor readings (noisy, saturating) plus the true values."""
         half_band = 0.5 * self.profile.sensors_proportional_band
         sigma = self.profile.sensors_noise if self.noise else 0.0
         readings = []
-        for ch, true in enumerate(self._true_positions(), start=1):
+        gauss = self._gauss
+        for ch, true in enumerate(self._head_values(), start=1):
             if ch in self.faults.sensor_fault:
                 readings.append(SensorReading(0.0, EdgeStatus.FAULT))
                 continue
             value = self.faults.sensor_stuck.get(ch, true)
             if sigma > 0 and ch not in self.faults.sensor_stuck:
-                value += float(self._rng.normal(0.0, sigma))
+                value += gauss(0.0, sigma)
             if abs(value) >= half_band:
                 readings.append(
                     SensorReading(math.copysign(half_band, value), EdgeStatus.SATURATED)
@@ -515,6 +700,7 @@ class Plant:
             slider_status=sstat,
             speed=self.speed,
             tension=self.tension,
+            true_heads=self._true_positions(),
             y0=self.y0,
             yL=self.yL,
             y2=self.y2,

@@ -43,6 +43,9 @@ _UNITS: dict[str, dict[str, float]] = {
     "angle": {"rad": 1.0, "deg": DEG, "mrad": 1e-3},
     "frequency": {"Hz": 1.0, "kHz": 1e3, "rad/s": 1 / (2 * 3.141592653589793)},
     "time": {"s": 1.0, "ms": 1e-3, "us": 1e-6, "min": 60.0},
+    "acceleration": {"m/s^2": 1.0, "mm/s^2": 1e-3, "in/s^2": INCH, "g": G_STANDARD},
+    "mass": {"kg": 1.0, "g": 1e-3, "lbm": 0.45359237},
+    "fraction": {"%": 1e-2, "": 1.0},
     "dimensionless": {"": 1.0},
 }
 
@@ -56,7 +59,7 @@ def parse_quantity(value: object, dimension: str, key: str = "value") -> float:
         A string ``"<number> <unit>"``; a bare number only for ``dimensionless``.
     dimension : str
         One of ``length, speed, force, pressure, density, angle, frequency, time,
-        dimensionless``.
+        acceleration, mass, fraction`` (``"10 %"`` or a bare ``0.1``), ``dimensionless``.
     key : str
         The name of the key being parsed, used in error messages.
 
@@ -78,7 +81,7 @@ def parse_quantity(value: object, dimension: str, key: str = "value") -> float:
             f"{key}: expected a {dimension} such as '{_example(dimension)}', got {value!r}"
         )
     if isinstance(value, int | float):
-        if dimension == "dimensionless":
+        if dimension in ("dimensionless", "fraction"):
             return float(value)
         raise ConfigError(
             f"{key}: a {dimension} needs a unit, e.g. '{_example(dimension)}' (got {value!r}); "
@@ -120,5 +123,8 @@ def _example(dimension: str) -> str:
         "angle": "15 deg",
         "frequency": "15 Hz",
         "time": "10 s",
+        "acceleration": "100 in/s^2",
+        "mass": "5 kg",
+        "fraction": "10 %",
         "dimensionless": "1.2",
     }[dimension]

@@ -24,6 +24,7 @@ from guidectl.web.span import Span
 
 __all__ = [
     "DEFAULT_PROFILE",
+    "TOLERANCE_KEYS",
     "RigProfile",
     "list_profiles",
     "load_profile",
@@ -41,6 +42,8 @@ _SCHEMA: dict[str, dict[str, tuple[str, bool]]] = {
         "density": ("density", False),
         "shear_modulus": ("pressure", False),
         "belt_length": ("length", True),
+        "poisson_ratio": ("dimensionless", False),
+        "width_variation": ("length", False),
     },
     "machine": {"speed": ("speed", True), "max_speed": ("speed", True), "tension": ("force", True)},
     "spans": {
@@ -53,11 +56,20 @@ _SCHEMA: dict[str, dict[str, tuple[str, bool]]] = {
         "ramp_angle": ("angle", True),
         "max_stroke": ("length", True),
     },
-    "servo": {"corner_frequency": ("frequency", True), "max_rate": ("speed", True)},
+    "servo": {
+        "corner_frequency": ("frequency", True),
+        "max_rate": ("speed", True),
+        "max_acceleration": ("acceleration", False),
+        "moving_mass": ("mass", False),
+        "friction": ("force", False),
+        "backlash": ("length", False),
+    },
     "sensors": {
         "proportional_band": ("length", True),
         "noise": ("length", True),
         "timeout": ("time", True),
+        "lag": ("time", False),
+        "mounting_offset": ("length", False),
     },
     "disturbance": {
         "upstream_step": ("length", True),
@@ -70,7 +82,23 @@ _SCHEMA: dict[str, dict[str, tuple[str, bool]]] = {
         "camber_period": ("time", True),
     },
     "loop": {"rate": ("frequency", True)},
+    # Model mismatch: the virtual rig draws its truth uniformly within +-these fractions
+    # of the nominal values (firmware_sim.truth); the controller designs on the nominal.
+    "tolerances": {
+        "modulus": ("fraction", False),
+        "thickness": ("fraction", False),
+        "width": ("fraction", False),
+        "tension": ("fraction", False),
+        "speed": ("fraction", False),
+        "servo_corner": ("fraction", False),
+        "servo_friction": ("fraction", False),
+        "backlash": ("fraction", False),
+        "sensor_lag": ("fraction", False),
+    },
 }
+
+TOLERANCE_KEYS: tuple[str, ...] = tuple(_SCHEMA["tolerances"])
+"""Parameters the virtual rig may draw off nominal (``[tolerances]`` keys)."""
 
 # Values allowed to be zero (everything else numeric must be > 0).
 _MAY_BE_ZERO = {
@@ -79,6 +107,13 @@ _MAY_BE_ZERO = {
     "disturbance.sine_amplitude",
     "disturbance.splice_bump",
     "disturbance.camber_drift",
+    "web.poisson_ratio",
+    "web.width_variation",
+    "servo.friction",
+    "servo.backlash",
+    "sensors.lag",
+    "sensors.mounting_offset",
+    *(f"tolerances.{k}" for k in _SCHEMA["tolerances"]),
 }
 
 
@@ -121,6 +156,23 @@ class RigProfile:
     disturbance_camber_drift: float
     disturbance_camber_period: float
     loop_rate: float
+    web_poisson_ratio: float | None = None
+    web_width_variation: float | None = None
+    servo_max_acceleration: float | None = None
+    servo_moving_mass: float | None = None
+    servo_friction: float | None = None
+    servo_backlash: float | None = None
+    sensors_lag: float | None = None
+    sensors_mounting_offset: float | None = None
+    tolerances_modulus: float | None = None
+    tolerances_thickness: float | None = None
+    tolerances_width: float | None = None
+    tolerances_tension: float | None = None
+    tolerances_speed: float | None = None
+    tolerances_servo_corner: float | None = None
+    tolerances_servo_friction: float | None = None
+    tolerances_backlash: float | None = None
+    tolerances_sensor_lag: float | None = None
     source: str = ""
 
     # -- physics views -----------------------------------------------------------------
@@ -157,6 +209,44 @@ class RigProfile:
     def guide(self) -> DoubleSlider:
         """The double-slider test steering guide."""
         return DoubleSlider(self.guide_pivot_spacing, self.guide_ramp_angle, self.guide_max_stroke)
+
+    def tolerance(self, key: str) -> float:
+        """The ``[tolerances]`` fraction of ``key`` (0 when the profile states none).
+
+        Parameters
+        ----------
+        key : str
+            One of :data:`TOLERANCE_KEYS`.
+
+        Returns
+        -------
+        float
+            A fraction (0.1 for ``"10 %"``).
+        """
+        if key not in TOLERANCE_KEYS:
+            raise ConfigError(f"unknown tolerance {key!r}; expected one of {TOLERANCE_KEYS}")
+        value = getattr(self, f"tolerances_{key}")
+        return 0.0 if value is None else float(value)
+
+    @property
+    def true_shear_modulus(self) -> float | None:
+        """Shear modulus of the real web, Pa: ``web.shear_modulus`` if given, else
+        ``E / (2 (1 + nu))`` from ``web.poisson_ratio``, else None (shear neglected).
+
+        The design model uses only ``web.shear_modulus``; the virtual rig's ``machine``
+        plant uses this, so a profile that gives only the Poisson ratio has a web with
+        shear that the design neglects.
+        """
+        if self.web_shear_modulus is not None:
+            return self.web_shear_modulus
+        if self.web_poisson_ratio is None:
+            return None
+        return self.web_modulus / (2.0 * (1.0 + self.web_poisson_ratio))
+
+    @property
+    def servo_tau(self) -> float:
+        """Time constant of the servo positioner's position loop, s (``1/(2 pi f_c)``)."""
+        return 1.0 / (2.0 * math.pi * self.servo_corner_frequency)
 
     @property
     def exit_sensor_fraction(self) -> float:
@@ -278,6 +368,13 @@ def _check_consistency(p: RigProfile) -> None:
         raise RigProfileError(f"{src}: machine.speed exceeds machine.max_speed")
     if p.spans_exit_sensor >= p.spans_exiting:
         raise RigProfileError(f"{src}: spans.exit_sensor must lie inside spans.exiting")
+    if p.servo_friction and not p.servo_moving_mass:
+        raise RigProfileError(f"{src}: servo.friction needs servo.moving_mass")
+    if p.web_poisson_ratio is not None and not p.web_poisson_ratio < 0.5:
+        raise RigProfileError(f"{src}: web.poisson_ratio must lie in [0, 0.5)")
+    for key in TOLERANCE_KEYS:
+        if not p.tolerance(key) < 0.5:
+            raise RigProfileError(f"{src}: tolerances.{key} must be below 50 %")
     if p.guide_ramp_angle >= math.pi / 4:
         raise RigProfileError(f"{src}: guide.ramp_angle must be below 45 deg")
     try:
