@@ -18,7 +18,7 @@ from guidectl.protocol.codec import Codec, get_codec
 
 __all__ = ["VIRTUAL_RIG_MESSAGES", "LinkBudget", "can_frame_bits", "link_budget"]
 
-VIRTUAL_RIG_MESSAGES = ("SimControl", "SimStatus", "SimWeb")
+VIRTUAL_RIG_MESSAGES = ("SimControl", "SimStatus", "SimWeb", "SimTruth")
 """Messages only the virtual rig uses; never on a real rig's bus."""
 
 

@@ -379,6 +379,39 @@ class SimStatus:
         }
 
 
+@dataclass(frozen=True)
+class SimTruth:
+    """SimTruth: the virtual rig's true web position at heads 1, 3 and 4 (no noise, lag
+    or mounting offset), m. A real rig never sends it."""
+
+    edge1_m: float
+    edge3_m: float
+    edge4_m: float
+    counter: int = 0
+
+    RANGE_M: ClassVar[float] = 0.1
+    """The signals' range, ±m; :meth:`to_signals` clips to it."""
+
+    @classmethod
+    def from_signals(cls, s: Mapping[str, Any]) -> SimTruth:
+        return cls(
+            s["TrueEdge1"] * UM, s["TrueEdge3"] * UM, s["TrueEdge4"] * UM, int(s["Counter"])
+        )
+
+    def to_signals(self) -> dict[str, Any]:
+        r = self.RANGE_M
+
+        def clip(v: float) -> int:
+            return round(_um(min(max(v, -r), r)))
+
+        return {
+            "TrueEdge1": clip(self.edge1_m),
+            "TrueEdge3": clip(self.edge3_m),
+            "TrueEdge4": clip(self.edge4_m),
+            "Counter": self.counter,
+        }
+
+
 TypedMessage = (
     EdgeReading
     | SliderFeedback
@@ -389,6 +422,7 @@ TypedMessage = (
     | SimControl
     | SimWeb
     | SimStatus
+    | SimTruth
 )
 
 MESSAGE_TYPES: dict[str, type[TypedMessage]] = {
@@ -405,6 +439,7 @@ MESSAGE_TYPES: dict[str, type[TypedMessage]] = {
     "RigHeartbeat": Heartbeat,
     "SimControl": SimControl,
     "SimStatus": SimStatus,
+    "SimTruth": SimTruth,
 }
 """Message name → dataclass."""
 

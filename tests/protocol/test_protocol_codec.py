@@ -19,6 +19,7 @@ NAMES = CODEC.names
 SPEC = {
     "SimControl": (0x050, "CTRL", None),
     "SimStatus": (0x058, "RIG", 10),
+    "SimTruth": (0x059, "RIG", 1),
     "SimWeb": (0x060, "CTRL", None),
     "ActuatorCommand": (0x080, "CTRL", 1),
     "ExciterCommand": (0x0A0, "CTRL", 100),
