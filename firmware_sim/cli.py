@@ -13,10 +13,16 @@ from typing import Any
 
 import can
 
+from firmware_sim.guard import HEARTBEAT_TIMEOUT_US, STUCK_TIMEOUT_US, DriveGuard
 from firmware_sim.node import RigNode
-from firmware_sim.plant import DISTURBANCES, FIDELITIES, Plant
-from firmware_sim.transports import SerialFramedBus, SlcanAdapterBus, SocketcandServerBus
-from guidectl.errors import GuidectlError
+from firmware_sim.plant import DEFAULT_FIDELITY, DISTURBANCES, FIDELITIES, Plant
+from firmware_sim.transports import (
+    DEFAULT_BITRATE,
+    SerialFramedBus,
+    SlcanAdapterBus,
+    SocketcandServerBus,
+)
+from guidectl.errors import ConfigError, GuidectlError
 from guidectl.rig import DEFAULT_PROFILE, list_profiles, load_profile
 
 __all__ = ["build_parser", "main", "open_server_bus"]
@@ -41,12 +47,25 @@ clocks:
               acknowledged by SimStatus.StepAck = the request's counter
 
 When ready, one JSON line is printed on stdout, e.g.
-  {"link": "socketcand", "host": "127.0.0.1", "port": 29536, "channel": "rig", ...}
+  {"link": "socketcand", "host": "127.0.0.1", "port": 29536, "channel": "rig",
+   "rig": "shelton1968", "clock": "realtime", "fidelity": "machine", "seed": 0,
+   "bitrate": 1000000, "heartbeat_timeout_ms": 300,
+   "truth": {"nominal": false, "KL": 10.18, "T1_s": 0.208, "L_over_L1": 2.46,
+             "tension_N": 136.7, "speed_m_s": 7.69, "servo_corner_hz": 15.75, ...}}
   {"link": "slcan", "tty": "/dev/pts/5", ...}
+"truth" is the true machine the rig runs (firmware_sim.plant.Plant.truth): drawn from
+the profile's [tolerances] with --seed for --fidelity machine (the default), nominal for
+the ideal fidelities (first, second, numeric) or with --nominal.
 SIGINT / SIGTERM stop it cleanly (port closed, final statistics on stderr).
 
 faults (SimControl inject_fault, see docs/protocol.md): sensor_silence, sensor_stuck,
 slider_stall, actuator_saturation, corrupt_frames, link_drop, rig_restart.
+
+firmware rules (docs/protocol.md "Firmware rules"): the drive stays disabled until
+CtrlHeartbeat frames arrive and an ActuatorCommand with Enable=1 comes; no heartbeat for
+--heartbeat-timeout (300 ms), or repeated ActuatorCommand counters for 300 ms, disable
+it (RigHeartbeat.State = fault, SliderFeedback.Status = fault) until heartbeats are back
+and Enable goes 0 -> 1. Every controller message's rolling counter is checked.
 """
 
 
@@ -76,9 +95,32 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--fidelity",
         choices=FIDELITIES,
-        default="second",
-        help="web model: first (Ch. III), second (Ch. IV, massless, with shear), numeric "
-        "(the span's boundary-value problem solved numerically); default second",
+        default=DEFAULT_FIDELITY,
+        help="plant: machine (default: numeric web with shear and mass, a real drive with "
+        "acceleration limit, friction and backlash, lagging heads with offsets, truth drawn "
+        "from the profile's tolerances), or the thesis' ideal models: first (Ch. III), "
+        "second (Ch. IV, massless, with shear), numeric (the span's boundary-value problem "
+        "solved numerically)",
+    )
+    parser.add_argument(
+        "--nominal",
+        action="store_true",
+        help="run the nominal profile (no draw from [tolerances]); always so for the ideal "
+        "fidelities",
+    )
+    parser.add_argument(
+        "--bitrate",
+        type=float,
+        default=DEFAULT_BITRATE,
+        help="CAN bit rate of the socketcand / slcan bus, bit/s (default 1000000; slcan's "
+        "S/s commands change it); frames beyond it wait or are lost, and are counted",
+    )
+    parser.add_argument(
+        "--heartbeat-timeout",
+        type=float,
+        default=HEARTBEAT_TIMEOUT_US / 1000,
+        metavar="MS",
+        help="CtrlHeartbeat silence that disables the drive, ms of rig time (default 300)",
     )
     parser.add_argument("--host", default="127.0.0.1", help="socketcand bind address")
     parser.add_argument("--port", type=int, default=0, help="socketcand port (0: any free)")
@@ -88,7 +130,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="allow a non-loopback --host (off by default; the rig is for this machine)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="noise and fault seed")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds the truth draw, sensor noise, disturbance phases and faults (default 0)",
+    )
     parser.add_argument("--no-disturbance", action="store_true", help="no disturbance program")
     parser.add_argument(
         "--disturbances",
@@ -110,11 +157,15 @@ def open_server_bus(args: argparse.Namespace) -> tuple[can.BusABC, dict[str, Any
     """Open the rig side of the chosen link; return it and the ready-line fields."""
     if args.link == "socketcand":
         bus = SocketcandServerBus(
-            channel=args.channel, host=args.host, port=args.port, allow_remote=args.allow_remote
+            channel=args.channel,
+            host=args.host,
+            port=args.port,
+            allow_remote=args.allow_remote,
+            bitrate=args.bitrate,
         )
         return bus, {"host": bus.host, "port": bus.port, "channel": args.channel}
     if args.link == "slcan":
-        bus = SlcanAdapterBus(channel=args.channel)
+        bus = SlcanAdapterBus(channel=args.channel, bitrate=args.bitrate)
         return bus, {"tty": bus.tty}
     if args.link == "serial":
         bus = SerialFramedBus(channel=args.channel)
@@ -132,6 +183,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
     )
     try:
+        if not (args.bitrate > 0 and args.heartbeat_timeout > 0):
+            raise ConfigError("--bitrate and --heartbeat-timeout must be > 0")
         profile = load_profile(args.rig)
         plant = Plant(
             profile,
@@ -144,6 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 else (args.disturbances.split(",") if args.disturbances else True)
             ),
             noise=not args.no_noise,
+            nominal=True if args.nominal else None,
         )
         bus, info = open_server_bus(args)
     except GuidectlError as exc:
@@ -151,7 +205,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    node = RigNode(bus, plant, clock=args.clock, seed=args.seed)
+    node = RigNode(
+        bus,
+        plant,
+        clock=args.clock,
+        seed=args.seed,
+        guard=lambda: DriveGuard(round(args.heartbeat_timeout * 1000), STUCK_TIMEOUT_US),
+    )
     stop = threading.Event()
 
     def _on_signal(signum: int, _frame: object) -> None:
@@ -175,13 +235,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         "rig": profile.rig_name,
         "clock": args.clock,
         "fidelity": args.fidelity,
-        "truth": {
-            "KL": profile.entering_span().KL,
-            "T1_s": profile.entering_span().T1,
-            "L_over_L1": profile.spans_entering / profile.guide().L1,
-            "speed_m_s": profile.machine_speed,
-            "tension_N": profile.machine_tension,
-        },
+        "seed": args.seed,
+        "bitrate": args.bitrate if args.link in ("socketcand", "slcan") else None,
+        "heartbeat_timeout_ms": args.heartbeat_timeout,
+        "truth": plant.truth(),
     }
     print(json.dumps(ready), flush=True)
     try:
@@ -195,6 +252,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "stats": node.stats.to_dict(),
                     "transport_rejected": dict(getattr(bus, "rejected", {})),
                     "dropped_clients": dict(getattr(bus, "dropped_clients", {})),
+                    "bus": bus.capacity.stats() if hasattr(bus, "capacity") else None,
                 }
             ),
             file=sys.stderr,

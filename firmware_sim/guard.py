@@ -44,7 +44,9 @@ class DriveGuard:
     """
 
     def __init__(
-        self, heartbeat_timeout_us: int = HEARTBEAT_TIMEOUT_US, stuck_timeout_us: int = STUCK_TIMEOUT_US
+        self,
+        heartbeat_timeout_us: int = HEARTBEAT_TIMEOUT_US,
+        stuck_timeout_us: int = STUCK_TIMEOUT_US,
     ) -> None:
         self.heartbeat_timeout_us = int(heartbeat_timeout_us)
         self.stuck_timeout_us = int(stuck_timeout_us)
@@ -62,7 +64,9 @@ class DriveGuard:
 
     def heartbeat_ok(self, now_us: int) -> bool:
         """Heartbeats are arriving (the last one within the timeout)."""
-        return self._last_hb_us is not None and now_us - self._last_hb_us <= self.heartbeat_timeout_us
+        return (
+            self._last_hb_us is not None and now_us - self._last_hb_us <= self.heartbeat_timeout_us
+        )
 
     def command(self, cmd: ActuatorCommand, fresh: bool, now_us: int) -> ActuatorCommand | None:
         """Filter one received ActuatorCommand.

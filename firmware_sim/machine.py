@@ -214,9 +214,7 @@ class MachineWeb:
         self.dt = dt
         ke_ent = self._kel(entering)
         ke_ext = self._kel(exiting)
-        num_ent = NumericSpan(
-            ke_ent, entering.T1, entering.shear_parameter, 0.0, L=entering.length
-        )
+        num_ent = NumericSpan(ke_ent, entering.T1, entering.shear_parameter, 0.0, L=entering.length)
         num_ext = NumericSpan(ke_ext, exiting.T1, exiting.shear_parameter, None, L=exiting.length)
         self.entering = _LinearSpan(num_ent, entering, dt)
         self.exiting = _LinearSpan(num_ext, exiting, dt)

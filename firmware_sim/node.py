@@ -6,11 +6,16 @@ canopen's ``LocalNode`` mirrors ``RemoteNode``: the same codec
 
 * decodes every incoming frame with the DBC (strictly); undecodable frames are
   counted by reason in :attr:`RigNode.rejected` and otherwise ignored;
+* checks the rolling counter of every controller message
+  (:class:`~guidectl.protocol.counters.CounterCheck`; repeats and gaps per message in
+  :attr:`RigNodeStats.counters`);
+* enforces the firmware rules of :mod:`firmware_sim.guard` (heartbeat watchdog, stuck
+  controller, power-on and re-enable rules; docs/protocol.md "Firmware rules");
 * applies ActuatorCommand / ExciterCommand to the :class:`~firmware_sim.plant.Plant`,
   with a command watchdog (a stale command holds the slider, as a servo amplifier
   does);
-* publishes the sensing heads, slider feedback, web state, heartbeat and sim status
-  at the DBC's cycle times;
+* publishes the sensing heads, slider feedback, web state, heartbeat, sim status and
+  the virtual-rig-only SimTruth at the DBC's cycle times;
 * runs in one of two clocks: **realtime** (wall clock, absolute deadlines) or
   **lockstep** (the plant advances only when a ``SimControl advance`` arrives, then
   every due frame is published and ``SimStatus.StepAck`` echoes the request's
@@ -29,15 +34,17 @@ import random
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import can
 
+from firmware_sim.guard import DriveGuard
 from firmware_sim.plant import Plant
 from guidectl.errors import ConfigError, GuidectlError, ProtocolError
 from guidectl.protocol.codec import Codec, get_codec
-from guidectl.protocol.counters import CounterGen
+from guidectl.protocol.counters import CounterCheck, CounterEvent, CounterGen
 from guidectl.protocol.messages import (
     EDGE_SENSOR_MESSAGES,
     FAULT_CHANNELS,
@@ -50,8 +57,10 @@ from guidectl.protocol.messages import (
     SimCommand,
     SimControl,
     SimMode,
+    SimTruth,
     SimWeb,
     SliderFeedback,
+    SliderStatus,
     WebStateReading,
 )
 
@@ -67,6 +76,8 @@ COMMAND_WATCHDOG_S = 0.1
 """An ActuatorCommand older than this (sim time) makes the servo hold position."""
 RESTART_S = 0.2
 """How long a rig restart keeps the rig silent."""
+CONTROLLER_MESSAGES = ("ActuatorCommand", "ExciterCommand", "CtrlHeartbeat", "SimControl", "SimWeb")
+"""Messages the rig receives; each one's rolling counter is checked."""
 PLANT_FAULTS = {
     FaultCode.SENSOR_STUCK: "sensor_stuck",
     FaultCode.SLIDER_STALL: "slider_stall",
@@ -84,9 +95,21 @@ class RigNodeStats:
     corrupted_sent: int = 0
     steps: int = 0
     faults_injected: Counter[str] = field(default_factory=Counter)
+    counters: dict[str, CounterCheck] = field(default_factory=dict)
+    """Counter check per controller message (received, repeats, gaps, lost)."""
+    ignored_repeats: int = 0
+    """ActuatorCommands not applied because their counter repeated."""
+    drive_faults: Counter[str] = field(default_factory=Counter)
+    """Drive faults raised by the firmware rules, by kind."""
 
     def to_dict(self) -> dict[str, Any]:
         return {
+            "counters": {
+                name: {"received": c.received, "repeats": c.repeats, "gaps": c.gaps, "lost": c.lost}
+                for name, c in self.counters.items()
+            },
+            "ignored_repeats": self.ignored_repeats,
+            "drive_faults": dict(self.drive_faults),
             "rx_messages": dict(self.rx_messages),
             "rejected": dict(self.rejected),
             "tx_frames": self.tx_frames,
@@ -120,6 +143,9 @@ class RigNode:
         Defaults to the packaged rig.dbc.
     seed : int
         Seed for the frame-corruption fault.
+    guard : callable, optional
+        Makes the :class:`~firmware_sim.guard.DriveGuard` (at start and after every rig
+        restart); default ``DriveGuard()`` with the protocol's timeouts.
     """
 
     def __init__(
@@ -129,12 +155,20 @@ class RigNode:
         clock: Clock = "realtime",
         codec: Codec | None = None,
         seed: int = 0,
+        guard: Callable[[], DriveGuard] = DriveGuard,
     ) -> None:
+        self._make_guard = guard
         self.bus = bus
         self.plant = plant
         self.clock: Clock = clock
         self.codec = codec or get_codec()
         self.stats = RigNodeStats()
+        self.stats.counters.update(
+            {
+                name: CounterCheck(256 if name == "SimControl" else 16)
+                for name in CONTROLLER_MESSAGES
+            }
+        )
         self._rng = random.Random(seed)
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -150,6 +184,9 @@ class RigNode:
         self._step_ack = 0
         self._last_cmd_us: int | None = None
         self._pending_cmd: tuple[ActuatorCommand, int] | None = None
+        self.guard = self._make_guard()
+        for check in self.stats.counters.values():
+            check.reset()  # a restarted rig has not seen the controller's counters
         self.state = NodeState.READY
 
     # -- inbound --------------------------------------------------------------------------
@@ -165,7 +202,8 @@ class RigNode:
             name, signals = self.codec.decode(
                 msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id
             )
-            self._apply(name, signals)
+            fresh = self._check_counter(name, signals)
+            self._apply(name, signals, fresh)
         except ProtocolError as exc:
             self.stats.rejected[exc.reason] += 1
             log.debug("rejected frame 0x%X: %s", msg.arbitration_id, exc)
@@ -176,11 +214,22 @@ class RigNode:
             return
         self.stats.rx_messages[name] += 1
 
-    def _apply(self, name: str, signals: dict[str, Any]) -> None:
+    def _check_counter(self, name: str, signals: dict[str, Any]) -> bool:
+        """Check the rolling counter; False for a repeat."""
+        check = self.stats.counters.get(name)
+        if check is None or "Counter" not in signals:
+            return True
+        return check.check(int(signals["Counter"])).event != CounterEvent.REPEAT
+
+    def _apply(self, name: str, signals: dict[str, Any], fresh: bool = True) -> None:
         if name == "ActuatorCommand":
+            cmd = self.guard.command(ActuatorCommand.from_signals(signals), fresh, self.sim_us)
+            if cmd is None:  # a repeated counter: a stale frame or a stuck controller
+                self.stats.ignored_repeats += 1
+                return
             # latched at the rig's next 1 ms cycle, as a drive that samples its command
             # once a cycle does: the one cycle of delay the controller is designed for
-            self._pending_cmd = (ActuatorCommand.from_signals(signals), self.sim_us)
+            self._pending_cmd = (cmd, self.sim_us)
             self._last_cmd_us = self.sim_us
         elif name == "ExciterCommand":
             ex = ExciterCommand.from_signals(signals)
@@ -203,6 +252,7 @@ class RigNode:
             self.plant.extra_offset = web.upstream_offset_m
         elif name == "CtrlHeartbeat":
             Heartbeat.from_signals(signals)
+            self.guard.heartbeat(self.sim_us)
         else:
             raise ProtocolError(f"{name} is not a message the rig receives", "wrong_direction")
 
@@ -379,15 +429,24 @@ class RigNode:
                 continue
             r = out.sensors[idx - 1]
             self._send(name, EdgeReading(r.position, r.status).to_signals())
-        self._send("SliderFeedback", SliderFeedback(out.stroke, out.slider_status).to_signals())
+        slider_status = SliderStatus.FAULT if self.guard.fault else out.slider_status
+        self._send("SliderFeedback", SliderFeedback(out.stroke, slider_status).to_signals())
+        t1, _, t3, t4 = out.true_heads
+        self._send("SimTruth", SimTruth(t1, t3, t4).to_signals())
         ms = self.sim_us // 1000
         if ms % 10 == 0:
             self._send("WebState", WebStateReading(out.speed, out.tension).to_signals())
             if self.clock == "realtime":
                 self._send("SimStatus", self._sim_status())
         if ms % 100 == 0:
-            state = NodeState.RUNNING if self._last_cmd_us is not None else self.state
+            state = self.node_state()
             self._send("RigHeartbeat", Heartbeat(state, uptime_s=self.sim_us * 1e-6).to_signals())
+
+    def node_state(self) -> NodeState:
+        """What RigHeartbeat.State says: fault while the drive guard is in fault."""
+        if self.guard.fault is not None:
+            return NodeState.FAULT
+        return NodeState.RUNNING if self._last_cmd_us is not None else self.state
 
     # -- time -----------------------------------------------------------------------------
     def advance_us(self, advance_us: int) -> None:
@@ -395,6 +454,7 @@ class RigNode:
         remaining = int(advance_us)
         while remaining > 0:
             step = min(CYCLE_US - self.sim_us % CYCLE_US, remaining)
+            self._guard_tick()
             self._watchdog()
             self.plant.advance(step * 1e-6)
             self.sim_us += step
@@ -415,6 +475,15 @@ class RigNode:
             self.plant.command_actuator(
                 cmd.mode, cmd.stroke_setpoint_m, cmd.velocity_m_s, cmd.enable
             )
+
+    def _guard_tick(self) -> None:
+        fault = self.guard.tick(self.sim_us)
+        if fault is None:
+            return
+        self.stats.drive_faults[str(fault)] += 1
+        log.warning("drive disabled: %s", fault)
+        self._pending_cmd = None
+        self.plant.command_actuator("off", self.plant.stroke, 0.0, False)
 
     def _watchdog(self) -> None:
         if self._last_cmd_us is None:

@@ -57,6 +57,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import expm
 
+from firmware_sim.machine import MachineWeb, ServoDrive
+from firmware_sim.truth import Truth, draw_truth, seed_streams
 from guidectl.errors import ConfigError
 from guidectl.protocol.messages import (
     EDGE_SENSOR_MESSAGES,
@@ -66,8 +68,6 @@ from guidectl.protocol.messages import (
     ExciterTarget,
     SliderStatus,
 )
-from firmware_sim.machine import MachineWeb, ServoDrive
-from firmware_sim.truth import Truth, draw_truth, seed_streams
 from guidectl.rig.profile import RigProfile
 from guidectl.web import dynamics
 from guidectl.web.numeric import NumericSpan

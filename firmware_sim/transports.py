@@ -44,6 +44,7 @@ from typing import Any
 import can
 
 from guidectl.errors import ConfigError, ProtocolError
+from guidectl.protocol.budget import can_frame_bits
 from guidectl.protocol.counters import CounterCheck
 from guidectl.protocol.framing import FrameDecoder, encode_frame
 
@@ -92,6 +93,90 @@ def check_bind_address(host: str, allow_remote: bool = False) -> str:
             f"refusing to bind {host}: not a loopback address (pass --allow-remote to override)"
         )
     return host
+
+
+DEFAULT_BITRATE = 1_000_000
+"""Bit rate of the emulated CAN bus, bit/s (socketcand and slcan)."""
+SLCAN_BITRATES = {
+    "S0": 10_000,
+    "S1": 20_000,
+    "S2": 50_000,
+    "S3": 100_000,
+    "S4": 125_000,
+    "S5": 250_000,
+    "S6": 500_000,
+    "S7": 800_000,
+    "S8": 1_000_000,
+}
+"""The Lawicel ``S`` codes."""
+
+
+def slcan_btr_bitrate(btr0: int, btr1: int) -> float:
+    """Bit rate of a Lawicel ``sxxyy`` setting (SJA1000 BTR0/BTR1 at 16 MHz), bit/s."""
+    brp = btr0 & 0x3F
+    tseg1 = btr1 & 0x0F
+    tseg2 = (btr1 >> 4) & 0x07
+    return 16e6 / (2 * (brp + 1) * (3 + tseg1 + tseg2))
+
+
+class BusCapacity:
+    """The emulated bus's capacity: frames take their worst-case bit time
+    (:func:`guidectl.protocol.budget.can_frame_bits`) at :attr:`bitrate`, one after the
+    other; a frame that finds the bus busy waits (``delayed``, its timestamp is the time it
+    leaves the bus), and one that finds :attr:`QUEUE_FRAMES` frames already waiting is
+    lost (``dropped``), as in a CAN controller's transmit queue.
+
+    Parameters
+    ----------
+    bitrate : float
+        Bits per second (> 0).
+    """
+
+    QUEUE_FRAMES = 16
+    """Frames that may wait for the bus (a CAN controller's transmit queue)."""
+
+    def __init__(self, bitrate: float = DEFAULT_BITRATE) -> None:
+        self.set_bitrate(bitrate)
+        self.carried = 0
+        self.delayed = 0
+        self.dropped = 0
+        self._done: list[float] = []  # completion times of frames still on / for the bus
+        self._lock = threading.Lock()
+
+    def set_bitrate(self, bitrate: float) -> None:
+        """Change the bit rate (bit/s)."""
+        if not (isinstance(bitrate, int | float) and bitrate > 0):
+            raise ConfigError(f"bitrate must be > 0 bit/s (got {bitrate!r})")
+        self.bitrate = float(bitrate)
+
+    def admit(self, msg: can.Message, now: float | None = None) -> float | None:
+        """Put ``msg`` on the bus at ``now`` (monotonic s); return the time it has been
+        carried, or None when it is lost (queue full)."""
+        now = time.monotonic() if now is None else now
+        bits = can_frame_bits(0 if msg.is_remote_frame else len(msg.data), msg.is_extended_id)
+        with self._lock:
+            done = [t for t in self._done if t > now]
+            if len(done) > self.QUEUE_FRAMES:
+                self._done = done
+                self.dropped += 1
+                return None
+            start = max(now, done[-1]) if done else now
+            if start > now:
+                self.delayed += 1
+            end = start + bits / self.bitrate
+            done.append(end)
+            self._done = done
+            self.carried += 1
+            return end
+
+    def stats(self) -> dict[str, float]:
+        """``bitrate``, ``carried``, ``delayed``, ``dropped`` (JSON-able)."""
+        return {
+            "bitrate": self.bitrate,
+            "carried": self.carried,
+            "delayed": self.delayed,
+            "dropped": self.dropped,
+        }
 
 
 class _QueueBus(can.BusABC):
@@ -213,8 +298,11 @@ class SocketcandServerBus(_QueueBus):
         host: str = "127.0.0.1",
         port: int = 0,
         allow_remote: bool = False,
+        bitrate: float = DEFAULT_BITRATE,
         **kwargs: Any,
     ) -> None:
+        self.capacity = BusCapacity(bitrate)
+        """The emulated bus's bit rate and what it carried, delayed and dropped."""
         self.host = check_bind_address(host, allow_remote)
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         self._server = socket.socket(family, socket.SOCK_STREAM)
@@ -355,8 +443,11 @@ class SocketcandServerBus(_QueueBus):
             except ProtocolError as exc:
                 refuse(exc.reason, "bad frame")
                 return
-            self._put(msg)
-            self._broadcast(msg, exclude=client)
+            if self._on_bus(msg):
+                self._put(msg)
+                self._broadcast(msg, exclude=client)
+            else:
+                self._reject("bus_overrun", body)
         elif not cmd:
             refuse("empty_command", "empty command")
         else:
@@ -399,8 +490,19 @@ class SocketcandServerBus(_QueueBus):
         for c in targets:
             c.send_text(text, frame=True)
 
+    def _on_bus(self, msg: can.Message) -> bool:
+        """Carry ``msg`` at the bus's bit rate (stamped with the time it left the bus)."""
+        done = self.capacity.admit(msg)
+        if done is None:
+            return False
+        msg.timestamp = time.time() + (done - time.monotonic())
+        return True
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Put a rig frame on the bus (to every connected client)."""
+        """Put a rig frame on the bus (to every connected client), at the bus's bit rate:
+        a frame the bus cannot carry is lost (``capacity.dropped``)."""
+        if not self._on_bus(msg):
+            return
         self.sent += 1
         self._broadcast(msg)
 
@@ -437,28 +539,50 @@ class _Pty:
         self.path = os.ttyname(self.slave)
         self.dropped = 0
         self._tail = b""  # the unwritten end of a partly written line
+        self._must = b""  # replies that must go out (never dropped), after the tail
         self._write_lock = threading.Lock()
 
-    def write(self, data: bytes) -> bool:
+    def write(self, data: bytes, must: bool = False) -> bool:
         """Write one whole line or frame without blocking, or drop it.
 
         When the terminal's buffer takes only part of ``data`` (a slow reader), the rest is
         kept and goes out first on the next write, so the reader never sees half a line
         glued to the next one; while that rest cannot be written, new data is dropped
         (counted in :attr:`dropped`). Returns whether ``data`` was accepted.
+
+        ``must=True`` (command replies): never dropped; kept until the terminal takes it
+        (:meth:`flush`), ahead of any later frame.
         """
         with self._write_lock:
-            if self._tail:
-                self._tail = self._tail[self._write_some(self._tail) :]
-                if self._tail:
-                    self.dropped += 1
-                    return False
+            if must:
+                self._must += data
+                self._flush_locked()
+                return True
+            if not self._flush_locked():
+                self.dropped += 1
+                return False
             n = self._write_some(data)
             if n == 0:
                 self.dropped += 1
                 return False
             self._tail = data[n:]
             return True
+
+    def flush(self) -> bool:
+        """Write what is kept (a line's tail, then pending replies); True when all went."""
+        with self._write_lock:
+            return self._flush_locked()
+
+    def _flush_locked(self) -> bool:
+        if self._tail:
+            self._tail = self._tail[self._write_some(self._tail) :]
+            if self._tail:
+                return False
+        if self._must:
+            self._must = self._must[self._write_some(self._must) :]
+            if self._must:
+                return False
+        return True
 
     def _write_some(self, data: bytes) -> int:
         try:
@@ -505,6 +629,7 @@ class _PtyBus(_QueueBus):
                 return
             if chunk:
                 self._on_chunk(chunk)
+            self._pty.flush()
 
     @abc.abstractmethod
     def _on_chunk(self, chunk: bytes) -> None:
@@ -539,14 +664,28 @@ class SlcanAdapterBus(_PtyBus):
 
     VERSION = "V1013"
     SERIAL = "NA123"
+    FLAG_RX_FULL = 0x01
+    """``F`` bit 0: frames for the host were lost (the host did not read them in time)."""
+    FLAG_TX_FULL = 0x02
+    """``F`` bit 1: a host frame could not be queued for the bus (refused with BEL)."""
+    FLAG_OVERRUN = 0x08
+    """``F`` bit 3: data overrun, the bus could not carry the frames offered to it."""
 
-    def __init__(self, channel: str = "slcan", **kwargs: Any) -> None:
+    def __init__(
+        self, channel: str = "slcan", bitrate: float = DEFAULT_BITRATE, **kwargs: Any
+    ) -> None:
         self._pty = _Pty()
         self.tty: str = self._pty.path
         self.is_open = False
         self.listen_only = False  # opened with L: receive only, transmits refused
         self.timestamps = False  # Z1: a 4-digit millisecond timestamp on every frame
-        self.bitrate_code = "S6"
+        self.capacity = BusCapacity(bitrate)
+        """The bus's bit rate (``S``/``s`` set it) and what it carried, delayed, dropped."""
+        self.bitrate_code = next(
+            (code for code, rate in SLCAN_BITRATES.items() if rate == bitrate), "s"
+        )
+        self._flags = 0
+        self._seen = (0, 0)  # (capacity.dropped, pty.dropped) at the last F
         super().__init__(channel=channel, **kwargs)
         self.channel_info = f"slcan adapter on {self.tty}"
         self._buf = b""
@@ -562,7 +701,7 @@ class SlcanAdapterBus(_PtyBus):
                     buf = b""
                 break
             line, buf = buf[:idx], buf[idx + 1 :]
-            self._pty.write(self._handle(line.lstrip(b"\n")))
+            self._pty.write(self._handle(line.lstrip(b"\n")), must=True)
         self._buf = buf
 
     def _handle(self, line: bytes) -> bytes:
@@ -589,15 +728,25 @@ class SlcanAdapterBus(_PtyBus):
                 self._reject("bitrate_while_open", text)
                 return err
             self.bitrate_code = text
+            self.capacity.set_bitrate(SLCAN_BITRATES[text])
             return ok
         if c == "s" and len(text) == 5:
-            return ok if not self.is_open else err
+            if self.is_open:
+                return err
+            try:
+                rate = slcan_btr_bitrate(int(text[1:3], 16), int(text[3:5], 16))
+            except ValueError:
+                self._reject("bad_hex", text)
+                return err
+            self.bitrate_code = text
+            self.capacity.set_bitrate(rate)
+            return ok
         if text in ("V", "v"):
             return (self.VERSION + "\r").encode()
         if text == "N":
             return (self.SERIAL + "\r").encode()
         if text == "F":
-            return b"F00\r"
+            return f"F{self.status_flags():02X}\r".encode()
         if c == "Z" and text in ("Z0", "Z1"):
             if self.is_open:
                 self._reject("timestamps_while_open", text)
@@ -615,6 +764,10 @@ class SlcanAdapterBus(_PtyBus):
                 return err
             if self.listen_only:
                 self._reject("listen_only", text)
+                return err
+            if self.capacity.admit(msg) is None:
+                self._flags |= self.FLAG_TX_FULL
+                self._reject("bus_overrun", text)
                 return err
             self._put(msg)
             return b"z\r" if c in "tr" else b"Z\r"
@@ -659,9 +812,22 @@ class SlcanAdapterBus(_PtyBus):
             data=data,
         )
 
+    def status_flags(self) -> int:
+        """The ``F`` reply's flags since the last ``F`` (then cleared, as Lawicel does)."""
+        now = (self.capacity.dropped, self._pty.dropped)
+        if now[0] > self._seen[0]:
+            self._flags |= self.FLAG_OVERRUN
+        if now[1] > self._seen[1]:
+            self._flags |= self.FLAG_RX_FULL
+        flags, self._flags, self._seen = self._flags, 0, now
+        return flags
+
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Forward a bus frame to the host (only while the channel is open)."""
+        """Forward a bus frame to the host (only while the channel is open), at the bus's
+        bit rate: a frame the bus cannot carry is lost and flagged in ``F``."""
         if not self.is_open:
+            return
+        if self.capacity.admit(msg) is None:
             return
         kind = "r" if msg.is_remote_frame else "t"
         if msg.is_extended_id:

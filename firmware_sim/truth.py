@@ -165,7 +165,9 @@ def draw_truth(profile: RigProfile, seed: int = 0, nominal: bool = False) -> Tru
         factors = dict.fromkeys(TOLERANCE_KEYS, 1.0)
         return Truth(profile, True, int(seed), factors, (0.0,) * N_HEADS, (lag,) * N_HEADS)
     rng = np.random.default_rng(seed_streams(seed)[0])
-    factors = {k: 1.0 + float(rng.uniform(-1.0, 1.0)) * profile.tolerance(k) for k in TOLERANCE_KEYS}
+    factors = {
+        k: 1.0 + float(rng.uniform(-1.0, 1.0)) * profile.tolerance(k) for k in TOLERANCE_KEYS
+    }
     changes: dict[str, float] = {}
     for key, names in _SCALES.items():
         for name in names:

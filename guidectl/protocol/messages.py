@@ -394,9 +394,7 @@ class SimTruth:
 
     @classmethod
     def from_signals(cls, s: Mapping[str, Any]) -> SimTruth:
-        return cls(
-            s["TrueEdge1"] * UM, s["TrueEdge3"] * UM, s["TrueEdge4"] * UM, int(s["Counter"])
-        )
+        return cls(s["TrueEdge1"] * UM, s["TrueEdge3"] * UM, s["TrueEdge4"] * UM, int(s["Counter"]))
 
     def to_signals(self) -> dict[str, Any]:
         r = self.RANGE_M
