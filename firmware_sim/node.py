@@ -173,6 +173,12 @@ class RigNode:
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._reset_protocol_state()
+        capacity = getattr(bus, "capacity", None)
+        if capacity is not None:  # the emulated bus runs on the rig's clock
+            capacity.clock = lambda: self.sim_us * 1e-6
+            capacity.exempt_ids = frozenset(
+                self.codec.info(n).frame_id for n in ("SimControl", "SimStatus")
+            )
         self._t0 = time.monotonic()
         self.faults: list[_ActiveFault] = []
         self._silent_until_us = -1

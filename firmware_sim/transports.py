@@ -39,6 +39,7 @@ import threading
 import time
 import tty
 from collections import Counter
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -126,6 +127,11 @@ class BusCapacity:
     leaves the bus), and one that finds :attr:`QUEUE_FRAMES` frames already waiting is
     lost (``dropped``), as in a CAN controller's transmit queue.
 
+    Time is :attr:`clock` (monotonic seconds by default; the rig node sets it to its sim
+    clock, so that in lockstep the bus carries what it would in that much sim time).
+    Frames with an identifier in :attr:`exempt_ids` (the virtual rig's own lockstep
+    channel) are not counted.
+
     Parameters
     ----------
     bitrate : float
@@ -142,6 +148,8 @@ class BusCapacity:
         self.dropped = 0
         self._done: list[float] = []  # completion times of frames still on / for the bus
         self._lock = threading.Lock()
+        self.clock: Callable[[], float] = time.monotonic
+        self.exempt_ids: frozenset[int] = frozenset()
 
     def set_bitrate(self, bitrate: float) -> None:
         """Change the bit rate (bit/s)."""
@@ -149,10 +157,12 @@ class BusCapacity:
             raise ConfigError(f"bitrate must be > 0 bit/s (got {bitrate!r})")
         self.bitrate = float(bitrate)
 
-    def admit(self, msg: can.Message, now: float | None = None) -> float | None:
-        """Put ``msg`` on the bus at ``now`` (monotonic s); return the time it has been
-        carried, or None when it is lost (queue full)."""
-        now = time.monotonic() if now is None else now
+    def admit(self, msg: can.Message) -> float | None:
+        """Put ``msg`` on the bus now; return how long (s) until it has been carried, or
+        None when it is lost (queue full)."""
+        if msg.arbitration_id in self.exempt_ids:
+            return 0.0
+        now = self.clock()
         bits = can_frame_bits(0 if msg.is_remote_frame else len(msg.data), msg.is_extended_id)
         with self._lock:
             done = [t for t in self._done if t > now]
@@ -167,7 +177,7 @@ class BusCapacity:
             done.append(end)
             self._done = done
             self.carried += 1
-            return end
+            return end - now
 
     def stats(self) -> dict[str, float]:
         """``bitrate``, ``carried``, ``delayed``, ``dropped`` (JSON-able)."""
@@ -492,10 +502,10 @@ class SocketcandServerBus(_QueueBus):
 
     def _on_bus(self, msg: can.Message) -> bool:
         """Carry ``msg`` at the bus's bit rate (stamped with the time it left the bus)."""
-        done = self.capacity.admit(msg)
-        if done is None:
+        delay = self.capacity.admit(msg)
+        if delay is None:
             return False
-        msg.timestamp = time.time() + (done - time.monotonic())
+        msg.timestamp = time.time() + delay
         return True
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
