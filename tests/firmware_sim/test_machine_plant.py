@@ -119,7 +119,8 @@ def test_the_true_web_is_not_the_design_model_but_closed_form_theory_of_the_trut
     assert p.outputs().yL == pytest.approx(true_gain, rel=2e-3)
     span = PROFILE.entering_span()
     design = static.curvature_factor(span.KL) * span.length * theta
-    assert abs(p.outputs().yL / design - 1) > 0.01
+    y = p.outputs().yL
+    assert abs(y / design - 1) > 2 * abs(y / true_gain - 1)  # closer to its truth
 
 
 # -- the drive -------------------------------------------------------------------------------
@@ -260,9 +261,9 @@ def test_truth_draws_are_seeded_and_within_tolerance() -> None:
     assert set(nominal.factors.values()) == {1.0} and nominal.head_offsets == (0.0,) * 4
     # the reported KL is the drawn web's, computed here from first principles
     t = Plant(PROFILE, seed=7).truth()
-    E, th, w, T = t["modulus_Pa"], t["thickness_m"], t["width_m"], t["tension_N"]
-    assert E == pytest.approx(PROFILE.web_modulus * draws[7].factors["modulus"])
-    kl = PROFILE.spans_entering * math.sqrt(T / (E * th * w**3 / 12))  # in-plane bending
+    e, th, w, tension = t["modulus_Pa"], t["thickness_m"], t["width_m"], t["tension_N"]
+    assert t["modulus_Pa"] == pytest.approx(PROFILE.web_modulus * draws[7].factors["modulus"])
+    kl = PROFILE.spans_entering * math.sqrt(tension / (e * th * w**3 / 12))  # in-plane
     assert t["KL"] == pytest.approx(kl, rel=1e-12)
     assert t["T1_s"] == pytest.approx(PROFILE.spans_entering / t["speed_m_s"])
     assert t["servo_corner_hz"] == pytest.approx(
