@@ -143,7 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
         + ",".join(DISTURBANCES),
     )
     parser.add_argument("--no-noise", action="store_true", help="no sensor noise")
-    parser.add_argument("--dt", type=float, default=5e-4, help="plant step, s (default 0.5 ms)")
+    parser.add_argument(
+        "--dt",
+        type=float,
+        default=None,
+        help="plant step, s (default 1 ms for machine, 0.5 ms for the ideal fidelities)",
+    )
     parser.add_argument(
         "--exit-with-stdin",
         action="store_true",

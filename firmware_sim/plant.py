@@ -51,7 +51,7 @@ import math
 import random
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -91,16 +91,14 @@ stop exponentially, so a switch at the stop itself would close only after ~16 ti
 constants while the controller keeps commanding into it."""
 
 
-@dataclass(frozen=True)
-class SensorReading:
+class SensorReading(NamedTuple):
     """One sensing head: position in m (clipped to the band) and status."""
 
     position: float
     status: EdgeStatus
 
 
-@dataclass(frozen=True)
-class PlantOutputs:
+class PlantOutputs(NamedTuple):
     """Everything the rig reports (and the true values, for tests and sweeps)."""
 
     time: float
@@ -197,7 +195,8 @@ class Plant:
         Ch. III, Ch. IV (massless, with shear when the profile gives a shear modulus),
         or the numeric beam model of :mod:`guidectl.web.numeric`.
     dt : float
-        Plant integration step in s (default 0.5 ms).
+        Plant integration step in s (default 1 ms for ``machine``, whose parts are
+        discretised exactly or sub-stepped, 0.5 ms for the ideal fidelities).
     seed : int
         Seeds the truth draw, the sensor noise and the disturbance phases (independent
         streams, :func:`firmware_sim.truth.seed_streams`).
@@ -215,7 +214,7 @@ class Plant:
         self,
         profile: RigProfile,
         fidelity: str = DEFAULT_FIDELITY,
-        dt: float = 5e-4,
+        dt: float | None = None,
         seed: int = 0,
         disturbances: bool | Iterable[str] = True,
         noise: bool = True,
@@ -223,6 +222,8 @@ class Plant:
     ) -> None:
         if fidelity not in FIDELITIES:
             raise ConfigError(f"fidelity must be one of {', '.join(FIDELITIES)} (got {fidelity!r})")
+        if dt is None:
+            dt = 1e-3 if fidelity == "machine" else 5e-4
         if not (math.isfinite(dt) and 0 < dt <= 0.01):
             raise ConfigError(f"dt must lie in (0, 0.01] s (got {dt!r})")
         self.profile = profile
@@ -256,6 +257,7 @@ class Plant:
         self.guide = tp.guide()
         self._servo_tau = tp.servo_tau
         self._error_guide_tau = profile.servo_tau  # the error-input guide's hydraulic servo
+        self._error_guide_alpha = math.exp(-self.dt / self._error_guide_tau)
         self.reset()
 
     # -- state ----------------------------------------------------------------------------
@@ -618,7 +620,7 @@ class Plant:
             return
         # error-input guide (first-order hydraulic servo)
         cmd = self._upstream_command(t)
-        a = math.exp(-dt / self._error_guide_tau)
+        a = self._error_guide_alpha
         y0_new = cmd + (self.y0 - cmd) * a
         self.y0_rate = (y0_new - self.y0) / dt
         self.y0 = y0_new
