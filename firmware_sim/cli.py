@@ -161,20 +161,20 @@ def build_parser() -> argparse.ArgumentParser:
 def open_server_bus(args: argparse.Namespace) -> tuple[can.BusABC, dict[str, Any]]:
     """Open the rig side of the chosen link; return it and the ready-line fields."""
     if args.link == "socketcand":
-        bus = SocketcandServerBus(
+        sc = SocketcandServerBus(
             channel=args.channel,
             host=args.host,
             port=args.port,
             allow_remote=args.allow_remote,
             bitrate=args.bitrate,
         )
-        return bus, {"host": bus.host, "port": bus.port, "channel": args.channel}
+        return sc, {"host": sc.host, "port": sc.port, "channel": args.channel}
     if args.link == "slcan":
-        bus = SlcanAdapterBus(channel=args.channel, bitrate=args.bitrate)
-        return bus, {"tty": bus.tty}
+        sl = SlcanAdapterBus(channel=args.channel, bitrate=args.bitrate)
+        return sl, {"tty": sl.tty}
     if args.link == "serial":
-        bus = SerialFramedBus(channel=args.channel)
-        return bus, {"tty": bus.tty}
+        se = SerialFramedBus(channel=args.channel)
+        return se, {"tty": se.tty}
     bus = can.Bus(interface="virtual", channel=args.channel, receive_own_messages=False)
     return bus, {"channel": args.channel, "note": "in-process only"}
 

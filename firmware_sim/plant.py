@@ -49,7 +49,7 @@ from __future__ import annotations
 import logging
 import math
 import random
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
@@ -264,11 +264,16 @@ class Plant:
     def reset(self) -> None:
         """Return to power-on state (rig restart): web centred, slider centred, t = 0."""
         p = self.profile
+        self._gauss: Callable[[float, float], float]
         if self.machine:
             self._gauss = random.Random(self._noise_seed).gauss
         else:  # the ideal fidelities keep their historical noise stream (seed as given)
             rng = np.random.default_rng(self.seed)
-            self._gauss = lambda mu, sigma: float(rng.normal(mu, sigma))
+
+            def normal(mu: float, sigma: float) -> float:
+                return float(rng.normal(mu, sigma))
+
+            self._gauss = normal
         self.time = 0.0
         self.speed = p.machine_speed * self.true.speed_factor
         self.tension = p.machine_tension * self.true.tension_factor
@@ -324,9 +329,9 @@ class Plant:
             ent = self.true.span(p.spans_entering, self.speed, self.tension)
             ext = self.true.span(p.spans_exiting, self.speed, self.tension)
             self._L, self._T1 = ent.length, ent.T1
-            old, self._mweb = self._mweb, MachineWeb(ent, ext, p.exit_sensor_fraction, self.dt)
-            if old is not None:
-                self._mweb.carry_state(old)
+            old_web, self._mweb = self._mweb, MachineWeb(ent, ext, p.exit_sensor_fraction, self.dt)
+            if old_web is not None:
+                self._mweb.carry_state(old_web)
             return
         ent = p.entering_span(speed=self.speed, tension=self.tension)
         ext = p.exiting_span(speed=self.speed, tension=self.tension)
@@ -635,6 +640,7 @@ class Plant:
         e0 = self.y0 - z
         if self.fidelity == "numeric":
             ent, ext = self._num_ent, self._num_ext
+            assert ent is not None
             de0 = self.y0_rate - dzd * self.stroke_rate
             w = ent.step(dt, y0=e0, dy0=de0, theta_r=theta, dtheta_r=dth * self.stroke_rate)
             yL = z + w
@@ -644,6 +650,7 @@ class Plant:
             self._e_state = (ext.yL, ext.yL_dot)
             y2 = float(ext.position(self.profile.exit_sensor_fraction))
         else:
+            assert self._f_e0 is not None
             w = self._f_e0.step(e0) + self._f_th.step(self._L * theta)
             yL = z + w
             y2 = self._f_ext.step(yL)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -163,7 +163,7 @@ def draw_truth(profile: RigProfile, seed: int = 0, nominal: bool = False) -> Tru
     lag = profile.sensors_lag or 0.0
     if nominal:
         factors = dict.fromkeys(TOLERANCE_KEYS, 1.0)
-        return Truth(profile, True, int(seed), factors, (0.0,) * N_HEADS, (lag,) * N_HEADS)
+        return Truth(profile, True, int(seed), factors, (0.0, 0.0, 0.0, 0.0), (lag, lag, lag, lag))
     rng = np.random.default_rng(seed_streams(seed)[0])
     factors = {
         k: 1.0 + float(rng.uniform(-1.0, 1.0)) * profile.tolerance(k) for k in TOLERANCE_KEYS
@@ -174,7 +174,7 @@ def draw_truth(profile: RigProfile, seed: int = 0, nominal: bool = False) -> Tru
             value = getattr(profile, name)
             if value is not None:
                 changes[name] = value * factors[key]
-    true_profile = dataclasses.replace(profile, **changes)
+    true_profile = dataclasses.replace(profile, **cast(dict[str, Any], changes))
     mount = profile.sensors_mounting_offset or 0.0
     offsets = tuple(float(rng.uniform(-mount, mount)) for _ in range(N_HEADS))
     tol_lag = profile.tolerance("sensor_lag")
