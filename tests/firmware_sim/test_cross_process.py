@@ -16,11 +16,14 @@ import serial
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
 from guidectl.loop.clock import LockstepClock
+from guidectl.protocol.counters import CounterGen
 from guidectl.protocol.messages import (
     ActuatorCommand,
     ActuatorMode,
     ExciterCommand,
     ExciterTarget,
+    Heartbeat,
+    NodeState,
     SimControl,
 )
 from guidectl.rig import load_profile
@@ -40,16 +43,46 @@ def _um(link: RigLink, name: str, signal: str) -> float:
     return float(latest.signals[signal]) * 1e-6
 
 
+class ContractController:
+    """The controller's side of the rig contract (docs/protocol.md, "Firmware rules"):
+    each ActuatorCommand's counter steps by one, a CtrlHeartbeat every 100 ms sim time."""
+
+    def __init__(self, link: RigLink) -> None:
+        self.link = link
+        self.cmd = CounterGen()
+        self.hb = CounterGen()
+        self.sim_us = 0
+        self._next_hb_us = 0
+
+    def command(self, stroke: float) -> None:
+        if self.sim_us >= self._next_hb_us:
+            self.link.send(
+                "CtrlHeartbeat",
+                Heartbeat(NodeState.RUNNING, self.sim_us * 1e-6, counter=next(self.hb)),
+            )
+            self._next_hb_us = self.sim_us + 100_000
+        self.link.send(
+            "ActuatorCommand",
+            ActuatorCommand(
+                stroke, enable=True, mode=ActuatorMode.POSITION, counter=next(self.cmd)
+            ),
+        )
+
+    def step(self, clock: LockstepClock, step_us: int) -> int:
+        self.sim_us += step_us
+        return clock.step(step_us)
+
+
 def test_steady_state_web_shift_matches_static_theory(lockstep_rig) -> None:
     """Command a stroke over the link; the web at the guide roller settles at
     K_c L theta_r(d) -- the static steering factor times the roller shift."""
     _rig, link = lockstep_rig
     clock = LockstepClock(link)
+    ctrl = ContractController(link)
     d = 0.5 * INCH
-    link.send("ActuatorCommand", ActuatorCommand(d, enable=True, mode=ActuatorMode.POSITION))
     for _ in range(60):  # 6 s in 100 ms steps, re-sending the command (watchdog)
-        link.send("ActuatorCommand", ActuatorCommand(d, enable=True, mode=ActuatorMode.POSITION))
-        clock.step(100_000)
+        ctrl.command(d)
+        ctrl.step(clock, 100_000)
     stroke = _um(link, "SliderFeedback", "Stroke")
     assert stroke == pytest.approx(d, abs=1.5e-6)
     span = PROFILE.entering_span()
@@ -63,8 +96,9 @@ def test_open_loop_plant_matches_second_order_theory(lockstep_rig) -> None:
     slider and the web at the roller over the link, compare Y_L/Z with Eq. 4.4.4: 1 %."""
     _rig, link = lockstep_rig
     clock = LockstepClock(link)
+    ctrl = ContractController(link)
     wT1, amp = 1.0, 0.05 * INCH
-    link.send("ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION))
+    ctrl.command(0.0)
     link.send(
         "ExciterCommand",
         ExciterCommand(amp, omega_t1=wT1, enable=True, target=ExciterTarget.STEERING_GUIDE),
@@ -73,13 +107,13 @@ def test_open_loop_plant_matches_second_order_theory(lockstep_rig) -> None:
     w = wT1 / span.T1
     step_us = 2000
     for _ in range(1500):  # settle 3 s
-        link.send("ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION))
-        clock.step(step_us)
+        ctrl.command(0.0)
+        ctrl.step(clock, step_us)
     n = round(2 * (2 * math.pi / w) / (step_us * 1e-6))
     t, z, y = [], [], []
     for _ in range(n):
-        link.send("ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION))
-        t.append(clock.step(step_us) * 1e-6)
+        ctrl.command(0.0)
+        t.append(ctrl.step(clock, step_us) * 1e-6)
         z.append(GUIDE.lateral_displacement(_um(link, "SliderFeedback", "Stroke")))
         y.append(_um(link, "EdgeSensor2", "Position"))
     t_arr = np.array(t)
