@@ -525,6 +525,9 @@ class RigNode:
             lag_us = int((time.monotonic() - self._t0) * 1e6) - self.sim_us
             if lag_us > 200_000:  # fell far behind (e.g. suspended): resynchronise
                 self._t0 = time.monotonic() - self.sim_us * 1e-6
+            # a rig catching up after its own stall must first see what arrived meanwhile
+            # (heartbeats queued while it was stalled are not a controller's silence)
+            self._drain(0)
             self.advance_us(next_us - self.sim_us)
 
     def stop(self) -> None:

@@ -431,7 +431,16 @@ class Plant:
         """
         out = self.true.describe(self.speed, self.tension)
         out["fidelity"] = self.fidelity
-        if not self.machine:  # the ideal models: ideal drive and heads
+        if not self.machine:  # the ideal models: the profile's own web, ideal drive and heads
+            if self.speed > 0:
+                span = self.true.profile.entering_span(speed=self.speed, tension=self.tension)
+                out.update(
+                    KL=span.KL,
+                    KeL=span.KeL,
+                    shear_parameter=span.shear_parameter,
+                    T1_s=span.T1,
+                    W4=span.W4 if span.density is not None else 0.0,
+                )
             out.update(
                 servo_max_acceleration_m_s2=None,
                 servo_friction_N=0.0,
