@@ -78,6 +78,7 @@ RESTART_S = 0.2
 """How long a rig restart keeps the rig silent."""
 CONTROLLER_MESSAGES = ("ActuatorCommand", "ExciterCommand", "CtrlHeartbeat", "SimControl", "SimWeb")
 """Messages the rig receives; each one's rolling counter is checked."""
+_NEVER_CORRUPTED = frozenset({"SimStatus", "SimTruth"})
 PLANT_FAULTS = {
     FaultCode.SENSOR_STUCK: "sensor_stuck",
     FaultCode.SLIDER_STALL: "slider_stall",
@@ -381,8 +382,9 @@ class RigNode:
         )
         # corrupt the rig's data, never the lockstep acknowledgement (the sim's own
         # control channel: a lost ack would only stall the clock, not test the controller)
+        # nor SimTruth (the sim's instrument for the reports, not data a rig sends)
         if (
-            name != "SimStatus"
+            name not in _NEVER_CORRUPTED
             and self._active(FaultCode.CORRUPT_FRAMES)
             and self._rng.random() < 0.3
         ):
