@@ -19,6 +19,7 @@ NAMES = CODEC.names
 SPEC = {
     "SimControl": (0x03FC0680, "CTRL", None),
     "SimStatus": (0x03FC0688, "RIG", 10),
+    "SimTruth": (0x03FC0689, "RIG", 1),
     "SimWeb": (0x03FC0690, "CTRL", None),
     "ActuatorCommand": (0x03FC06A0, "CTRL", 1),
     "ExciterCommand": (0x03FC06A8, "CTRL", 100),
