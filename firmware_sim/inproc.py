@@ -58,7 +58,7 @@ from firmware_sim.plant import Plant
 from guidectl.errors import ConfigError, LinkError, LinkTimeoutError
 from guidectl.link.base import Received, RigLink
 from guidectl.loop.clock import LockstepClock
-from guidectl.protocol.codec import Codec, get_codec
+from guidectl.protocol.codec import COUNTER_SIGNAL, Codec, get_codec
 from guidectl.protocol.messages import NodeState
 from guidectl.rig.profile import RigProfile
 
@@ -135,20 +135,28 @@ class InprocLink(RigLink):
         )
 
     # -- controller -> rig ---------------------------------------------------------------
-    def send(self, name: str, signals: Mapping[str, Any] | Any) -> bool:
-        """Encode (strictly) and deliver one message to the node now; always ``True``.
+    def _queue(self, name: str, signals: Mapping[str, Any] | Any) -> int | None:
+        """Stamp the rolling counter (the link owns it, as on every link), encode
+        (strictly) and deliver one message to the node now; the counter used.
 
-        Raises :class:`~guidectl.errors.ProtocolError` for a bad value and
+        :meth:`send` and :meth:`send_numbered` come here. Raises
+        :class:`~guidectl.errors.ProtocolError` for a bad value and
         :class:`~guidectl.errors.LinkError` once the link is shut down.
         """
         if hasattr(signals, "to_signals"):
             signals = signals.to_signals()
-        arbitration_id, data = self.codec.encode(name, signals)
+        gen = self._tx_counters.get(name)
+        counter = -1 if gen is None else gen.peek()
+        arbitration_id, data = self.codec.encode(
+            name, signals if gen is None else {**signals, COUNTER_SIGNAL: counter}
+        )
         if self._closed or self._link_error is not None:
             with self._cond:
                 self._raise_if_unusable()
+        if gen is not None:
+            next(gen)
         self._send_internal(arbitration_id, data)
-        return True
+        return counter
 
     def _send_internal(self, arbitration_id: int, data: bytes) -> None:
         node = self._node
@@ -269,19 +277,12 @@ class InprocRig:
     def info(self) -> dict[str, Any]:
         """What a ``firmware-sim`` ready line says about the rig, for run headers."""
         p = self.plant.profile
-        span = p.entering_span()
         return {
             "link": "inproc",
             "clock": "lockstep",
             "rig": p.rig_name,
             "fidelity": self.plant.fidelity,
-            "truth": {
-                "KL": span.KL,
-                "T1_s": span.T1,
-                "L_over_L1": p.spans_entering / p.guide().L1,
-                "speed_m_s": p.machine_speed,
-                "tension_N": p.machine_tension,
-            },
+            "truth": self.plant.truth(),
         }
 
     def close(self) -> None:

@@ -68,7 +68,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="advance a virtual rig in lockstep (fast, deterministic): the one guidectl "
         "starts, or with --link a `firmware-sim --lockstep` started by you",
     )
-    p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
+    p.add_argument(
+        "--fidelity",
+        choices=["machine", "first", "second", "numeric"],
+        default="machine",
+        help="the virtual rig's plant: machine (default: the numeric web with web mass, a "
+        "real drive, lagging heads, a truth drawn from the profile's tolerances with --seed) "
+        "or the thesis' ideal models",
+    )
     p.add_argument(
         "--controller",
         choices=list(CONTROLLERS),

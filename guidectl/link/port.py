@@ -156,8 +156,7 @@ class LinkPort:
         self._taps: list[Any] = []
         self._swap_listeners: list[Callable[[RigLink], None]] = []
         self._hb_period = link.codec.info("CtrlHeartbeat").cycle_time_s or 0.1
-        self._hb_next = 0.0
-        self._t0 = time.monotonic()
+        self._hb_next = -1.0  # loop time of the next heartbeat (the first goes at once)
         self._closed = False
         self._attach(link)
 
@@ -294,21 +293,18 @@ class LinkPort:
         self.heartbeat(t)
 
     def heartbeat(self, t: float) -> None:
-        """Send the ``CtrlHeartbeat`` if it is due (every DBC cycle time, wall clock)."""
+        """Send the ``CtrlHeartbeat`` if it is due: every DBC cycle time of loop time
+        ``t`` (wall time in real time, the rig's time in lockstep, where the rig's
+        watchdog counts too)."""
         if self._closed or self.link.closed:
             return
-        now = time.monotonic()
-        if now < self._hb_next:
-            return
-        self._hb_next = now + self._hb_period
+        if self._hb_next - self._hb_period <= t < self._hb_next:
+            return  # (a clock that went back, e.g. a new run, sends at once)
+        self._hb_next = t + self._hb_period
         try:
-            self.link.send("CtrlHeartbeat", Heartbeat(NodeState.RUNNING, now - self._t0))
+            self.link.send("CtrlHeartbeat", Heartbeat(NodeState.RUNNING, max(0.0, t)))
         except GuidectlError as exc:
             log.debug("heartbeat not sent: %s", exc)
-
-    def heartbeat_due_in(self) -> float:
-        """Seconds until the next heartbeat is due (for tests and diagnostics)."""
-        return max(0.0, self._hb_next - time.monotonic())
 
     # -- reconnect --------------------------------------------------------------------
     def reconnect(self) -> bool:
