@@ -16,6 +16,7 @@ import can
 from firmware_sim.node import RigNode
 from firmware_sim.plant import DISTURBANCES, FIDELITIES, Plant
 from firmware_sim.transports import SerialFramedBus, SlcanAdapterBus, SocketcandServerBus
+from guidectl.cli.common import finite_float, int_range, port_number, seed_value
 from guidectl.errors import GuidectlError
 from guidectl.rig import DEFAULT_PROFILE, list_profiles, load_profile
 
@@ -81,14 +82,29 @@ def build_parser() -> argparse.ArgumentParser:
         "(the span's boundary-value problem solved numerically); default second",
     )
     parser.add_argument("--host", default="127.0.0.1", help="socketcand bind address")
-    parser.add_argument("--port", type=int, default=0, help="socketcand port (0: any free)")
+    parser.add_argument(
+        "--port", type=port_number, default=0, help="socketcand port (0: any free)"
+    )
+    parser.add_argument(
+        "--max-clients",
+        type=int_range(1, 256, why="each client costs the rig a writer thread"),
+        default=SocketcandServerBus.MAX_CLIENTS,
+        help=f"socketcand connection limit (default {SocketcandServerBus.MAX_CLIENTS})",
+    )
+    parser.add_argument(
+        "--idle-timeout",
+        type=finite_float(0.1, 3600, why="seconds a client may take to open the bus"),
+        default=SocketcandServerBus.HANDSHAKE_TIMEOUT,
+        help="seconds a socketcand client may stay connected without opening the bus "
+        f"(default {SocketcandServerBus.HANDSHAKE_TIMEOUT:g})",
+    )
     parser.add_argument("--channel", default="rig", help="bus / channel name")
     parser.add_argument(
         "--allow-remote",
         action="store_true",
         help="allow a non-loopback --host (off by default; the rig is for this machine)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="noise and fault seed")
+    parser.add_argument("--seed", type=seed_value, default=0, help="noise and fault seed")
     parser.add_argument("--no-disturbance", action="store_true", help="no disturbance program")
     parser.add_argument(
         "--disturbances",
@@ -96,7 +112,12 @@ def build_parser() -> argparse.ArgumentParser:
         + ",".join(DISTURBANCES),
     )
     parser.add_argument("--no-noise", action="store_true", help="no sensor noise")
-    parser.add_argument("--dt", type=float, default=5e-4, help="plant step, s (default 0.5 ms)")
+    parser.add_argument(
+        "--dt",
+        type=finite_float(1e-5, 5e-3, why="the plant step must resolve the 1 kHz loop"),
+        default=5e-4,
+        help="plant step, s (default 0.5 ms)",
+    )
     parser.add_argument(
         "--exit-with-stdin",
         action="store_true",
@@ -110,7 +131,12 @@ def open_server_bus(args: argparse.Namespace) -> tuple[can.BusABC, dict[str, Any
     """Open the rig side of the chosen link; return it and the ready-line fields."""
     if args.link == "socketcand":
         bus = SocketcandServerBus(
-            channel=args.channel, host=args.host, port=args.port, allow_remote=args.allow_remote
+            channel=args.channel,
+            host=args.host,
+            port=args.port,
+            allow_remote=args.allow_remote,
+            max_clients=args.max_clients,
+            handshake_timeout=args.idle_timeout,
         )
         return bus, {"host": bus.host, "port": bus.port, "channel": args.channel}
     if args.link == "slcan":
@@ -150,6 +176,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.debug:
             raise
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # port in use, no permission for a low port, no pty
+        if args.debug:
+            raise
+        print(f"error: cannot open the {args.link} link: {exc.strerror or exc}", file=sys.stderr)
         return 2
     node = RigNode(bus, plant, clock=args.clock, seed=args.seed)
     stop = threading.Event()

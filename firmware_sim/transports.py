@@ -30,6 +30,7 @@ import contextlib
 import errno
 import ipaddress
 import logging
+import math
 import os
 import queue
 import random
@@ -140,6 +141,16 @@ class _SocketcandClient:
     QUEUE_LIMIT = 8192
     """Queued items before a client counts as too slow (over 1 s of the rig's traffic)."""
 
+    STALL_TIMEOUT = 2.0
+    """Seconds one write may stay blocked (the client reads nothing) before the client
+    counts as too slow and is dropped."""
+
+    MAX_JOBS = 16
+    """BCM ``< add >`` jobs per client."""
+
+    MIN_JOB_INTERVAL = 1e-3
+    """Shortest BCM ``< add >`` period, s (bounds the work one client can ask for)."""
+
     def __init__(self, sock: socket.socket, addr: tuple[str, int]) -> None:
         self.sock = sock
         self.addr = addr
@@ -147,7 +158,14 @@ class _SocketcandClient:
         self.raw = False
         self.alive = True
         self.too_slow = False
+        self.drop_reason = ""
+        self.connected_at = time.monotonic()
         self.ready_at = 0.0  # frames wait until the handshake has settled
+        # BCM mode: periodic send jobs {id: [interval, next_due, msg]} and subscriptions
+        # {id: [interval, last_sent]} (both keyed by (can_id, extended))
+        self.jobs: dict[tuple[int, bool], list[Any]] = {}
+        self.subscriptions: dict[tuple[int, bool], list[float]] = {}
+        sock.settimeout(self.STALL_TIMEOUT)
         self._out: queue.Queue[tuple[str, bool]] = queue.Queue(maxsize=self.QUEUE_LIMIT)
         self._writer = threading.Thread(
             target=self._write_loop, name=f"socketcand-tx-{addr[1]}", daemon=True
@@ -163,6 +181,11 @@ class _SocketcandClient:
         except queue.Full:
             self.too_slow = True
             self.close()
+
+    @property
+    def bcm(self) -> bool:
+        """In BCM mode (the bus opened, not switched to raw mode)."""
+        return self.opened and not self.raw
 
     def close(self) -> None:
         """Drop the connection (the reader and the writer threads then end)."""
@@ -188,12 +211,24 @@ class _SocketcandClient:
                 text = "".join(batch)
             try:
                 self.sock.sendall(text.encode("ascii"))
+            except TimeoutError:
+                # the client read nothing for STALL_TIMEOUT: drop it, free its slot
+                self.too_slow = True
+                self.close()
             except OSError:
                 self.alive = False
 
 
 class SocketcandServerBus(_QueueBus):
-    """A socketcand server (raw mode) on a loopback TCP port, as a python-can bus.
+    """A socketcand server (BCM and raw mode) on a loopback TCP port, as a python-can bus.
+
+    Bounded so that no client can knock it over (see docs/protocol.md, "socketcand
+    server bounds"): at most ``max_clients`` connections (more are answered
+    ``< error too many clients >`` and closed); a client that has not opened the bus
+    within ``handshake_timeout`` is dropped (``idle``); one that reads nothing for
+    :attr:`_SocketcandClient.STALL_TIMEOUT` or lets its queue fill is dropped
+    (``too_slow``); a wrong bus name is answered ``< error could not open bus >`` and
+    closed (``bad_channel``).
 
     Parameters
     ----------
@@ -205,7 +240,17 @@ class SocketcandServerBus(_QueueBus):
         TCP port; 0 picks a free one (see :attr:`port`).
     allow_remote : bool
         Explicit opt-in to bind a non-loopback address.
+    max_clients : int
+        Connection limit.
+    handshake_timeout : float
+        Seconds a client may stay connected without ``< open >``-ing the bus.
     """
+
+    MAX_CLIENTS = 8
+    """Default connection limit."""
+
+    HANDSHAKE_TIMEOUT = 5.0
+    """Default seconds from connect to ``< open >``."""
 
     def __init__(
         self,
@@ -213,14 +258,24 @@ class SocketcandServerBus(_QueueBus):
         host: str = "127.0.0.1",
         port: int = 0,
         allow_remote: bool = False,
+        max_clients: int = MAX_CLIENTS,
+        handshake_timeout: float = HANDSHAKE_TIMEOUT,
         **kwargs: Any,
     ) -> None:
+        if not 1 <= int(max_clients) <= 1024:
+            raise ConfigError(f"max_clients must lie in 1..1024 (got {max_clients!r})")
+        if not 0 < float(handshake_timeout) <= 3600:
+            raise ConfigError(
+                f"handshake_timeout must lie in (0, 3600] s (got {handshake_timeout!r})"
+            )
+        self.max_clients = int(max_clients)
+        self.handshake_timeout = float(handshake_timeout)
         self.host = check_bind_address(host, allow_remote)
         family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
         self._server = socket.socket(family, socket.SOCK_STREAM)
         self._server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._server.bind((self.host, port))
-        self._server.listen(8)
+        self._server.listen(64)
         self.port: int = self._server.getsockname()[1]
         self._clients: list[_SocketcandClient] = []
         self._clients_lock = threading.Lock()
@@ -232,6 +287,11 @@ class SocketcandServerBus(_QueueBus):
             target=self._accept_loop, name="socketcand-accept", daemon=True
         )
         self._accept_thread.start()
+        self._bcm_wake = threading.Event()
+        self._bcm_thread = threading.Thread(
+            target=self._bcm_loop, name="socketcand-bcm", daemon=True
+        )
+        self._bcm_thread.start()
 
     @property
     def clients(self) -> int:
@@ -252,6 +312,22 @@ class SocketcandServerBus(_QueueBus):
             # a bounded kernel buffer (about a second of traffic) so that a client that
             # stops reading is noticed in seconds, not after megabytes
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SNDBUF)
+            with self._clients_lock:
+                full = len(self._clients) >= self.max_clients
+            if full:
+                # refuse cheaply, in this thread: no reader, no writer, no queue
+                self.dropped_clients["limit"] += 1
+                with contextlib.suppress(OSError):
+                    sock.setblocking(False)
+                    sock.send(b"< error too many clients >")
+                with contextlib.suppress(OSError):
+                    sock.close()
+                log.warning(
+                    "socketcand client %s refused: %d clients connected (the limit)",
+                    addr,
+                    self.max_clients,
+                )
+                continue
             client = _SocketcandClient(sock, addr)
             with self._clients_lock:
                 self._clients.append(client)
@@ -265,6 +341,12 @@ class SocketcandServerBus(_QueueBus):
         buf = ""
         try:
             while not self._closed.is_set() and client.alive:
+                if (
+                    not client.opened
+                    and time.monotonic() - client.connected_at > self.handshake_timeout
+                ):
+                    client.drop_reason = "idle"
+                    break
                 r, _, _ = select.select([client.sock], [], [], 0.1)
                 if not r:
                     continue
@@ -278,16 +360,22 @@ class SocketcandServerBus(_QueueBus):
                     buf = ""
                     continue
                 buf = self._consume(client, buf)
+                if client.drop_reason:
+                    break
         except OSError:
             pass
         finally:
             client.alive = False
+            client.jobs.clear()
             with contextlib.suppress(OSError):
                 client.sock.close()
             with self._clients_lock:
                 if client in self._clients:
                     self._clients.remove(client)
-            if client.too_slow:
+            if client.drop_reason:
+                self.dropped_clients[client.drop_reason] += 1
+                log.warning("socketcand client %s dropped (%s)", client.addr, client.drop_reason)
+            elif client.too_slow:
                 self.dropped_clients["too_slow"] += 1
                 log.warning(
                     "socketcand client %s disconnected: it stopped reading (%d frames queued)",
@@ -316,12 +404,18 @@ class SocketcandServerBus(_QueueBus):
             buf = buf[end + 1 :]
 
     def _command(self, client: _SocketcandClient, body: str) -> None:
-        """Carry out one ``< ... >`` command.
+        """Carry out one ``< ... >`` command (socketcand's doc/protocol.md).
 
-        Before raw mode, a bad command is answered ``< error ... >`` (the handshake fails,
-        as it should). In raw mode, bad input is counted and dropped without a reply, as
-        socketcand does: python-can's client reads any ``< error`` line as an error frame
-        and would fail on a text one.
+        After ``< hi >`` the client must ``< open BUS >``; a wrong bus name is answered
+        ``< error could not open bus >`` and the connection closed. After ``< open >`` the
+        client is in BCM mode: ``send``, ``add``, ``update``, ``delete``, ``subscribe``,
+        ``unsubscribe``; ``< rawmode >`` switches to raw mode (every frame, ``send``) and
+        ``< bcmmode >`` back. ``controlmode`` and ``isotpmode`` are not offered by this
+        rig and are answered ``< error ... >`` in any mode.
+
+        Outside raw mode a bad command is answered ``< error ... >``. In raw mode other
+        bad input is counted and dropped without a reply, as socketcand does: python-can's
+        client reads any ``< error`` line as an error frame and would fail on a text one.
         """
         parts = body.split()
         cmd = parts[0] if parts else ""
@@ -331,57 +425,170 @@ class SocketcandServerBus(_QueueBus):
             if not client.raw:
                 client.send_text(f"< error {reply} >")
 
-        if cmd == "open" and not client.raw:
+        if cmd in ("controlmode", "isotpmode"):
+            self._reject("unsupported_mode", body)
+            client.send_text(
+                f"< error {cmd} is not supported by this rig (use rawmode or bcmmode) >"
+            )
+        elif cmd == "open" and not client.opened:
             if len(parts) == 2 and parts[1] == self.channel_name:
                 client.opened = True
                 client.send_text("< ok >")
             else:
-                refuse("bad_channel", "could not open bus")
-        elif cmd == "rawmode" and not client.raw:
-            if not client.opened:
-                refuse("rawmode_before_open", "no bus open")
-                return
+                self._reject("bad_channel", body)
+                client.drop_reason = "bad_channel"
+                with contextlib.suppress(OSError):  # the reply, then the spec's close
+                    client.sock.sendall(b"< error could not open bus >")
+                client.close()
+        elif not client.opened:
+            refuse("before_open", "no bus open")
+        elif cmd == "rawmode":
+            if not client.raw:
+                client.send_text("< ok >")
+                client.ready_at = time.monotonic() + _HANDSHAKE_SETTLE
+                client.raw = True
+        elif cmd == "bcmmode":
+            client.raw = False
             client.send_text("< ok >")
-            client.ready_at = time.monotonic() + _HANDSHAKE_SETTLE
-            client.raw = True
         elif cmd == "echo":
             client.send_text("< echo >")
         elif cmd == "send":
-            if not client.raw:
-                refuse("send_before_rawmode", "not in rawmode")
-                return
             try:
-                msg = self._parse_send(parts)
+                msg = self._parse_frame(parts[1:])
             except ProtocolError as exc:
                 refuse(exc.reason, "bad frame")
                 return
             self._put(msg)
             self._broadcast(msg, exclude=client)
+        elif client.raw:
+            refuse("unknown_command", "unknown command")
+        elif cmd in ("add", "update", "delete", "subscribe", "unsubscribe"):
+            try:
+                self._bcm_command(client, cmd, parts[1:])
+            except ProtocolError as exc:
+                refuse(exc.reason, str(exc))
         elif not cmd:
             refuse("empty_command", "empty command")
         else:
             refuse("unknown_command", "unknown command")
 
     @staticmethod
-    def _parse_send(parts: list[str]) -> can.Message:
-        # < send ID LEN b0 b1 ... >
-        if len(parts) < 3:
-            raise ProtocolError("send needs an id and a length", "bad_syntax")
-        ident, length = parts[1], parts[2]
+    def _parse_interval(secs: str, usecs: str) -> float:
+        try:
+            s_, u = int(secs, 10), int(usecs, 10)
+        except ValueError:
+            raise ProtocolError("interval: secs and usecs must be decimal", "bad_syntax") from None
+        if s_ < 0 or u < 0 or s_ > 86400 or u > 999_999:
+            raise ProtocolError("interval out of range", "bad_syntax")
+        return s_ + u * 1e-6
+
+    @staticmethod
+    def _parse_key(ident: str) -> tuple[int, bool]:
         try:
             can_id = int(ident, 16)
-            dlc = int(length, 16)
-            data = bytes(int(b, 16) for b in parts[3:])
         except ValueError:
-            raise ProtocolError("non-hex field in send", "bad_hex") from None
-        if dlc != len(data) or dlc > 8 or any(b > 0xFF for b in data):
-            raise ProtocolError("length does not match data", "bad_length")
-        # socketcand's rule: an 8-digit identifier is extended, up to 3 digits standard
+            raise ProtocolError("non-hex identifier", "bad_hex") from None
         if len(ident) not in (1, 2, 3, 8):
             raise ProtocolError("identifier must have 1-3 or 8 hex digits", "bad_id")
         extended = len(ident) == 8
         if (not extended and can_id > 0x7FF) or can_id > 0x1FFFFFFF:
             raise ProtocolError("identifier out of range", "bad_id")
+        return can_id, extended
+
+    def _bcm_command(self, client: _SocketcandClient, cmd: str, args: list[str]) -> None:
+        if cmd == "add":  # < add secs usecs ID LEN data... >
+            if len(args) < 4:
+                raise ProtocolError("add needs secs usecs id len [data]", "bad_syntax")
+            interval = self._parse_interval(args[0], args[1])
+            if interval < client.MIN_JOB_INTERVAL:
+                raise ProtocolError(
+                    f"add: the period must be at least {client.MIN_JOB_INTERVAL * 1e3:g} ms",
+                    "bad_interval",
+                )
+            msg = self._parse_frame(args[2:])
+            key = (msg.arbitration_id, msg.is_extended_id)
+            with self._clients_lock:
+                if key not in client.jobs and len(client.jobs) >= client.MAX_JOBS:
+                    raise ProtocolError(
+                        f"add: at most {client.MAX_JOBS} jobs per client", "too_many_jobs"
+                    )
+                client.jobs[key] = [interval, time.monotonic(), msg]
+            self._bcm_wake.set()
+        elif cmd == "update":  # < update ID LEN data... >
+            msg = self._parse_frame(args)
+            key = (msg.arbitration_id, msg.is_extended_id)
+            with self._clients_lock:
+                job = client.jobs.get(key)
+                if job is None:
+                    raise ProtocolError("update: no such job", "no_job")
+                job[2] = msg
+        elif cmd == "delete":  # < delete ID >
+            if len(args) != 1:
+                raise ProtocolError("delete needs an id", "bad_syntax")
+            with self._clients_lock:
+                if client.jobs.pop(self._parse_key(args[0]), None) is None:
+                    raise ProtocolError("delete: no such job", "no_job")
+        elif cmd == "subscribe":  # < subscribe secs usecs ID >
+            if len(args) != 3:
+                raise ProtocolError("subscribe needs secs usecs id", "bad_syntax")
+            interval = self._parse_interval(args[0], args[1])
+            with self._clients_lock:
+                client.subscriptions[self._parse_key(args[2])] = [interval, -math.inf]
+        else:  # unsubscribe < unsubscribe ID >
+            if len(args) != 1:
+                raise ProtocolError("unsubscribe needs an id", "bad_syntax")
+            with self._clients_lock:
+                if client.subscriptions.pop(self._parse_key(args[0]), None) is None:
+                    raise ProtocolError("unsubscribe: not subscribed", "no_subscription")
+
+    def _bcm_loop(self) -> None:
+        """Send every client's due ``< add >`` jobs (one thread for all clients)."""
+        while not self._closed.is_set():
+            now = time.monotonic()
+            due: list[tuple[_SocketcandClient, can.Message]] = []
+            next_due = now + 0.1
+            with self._clients_lock:
+                for c in self._clients:
+                    if not c.alive:
+                        continue
+                    for job in c.jobs.values():
+                        if job[1] <= now:
+                            due.append((c, job[2]))
+                            job[1] = max(job[1] + job[0], now)  # no burst after a stall
+                        next_due = min(next_due, job[1])
+            for c, msg in due:
+                out = can.Message(
+                    timestamp=time.time(),
+                    arbitration_id=msg.arbitration_id,
+                    is_extended_id=msg.is_extended_id,
+                    data=msg.data,
+                )
+                self._put(out)
+                self._broadcast(out, exclude=c)
+            self._bcm_wake.wait(max(0.0, next_due - time.monotonic()))
+            self._bcm_wake.clear()
+
+    @classmethod
+    def _parse_send(cls, parts: list[str]) -> can.Message:
+        """``["send", ID, LEN, b0, ...]`` as a message (kept for callers of the old name)."""
+        return cls._parse_frame(parts[1:])
+
+    @classmethod
+    def _parse_frame(cls, parts: list[str]) -> can.Message:
+        # ID LEN b0 b1 ...  (of < send ... >, < add s us ... >, < update ... >)
+        if len(parts) < 2:
+            raise ProtocolError("send needs an id and a length", "bad_syntax")
+        ident, length = parts[0], parts[1]
+        try:
+            int(ident, 16)
+            dlc = int(length, 16)
+            data = bytes(int(b, 16) for b in parts[2:])
+        except ValueError:
+            raise ProtocolError("non-hex field in send", "bad_hex") from None
+        if dlc != len(data) or dlc > 8 or any(b > 0xFF for b in data):
+            raise ProtocolError("length does not match data", "bad_length")
+        # socketcand's rule: an 8-digit identifier is extended, up to 3 digits standard
+        can_id, extended = cls._parse_key(ident)
         return can.Message(
             timestamp=time.time(), arbitration_id=can_id, is_extended_id=extended, data=data
         )
@@ -394,8 +601,22 @@ class SocketcandServerBus(_QueueBus):
 
     def _broadcast(self, msg: can.Message, exclude: _SocketcandClient | None = None) -> None:
         text = self._frame_text(msg)
+        key = (msg.arbitration_id, msg.is_extended_id)
+        now = time.monotonic()
+        targets = []
         with self._clients_lock:
-            targets = [c for c in self._clients if c.raw and c.alive and c is not exclude]
+            for c in self._clients:
+                if not c.alive or c is exclude:
+                    continue
+                if c.raw:
+                    targets.append(c)
+                elif (
+                    c.opened
+                    and (sub := c.subscriptions.get(key)) is not None
+                    and now - sub[1] >= sub[0]  # BCM throttle: one frame per interval
+                ):
+                    sub[1] = now
+                    targets.append(c)
         for c in targets:
             c.send_text(text, frame=True)
 
@@ -416,6 +637,7 @@ class SocketcandServerBus(_QueueBus):
         if self._closed.is_set():
             return
         self._closed.set()
+        self._bcm_wake.set()
         self.disconnect_clients()
         with contextlib.suppress(OSError):
             self._server.close()

@@ -135,10 +135,15 @@ def test_malformed_socketcand_input_is_counted_and_refused() -> None:
             assert s.recv(64) == b"< hi >"
             s.sendall(b"< open nosuchbus >")
             assert b"error" in s.recv(64)
+            assert s.recv(64) == b""  # socketcand closes after a wrong bus name
+        with socket.create_connection((host, port), timeout=2) as s:
+            assert s.recv(64) == b"< hi >"
+            s.sendall(b"< send 100 1 01 >")  # before open
+            assert b"error" in s.recv(64)
             s.sendall(b"< open rig >")
             assert s.recv(64) == b"< ok >"
-            s.sendall(b"< send 100 2 01 >")  # before rawmode
-            s.recv(64)
+            s.sendall(b"< send 100 2 01 >")  # BCM mode: a bad frame is answered
+            assert b"error" in s.recv(64)
             s.sendall(b"< rawmode >")
             time.sleep(0.1)
             for bad in (
@@ -160,7 +165,7 @@ def test_malformed_socketcand_input_is_counted_and_refused() -> None:
     transport = stats["transport_rejected"]
     for reason in (
         "bad_channel",
-        "send_before_rawmode",
+        "before_open",
         "bad_hex",
         "bad_length",
         "unknown_command",

@@ -1,0 +1,106 @@
+"""Atomic result files: every file on disk is either complete or absent.
+
+A writer fills a temporary file next to the target (same directory, so the same
+file system), flushes and ``fsync``\\ s it, then ``os.replace``\\ s it over the target
+and ``fsync``\\ s the directory. If anything fails on the way (a full disk, a
+permission error, an exception in the caller's code) the temporary file is removed
+and the old target, if there was one, is left untouched.
+
+The writers take an ``opener`` parameter (default :func:`open`) so that tests can
+hand in a file system that fails (e.g. ``ENOSPC``) without patching this module.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+__all__ = ["Opener", "atomic_open", "atomic_write_bytes", "atomic_write_text", "fsync_dir"]
+
+Opener = Callable[..., IO[Any]]
+"""Something that opens a file like :func:`open` (``opener(path, mode, **kw)``)."""
+
+
+def fsync_dir(directory: str | Path) -> None:
+    """``fsync`` a directory so a rename in it survives a power cut (best effort)."""
+    with contextlib.suppress(OSError):
+        fd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+@contextlib.contextmanager
+def atomic_open(
+    path: str | Path,
+    mode: str = "w",
+    *,
+    encoding: str | None = "utf-8",
+    newline: str | None = None,
+    fsync: bool = True,
+    opener: Opener = open,
+) -> Iterator[IO[Any]]:
+    """Open a temporary file that replaces ``path`` when the block ends without error.
+
+    Parameters
+    ----------
+    path : str or Path
+        The target file.
+    mode : {"w", "wb"}
+        Text or binary.
+    encoding, newline : str, optional
+        As for :func:`open` (text mode only).
+    fsync : bool
+        Flush the data (and the directory entry) to the disk before the rename.
+    opener : callable
+        Opens the temporary file (``opener(path, mode, ...)``); default :func:`open`.
+
+    Raises
+    ------
+    OSError
+        From the file system (e.g. ``ENOSPC``); the target is then unchanged and no
+        temporary file is left behind.
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_open: mode must be 'w' or 'wb' (got {mode!r})")
+    target = Path(path)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        kw: dict[str, Any] = {} if mode == "wb" else {"encoding": encoding, "newline": newline}
+        with opener(tmp, mode, **kw) as fh:
+            yield fh
+            fh.flush()
+            if fsync:
+                os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    if fsync:
+        fsync_dir(target.parent)
+
+
+def atomic_write_text(
+    path: str | Path, text: str, *, fsync: bool = True, opener: Opener = open
+) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; return the path."""
+    with atomic_open(path, "w", fsync=fsync, opener=opener) as fh:
+        fh.write(text)
+    return Path(path)
+
+
+def atomic_write_bytes(
+    path: str | Path, data: bytes, *, fsync: bool = True, opener: Opener = open
+) -> Path:
+    """Write ``data`` to ``path`` atomically; return the path."""
+    with atomic_open(path, "wb", fsync=fsync, opener=opener) as fh:
+        fh.write(data)
+    return Path(path)
