@@ -11,9 +11,41 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-__all__ = ["BodeCurve", "BodePoints", "bode_figure"]
+from guidectl.atomicio import Opener, atomic_open  # noqa: E402
+
+
+def save_figure(fig: Figure, path: str | Path, *, dpi: int = 110, opener: Opener = open) -> Path:
+    """Save ``fig`` as a PNG atomically and close it: the file is complete or absent.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure (closed afterwards, also on failure).
+    path : str or Path
+        The PNG to write (its folder is created).
+    dpi : int
+        Resolution.
+    opener : callable
+        Opens the temporary file (see :func:`guidectl.atomicio.atomic_open`).
+
+    Raises
+    ------
+    OSError
+        If the file cannot be written (a full disk: no 0-byte or partial PNG is left).
+    """
+    target = Path(path)
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_open(target, "wb", opener=opener) as fh:
+            fig.savefig(fh, dpi=dpi, format="png")
+    finally:
+        plt.close(fig)
+    return target
+
+__all__ = ["BodeCurve", "BodePoints", "bode_figure", "save_figure"]
 
 
 @dataclass
@@ -44,6 +76,7 @@ def bode_figure(
     title: str = "",
     xlabel: str = r"$\omega T_1$",
     points: Sequence[BodePoints] = (),
+    opener: Opener = open,
 ) -> Path:
     """Draw amplitude ratio (dB) and phase (deg) against ``x`` on log axes and save a PNG.
 
@@ -57,6 +90,8 @@ def bode_figure(
         Labels.
     points : sequence of BodePoints
         Markers (measurements).
+    opener : callable
+        Opens the temporary PNG (see :func:`save_figure`); for tests of a failing disk.
 
     Returns
     -------
@@ -84,8 +119,4 @@ def bode_figure(
     if title:
         ax_m.set_title(title)
     fig.tight_layout()
-    path = Path(out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out, dpi=110, opener=opener)

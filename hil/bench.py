@@ -41,6 +41,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import tomllib
 from collections.abc import Callable, Generator, Iterable, Mapping
 from dataclasses import dataclass, field
@@ -54,10 +55,12 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from guidectl.atomicio import Opener, atomic_write_text  # noqa: E402
 from guidectl.design import design_for_profile  # noqa: E402
 from guidectl.errors import ConfigError, GuidectlError  # noqa: E402
 from guidectl.link import open_link  # noqa: E402
 from guidectl.loop.engine import GuideLoop, GuideSource, LoopConfig, Mode  # noqa: E402
+from guidectl.plots import save_figure  # noqa: E402
 from guidectl.protocol.messages import FAULT_CHANNELS, FaultCode, SimControl, SimWeb  # noqa: E402
 from guidectl.rig import load_profile  # noqa: E402
 from guidectl.rig.virtual import VirtualRig  # noqa: E402
@@ -96,6 +99,117 @@ CHECKS = (
     "rejected_frames",
     "within_limits",
 )
+LOOP_EVENTS = (
+    "actuator_fault",
+    "actuator_limit",
+    "actuator_off_limit",
+    "actuator_retry",
+    "link_lost",
+    "link_reconnected",
+    "link_recovered",
+    "mode",
+    "sensor_saturated",
+    "sensor_stuck",
+    "sensor_unsaturated",
+    "sensor_unstuck",
+    "web_lost",
+    "web_recovered",
+)
+"""Every event the guide loop can emit (a test keeps this list equal to the loop's)."""
+
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+"""A scenario name: it becomes a file name in the output directory (``NAME.png``)."""
+
+_TOP_KEYS = ("name", "description", "duration", "rig", "loop", "events", "expect")
+_RIG_KEYS = ("profile", "noise", "disturbance", "fidelity")
+_FIDELITIES = ("first", "second", "numeric")
+_EVENT_KEYS: dict[str, tuple[str, ...]] = {
+    "fault": ("fault", "channel", "duration"),
+    "clear_faults": (),
+    "guide_point": ("value", "sine_amplitude", "sine_frequency"),
+    "upstream": ("value", "sine_amplitude", "sine_frequency"),
+    "speed": ("value",),
+    "speed_ramp": ("value", "ramp"),
+    "tension": ("value",),
+    "mode": ("value",),
+}
+_CHECK_KEYS: dict[str, tuple[str, ...]] = {
+    "event_within": ("event", "after", "within"),
+    "no_event": ("event", "after"),
+    "max_abs_error": ("limit", "from", "to"),
+    "settles": ("after", "within", "tolerance", "to"),
+    "no_lost_log_records": (),
+    "rejected_frames": ("min",),
+    "within_limits": (),
+}
+# physically sensible ranges of scenario values (SI), with the reason
+_RANGES: dict[str, tuple[float, float, str]] = {
+    "length": (-0.5, 0.5, "a lateral position beyond 0.5 m is off any web guide"),
+    "amplitude": (0.0, 0.5, "a lateral amplitude beyond 0.5 m is off any web guide"),
+    "speed": (0.0, 50.0, "web speeds beyond 50 m/s (9800 ft/min) are not a web line"),
+    "force": (0.0, 1e5, "a web tension beyond 100 kN (22 000 lbf) tears any web"),
+    "frequency": (0.0, 500.0, "500 Hz is the Nyquist frequency of the 1 kHz loop"),
+    "time": (0.0, 600.0, "a scenario lasts at most 600 s"),
+    "tolerance": (0.0, 0.5, "a tolerance beyond 0.5 m checks nothing"),
+}
+
+
+def _nearest(key: str, known: Iterable[str]) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(key, list(known), n=1)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+def _check_keys(table: Mapping[str, Any], known: Iterable[str], where: str) -> None:
+    known = tuple(known)
+    for key in table:
+        if key not in known:
+            raise ConfigError(
+                f"{where}: unknown key {key!r}{_nearest(key, known)} "
+                f"(known: {', '.join(known) or 'none'})"
+            )
+
+
+def _table(data: Mapping[str, Any], key: str, where: str) -> dict[str, Any]:
+    value = data.get(key, {})
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where}.{key} must be a table ([{key}])")
+    return value
+
+
+def _tables(data: Mapping[str, Any], key: str, where: str) -> list[dict[str, Any]]:
+    value = data.get(key, [])
+    if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
+        raise ConfigError(f"{where}.{key} must be an array of tables ([[{key}]])")
+    return value
+
+
+def _bool(table: Mapping[str, Any], key: str, where: str, default: bool) -> bool:
+    value = table.get(key, default)
+    if not isinstance(value, bool):
+        raise ConfigError(
+            f"{where}.{key} must be a TOML boolean, true or false without quotes "
+            f"(got {value!r})"
+        )
+    return value
+
+
+def _ranged(
+    table: Mapping[str, Any],
+    key: str,
+    dim: str,
+    where: str,
+    default: Any = None,
+    kind: str | None = None,
+) -> float:
+    v = float(_q(table, key, dim, where, default))
+    lo, hi, why = _RANGES[kind or dim]
+    if not lo <= v <= hi:
+        raise ConfigError(f"{where}.{key} = {table.get(key)!r} is outside [{lo:g}, {hi:g}]: {why}")
+    return v
+
+
 _LOOP_KEYS = {
     "source": ("text", lambda v: GuideSource(v)),
     "mode": ("text", lambda v: Mode(v)),
@@ -109,6 +223,16 @@ _LOOP_KEYS = {
     "link_timeout": ("time", float),
 }
 
+
+_LOOP_RANGES: dict[str, tuple[float, float, str]] = {
+    "guide_point": (-0.1, 0.1, "a guide point beyond 100 mm of centre is off the guide"),
+    "deadband": (0.0, 0.01, "a deadband beyond 10 mm stops guiding"),
+    "jog_speed": (1e-6, 1.0, "the positioner moves at most 1 m/s"),
+    "sensor_timeout": (1e-3, 10.0, "1 ms to 10 s"),
+    "actuator_retry": (1e-3, 60.0, "1 ms to 60 s"),
+    "actuator_fault_time": (1e-3, 60.0, "1 ms to 60 s"),
+    "link_timeout": (1e-3, 60.0, "1 ms to 60 s"),
+}
 
 # -- the scenario file -------------------------------------------------------------------------
 
@@ -151,23 +275,47 @@ def load_scenario(path: str | Path) -> Scenario:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read ({exc.strerror})") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{p}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}); "
+            "save the scenario as UTF-8"
+        ) from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
     where = p.name
-    for key in data:
-        if key not in ("name", "description", "duration", "rig", "loop", "events", "expect"):
-            raise ConfigError(f"{where}: unknown key {key!r}")
+    _check_keys(data, _TOP_KEYS, where)
     name = data.get("name")
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{where}: 'name' must be a non-empty string")
+    if not _NAME_RE.fullmatch(name):
+        raise ConfigError(
+            f"{where}: name {name!r} must be 1-64 letters, digits, '.', '_' or '-' (starting "
+            "with a letter or digit): it names the trace file in the output directory"
+        )
+    description = data.get("description", "")
+    if not isinstance(description, str):
+        raise ConfigError(f"{where}.description must be a string")
     duration = _q(data, "duration", "time", where)
     if not 0 < duration <= 600:
         raise ConfigError(f"{where}.duration must lie in (0, 600] s")
-    rig = data.get("rig", {})
+    rig = _table(data, "rig", where)
+    _check_keys(rig, _RIG_KEYS, f"{where}.rig")
+    profile = rig.get("profile", "shelton1968")
+    if not isinstance(profile, str) or not profile:
+        raise ConfigError(f"{where}.rig.profile must be a profile name or a TOML path")
+    fidelity = rig.get("fidelity", "second")
+    if fidelity not in _FIDELITIES:
+        raise ConfigError(
+            f"{where}.rig.fidelity must be one of {', '.join(_FIDELITIES)} (got {fidelity!r})"
+        )
+    noise = _bool(rig, "noise", f"{where}.rig", True)
     loop: dict[str, Any] = {}
-    for key, raw in data.get("loop", {}).items():
+    for key, raw in _table(data, "loop", where).items():
         if key not in _LOOP_KEYS:
-            raise ConfigError(f"{where}.loop: unknown key {key!r}; known: {', '.join(_LOOP_KEYS)}")
+            raise ConfigError(
+                f"{where}.loop: unknown key {key!r}{_nearest(key, _LOOP_KEYS)}; "
+                f"known: {', '.join(_LOOP_KEYS)}"
+            )
         dim, conv = _LOOP_KEYS[key]
         try:
             loop[key] = (
@@ -177,13 +325,21 @@ def load_scenario(path: str | Path) -> Scenario:
             )
         except ValueError as exc:
             raise ConfigError(f"{where}.loop.{key}: {exc}") from None
+        lo, hi, why = _LOOP_RANGES.get(key, (None, None, ""))
+        if lo is not None and not lo <= loop[key] <= hi:
+            raise ConfigError(f"{where}.loop.{key} = {raw!r} is outside [{lo:g}, {hi:g}] SI: {why}")
+    if loop.get("stale_action", "hold") not in ("hold", "centre"):
+        raise ConfigError(f"{where}.loop.stale_action must be hold or centre")
     events = []
-    for i, ev in enumerate(data.get("events", [])):
+    for i, ev in enumerate(_tables(data, "events", where)):
         w = f"{where}.events[{i}]"
         action = ev.get("action")
         if action not in ACTIONS:
             raise ConfigError(f"{w}.action must be one of {', '.join(ACTIONS)} (got {action!r})")
-        e: dict[str, Any] = {"action": action, "at": _q(ev, "at", "time", w)}
+        _check_keys(ev, ("at", "action", *_EVENT_KEYS[action]), f"{w} ({action})")
+        e: dict[str, Any] = {"action": action, "at": _ranged(ev, "at", "time", w)}
+        if e["at"] >= duration:
+            raise ConfigError(f"{w}.at = {ev['at']!r} is not before the end of the run")
         if action == "fault":
             try:
                 e["fault"] = FaultCode(ev.get("fault"))
@@ -199,18 +355,22 @@ def load_scenario(path: str | Path) -> Scenario:
                     f"{w}.channel must be 0 (all sensors) or 1-4 (EdgeSensor1-4), got {channel!r}"
                 )
             e["channel"] = channel
-            e["duration"] = _q(ev, "duration", "time", w, 0.0)
+            e["duration"] = _ranged(ev, "duration", "time", w, 0.0)
+            if round(e["duration"] * 1000) > 65535:
+                raise ConfigError(f"{w}.duration: at most 65.535 s (a 16-bit count of ms)")
         elif action in ("guide_point", "upstream"):
-            e["value"] = _q(ev, "value", "length", w)
-            e["sine_amplitude"] = _q(ev, "sine_amplitude", "length", w, 0.0)
-            e["sine_frequency"] = _q(ev, "sine_frequency", "frequency", w, 0.0)
+            e["value"] = _ranged(ev, "value", "length", w)
+            e["sine_amplitude"] = _ranged(ev, "sine_amplitude", "length", w, 0.0, "amplitude")
+            e["sine_frequency"] = _ranged(ev, "sine_frequency", "frequency", w, 0.0)
         elif action == "speed":
-            e["value"] = _q(ev, "value", "speed", w)
+            e["value"] = _ranged(ev, "value", "speed", w)
         elif action == "speed_ramp":
-            e["value"] = _q(ev, "value", "speed", w)
-            e["ramp"] = _q(ev, "ramp", "time", w)
+            e["value"] = _ranged(ev, "value", "speed", w)
+            e["ramp"] = _ranged(ev, "ramp", "time", w)
+            if e["ramp"] <= 0:
+                raise ConfigError(f"{w}.ramp must be > 0 s")
         elif action == "tension":
-            e["value"] = _q(ev, "value", "force", w)
+            e["value"] = _ranged(ev, "value", "force", w)
         elif action == "mode":
             try:
                 e["value"] = Mode(ev.get("value"))
@@ -218,41 +378,64 @@ def load_scenario(path: str | Path) -> Scenario:
                 raise ConfigError(f"{w}.value: unknown mode {ev.get('value')!r}") from None
         events.append(e)
     expect = []
-    for i, ex in enumerate(data.get("expect", [])):
+    for i, ex in enumerate(_tables(data, "expect", where)):
         w = f"{where}.expect[{i}]"
         check = ex.get("check")
         if check not in CHECKS:
             raise ConfigError(f"{w}.check must be one of {', '.join(CHECKS)} (got {check!r})")
+        _check_keys(ex, ("check", *_CHECK_KEYS[check]), f"{w} ({check})")
         c: dict[str, Any] = {"check": check}
         if check in ("event_within", "no_event"):
-            if not isinstance(ex.get("event"), str):
-                raise ConfigError(f"{w}: 'event' must name a loop event")
-            c["event"] = ex["event"]
-            c["after"] = _q(ex, "after", "time", w, 0.0)
+            event = ex.get("event")
+            if not isinstance(event, str) or event not in LOOP_EVENTS:
+                raise ConfigError(
+                    f"{w}.event must name a loop event{_nearest(str(event), LOOP_EVENTS)} "
+                    f"(got {event!r}; known: {', '.join(LOOP_EVENTS)})"
+                )
+            c["event"] = event
+            c["after"] = _ranged(ex, "after", "time", w, 0.0)
+            if c["after"] >= duration:
+                raise ConfigError(
+                    f"{w}.after = {ex.get('after')!r} is not before the end of the run "
+                    f"({duration:g} s): the check could never fail"
+                )
             if check == "event_within":
-                c["within"] = _q(ex, "within", "time", w)
+                c["within"] = _ranged(ex, "within", "time", w)
+                if c["after"] + c["within"] > duration:
+                    raise ConfigError(
+                        f"{w}: the window after + within ends after the run ({duration:g} s)"
+                    )
         elif check == "max_abs_error":
-            c["limit"] = _q(ex, "limit", "length", w)
-            c["from"] = _q(ex, "from", "time", w, 0.0)
-            c["to"] = _q(ex, "to", "time", w, duration)
+            c["limit"] = _ranged(ex, "limit", "length", w, kind="tolerance")
+            c["from"] = _ranged(ex, "from", "time", w, 0.0)
+            c["to"] = _ranged(ex, "to", "time", w, duration)
+            if not c["from"] < c["to"] <= duration:
+                raise ConfigError(f"{w}: need from < to <= the duration ({duration:g} s)")
         elif check == "settles":
-            c["after"] = _q(ex, "after", "time", w)
-            c["within"] = _q(ex, "within", "time", w)
-            c["tolerance"] = _q(ex, "tolerance", "length", w)
-            c["to"] = _q(ex, "to", "time", w, duration)
+            c["after"] = _ranged(ex, "after", "time", w)
+            c["within"] = _ranged(ex, "within", "time", w)
+            c["tolerance"] = _ranged(ex, "tolerance", "length", w, kind="tolerance")
+            c["to"] = _ranged(ex, "to", "time", w, duration)
+            if not c["after"] + c["within"] < c["to"] <= duration:
+                raise ConfigError(
+                    f"{w}: need after + within < to <= the duration ({duration:g} s)"
+                )
         elif check == "rejected_frames":
-            c["min"] = int(ex.get("min", 1))
+            m = ex.get("min", 1)
+            if isinstance(m, bool) or not isinstance(m, int) or not 1 <= m <= 1_000_000:
+                raise ConfigError(f"{w}.min must be an integer in 1..1000000 (got {m!r})")
+            c["min"] = m
         expect.append(c)
     if not expect:
         raise ConfigError(f"{where}: a scenario needs at least one [[expect]]")
     return Scenario(
         name=name,
-        description=str(data.get("description", "")),
+        description=description,
         duration=duration,
-        profile=str(rig.get("profile", "shelton1968")),
-        noise=bool(rig.get("noise", True)),
+        profile=profile,
+        noise=noise,
         disturbance=_disturbance(rig.get("disturbance", False), where),
-        fidelity=str(rig.get("fidelity", "second")),
+        fidelity=fidelity,
         loop=loop,
         events=sorted(events, key=lambda e: e["at"]),
         expect=expect,
@@ -468,7 +651,24 @@ def scenario_plan(
     return rec
 
 
-def _trace(res: ScenarioResult, sc: Scenario, path: Path) -> str:
+def output_path(out: Path, name: str, suffix: str) -> Path:
+    """``out/name+suffix``, refused unless it stays inside ``out``.
+
+    Raises
+    ------
+    ConfigError
+        If ``name`` is not a plain file name or the path would leave ``out``.
+    """
+    if not _NAME_RE.fullmatch(name):
+        raise ConfigError(f"output name {name!r} is not a plain file name")
+    base = out.resolve()
+    path = (base / f"{name}{suffix}").resolve()
+    if path.parent != base:
+        raise ConfigError(f"output {name + suffix!r} would be written outside {out}")
+    return path
+
+
+def _trace(res: ScenarioResult, sc: Scenario, path: Path, opener: Opener = open) -> str:
     rec = res.record
     assert rec is not None
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5))
@@ -496,8 +696,7 @@ def _trace(res: ScenarioResult, sc: Scenario, path: Path) -> str:
     verdict = "PASS" if res.passed else "FAIL"
     ax1.set_title(f"{sc.name}: {verdict}")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100, opener=opener)
     return str(path)
 
 
@@ -508,8 +707,13 @@ def run_scenario(
     link: str = "socketcand",
     realtime: bool = False,
     profile_override: str | None = None,
+    opener: Opener = open,
 ) -> ScenarioResult:
-    """Run one scenario on a fresh virtual rig; write its trace; return the verdict."""
+    """Run one scenario on a fresh virtual rig; write its trace; return the verdict.
+
+    ``opener`` opens the trace's temporary file (see :func:`guidectl.plots.save_figure`).
+    """
+    trace_path = output_path(out, sc.name, ".png")
     profile = load_profile(profile_override or sc.profile)
     extra = ["--seed", "1"]
     if not sc.noise:
@@ -520,7 +724,7 @@ def run_scenario(
         extra += ["--disturbances", ",".join(sc.disturbance)]
     design = design_for_profile(profile)
     controller = design.controller()
-    cfg = LoopConfig(sensor_timeout=profile.sensors_timeout, **sc.loop)
+    cfg = LoopConfig(**{"sensor_timeout": profile.sensors_timeout, **sc.loop})
     holder: dict[str, Any] = {"speed": profile.machine_speed, "tension": profile.machine_tension}
     try:
         with VirtualRig(
@@ -560,7 +764,7 @@ def run_scenario(
     res = ScenarioResult(
         sc.name, all(c.passed for c in checks), checks, rec, link_rejected=rejected
     )
-    res.trace = _trace(res, sc, out / f"{sc.name}.png")
+    res.trace = _trace(res, sc, trace_path, opener)
     return res
 
 
@@ -572,8 +776,14 @@ def run_bench(
     realtime: bool = False,
     profile: str | None = None,
     on_result: Callable[[ScenarioResult], None] | None = None,
+    opener: Opener = open,
 ) -> list[ScenarioResult]:
-    """Run scenario files (or directories of them); write ``report.json`` as it goes."""
+    """Run scenario files (or directories of them); write ``report.json`` as it goes.
+
+    Every file is written atomically (complete or absent); ``opener`` opens the
+    temporary files (default :func:`open`; tests pass one that fails like a full disk).
+    Two scenarios with the same name are refused (their traces would collide).
+    """
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
@@ -581,12 +791,24 @@ def run_bench(
         p = Path(s)
         paths.extend(sorted(p.glob("*.toml")) if p.is_dir() else [p])
     parsed = [load_scenario(p) for p in paths]  # all errors before anything runs
+    seen: dict[str, str] = {}
+    for sc in parsed:
+        if sc.name in seen:
+            raise ConfigError(
+                f"{sc.source}: scenario name {sc.name!r} is also used by {seen[sc.name]}"
+            )
+        seen[sc.name] = sc.source
+        output_path(out_dir, sc.name, ".png")
     results: list[ScenarioResult] = []
     for sc in parsed:
-        res = run_scenario(sc, out_dir, link=link, realtime=realtime, profile_override=profile)
+        res = run_scenario(
+            sc, out_dir, link=link, realtime=realtime, profile_override=profile, opener=opener
+        )
         results.append(res)
         report = {"scenarios": [r.to_dict() for r in results], "out": str(out_dir)}
-        (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=str))
+        atomic_write_text(
+            out_dir / "report.json", json.dumps(report, indent=2, default=str), opener=opener
+        )
         if on_result is not None:
             on_result(res)
     return results

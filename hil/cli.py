@@ -18,7 +18,14 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from guidectl.cli.common import add_common_options, emit_json, run_main
+from guidectl.cli.common import (
+    add_common_options,
+    emit_json,
+    int_range,
+    port_number,
+    run_main,
+    seed_value,
+)
 from guidectl.errors import ConfigError
 from guidectl.rig import list_profiles
 from hil.experiments import DEFAULT_PROFILES, sweep
@@ -80,7 +87,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--disturbance", action="store_true", help="keep the virtual rig's disturbance program"
     )
-    p.add_argument("--seed", type=int, default=0, help="the virtual rig's noise seed")
+    p.add_argument("--seed", type=seed_value, default=0, help="the virtual rig's noise seed")
     p.add_argument(
         "--virtual-link", choices=["socketcand", "slcan", "serial"], default="socketcand"
     )
@@ -117,9 +124,13 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--link", choices=["can", "serial"], help="python-can or serial link")
     r.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
     r.add_argument("--channel", help="python-can channel")
-    r.add_argument("--bitrate", type=int, help="CAN bitrate")
+    r.add_argument(
+        "--bitrate",
+        type=int_range(5_000, 1_000_000, why="classic CAN runs at 5 kbit/s to 1 Mbit/s"),
+        help="CAN bitrate",
+    )
     r.add_argument("--host", help="socketcand host")
-    r.add_argument("--port", type=int, help="socketcand port")
+    r.add_argument("--port", type=port_number, help="socketcand port")
     r.add_argument("--url", help="pyserial URL for --link serial")
     p.add_argument("--no-plot", action="store_true", help="do not draw bode.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

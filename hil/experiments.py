@@ -18,6 +18,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from guidectl.atomicio import Opener
 from guidectl.design import design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
@@ -51,6 +52,13 @@ RX_BUFFER = 16384
 """Receive buffer of the sweep's link, messages (an 80 ms lockstep step is ~500)."""
 
 
+MAX_POINTS = 100
+"""Most frequencies in one sweep."""
+
+MIN_FREQUENCY = 0.01
+"""Lowest omega T1 and lowest frequency in Hz (one cycle at 0.01 Hz already lasts 100 s)."""
+
+
 def _frequencies(points: Sequence[float] | None, freqs: Sequence[float] | None) -> list[Frequency]:
     if points is not None and freqs is not None:
         raise ConfigError("give --points (omega T1) or --freqs (Hz), not both")
@@ -60,6 +68,19 @@ def _frequencies(points: Sequence[float] | None, freqs: Sequence[float] | None) 
         out = [Frequency(wT1=float(w)) for w in (THESIS_POINTS if points is None else points)]
     if not out:
         raise ConfigError("the frequency list is empty")
+    if len(out) > MAX_POINTS:
+        raise ConfigError(
+            f"{len(out)} frequencies: at most {MAX_POINTS} per sweep (each point settles and "
+            "integrates for seconds; split a longer list into several sweeps)"
+        )
+    for f in out:
+        low = f.hz if f.hz is not None else f.wT1
+        if low is not None and math.isfinite(low) and 0 < low < MIN_FREQUENCY:
+            key = "--freqs" if f.hz is not None else "--points"
+            raise ConfigError(
+                f"{key}: {low:g} is below {MIN_FREQUENCY:g}: one excitation cycle would last "
+                "longer than the run time a point is allowed"
+            )
     # the oscillator's range, as the protocol carries it (ExciterCommand in rig.dbc)
     exciter = get_codec().info("ExciterCommand")
     for f in out:
@@ -199,6 +220,7 @@ def sweep(
     resume: bool = False,
     progress: ProgressCallback | None = None,
     plot: bool = True,
+    opener: Opener = open,
 ) -> SweepResult:
     """Run one experiment and return its result.
 
@@ -241,6 +263,9 @@ def sweep(
         Progress bar.
     plot : bool
         Draw ``bode.png``.
+    opener : callable
+        Opens the temporary files behind every atomic result write (default
+        :func:`open`; tests pass one that fails like a full disk).
 
     Returns
     -------
@@ -259,6 +284,8 @@ def sweep(
         )
     if clock not in ("lockstep", "realtime"):
         raise ConfigError(f"clock must be lockstep or realtime (got {clock!r})")
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ConfigError(f"seed must be an integer in 0 .. 2**32-1 (got {seed!r})")
     out = Path(out)
     stored = ResultWriter.load(out)
     if stored is not None and not resume and stored.get("points"):
@@ -292,7 +319,7 @@ def sweep(
         "fidelity": fidelity if link is None else None,
         "noise": noise if link is None else None,
     }
-    writer = ResultWriter(out, resume=resume)
+    writer = ResultWriter(out, resume=resume, opener=opener)
     with _connect(
         profile, rig_arg, link, rig_info, clock, fidelity, noise, disturbance, seed, virtual_link
     ) as (lk, run_clock, info):
@@ -336,7 +363,7 @@ def sweep(
         runner.run(plan)
     result = SweepResult(writer.header, writer.records, writer.status, out)
     if plot and result.points:
-        result.plot()
+        result.plot(opener=opener)
     worst_db = max((abs(p.get("err_db") or 0.0) for p in result.points), default=math.nan)
     log.info("%s: %d points, worst |error| %.3f dB", experiment, len(result), worst_db)
     return result

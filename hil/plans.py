@@ -49,7 +49,7 @@ from __future__ import annotations
 import math
 from collections.abc import Generator, Mapping, Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -179,9 +179,25 @@ class SweepSettings:
     speed_tolerance: float = 2e-3
     retries: int = 2
 
+    LIMITS: ClassVar[dict[str, tuple[float, str]]] = {
+        "cycles": (1000, "a point integrates at most 1000 excitation cycles"),
+        "min_time": (600.0, "a point's integration window is at most 600 s"),
+        "settle_cycles": (1000, "a point settles for at most 1000 periods"),
+        "settle_T1": (1000, "a point settles for at most 1000 T1"),
+        "speed_tolerance": (0.5, "a 50 % speed change is no longer the same point"),
+        "rate_fraction": (1.0, "the servo's rate limit is the ceiling"),
+        "thd_limit": (1.0, "a distortion limit above 100 % checks nothing"),
+        "retries": (20, "at most 20 re-measurements per point"),
+    }
+    """Upper bounds (value, reason): each keeps one point's run time bounded."""
+
     def __post_init__(self) -> None:
         if isinstance(self.cycles, bool) or int(self.cycles) != self.cycles or self.cycles < 1:
             raise ConfigError(f"cycles must be an integer >= 1 (got {self.cycles!r})")
+        for name, (hi, why) in self.LIMITS.items():
+            v = getattr(self, name)
+            if isinstance(v, int | float) and not isinstance(v, bool) and v > hi:
+                raise ConfigError(f"{name} = {v:g} is above {hi:g}: {why}")
         for name in ("min_time", "settle_cycles", "settle_T1", "speed_tolerance"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):

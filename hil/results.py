@@ -6,10 +6,14 @@ A result directory holds
   header (experiment, rig, web, measured speed and tension, KL, theory parameters,
   settings, frequency list), every finished point, the status (``running``,
   ``complete``, ``interrupted``, ``aborted: ...``) and one history entry per
-  (resumed) run. It is rewritten atomically (temporary file + rename) after every
-  point, so a killed sweep leaves a valid file with every finished point;
-* ``points.csv`` -- the same points, one row each, appended and flushed as they
-  finish (``# key: value`` header lines first);
+  (resumed) run (with the writer's process id, so that a ``running`` entry whose
+  process is gone reads back as ``stale``). It is rewritten atomically (temporary
+  file + fsync + rename) after every point, so a killed sweep or a full disk leaves
+  a complete file with every finished point;
+* ``points.csv`` -- the same points, one row each (``# key: value`` header lines
+  first), rewritten atomically from the JSON's points *after* the JSON: it is never
+  ahead of the JSON, and a resume rewrites it from the JSON, so the two agree and a
+  resumed sweep neither loses nor duplicates a point;
 * ``bode.png`` -- measured points over the theory curves (:meth:`SweepResult.plot`).
 
 :class:`ResultWriter` is the runner's subscriber that writes them;
@@ -26,6 +30,7 @@ import json
 import logging
 import math
 import os
+import socket
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +40,7 @@ import control
 import numpy as np
 from numpy.typing import NDArray
 
+from guidectl.atomicio import Opener, atomic_open, atomic_write_text
 from guidectl.errors import ConfigError, ExperimentError
 
 __all__ = ["POINT_COLUMNS", "ResultWriter", "SweepResult", "json_safe"]
@@ -131,10 +137,18 @@ class ResultWriter:
         new header's ``plan`` must equal the stored one.
     columns : sequence of str
         CSV columns.
+    opener : callable
+        Opens the temporary files (default :func:`open`); tests pass one that fails
+        like a full disk.
     """
 
     def __init__(
-        self, out: str | Path, *, resume: bool = False, columns: Sequence[str] = POINT_COLUMNS
+        self,
+        out: str | Path,
+        *,
+        resume: bool = False,
+        columns: Sequence[str] = POINT_COLUMNS,
+        opener: Opener = open,
     ) -> None:
         self.out = Path(out)
         self.resume = resume
@@ -143,7 +157,8 @@ class ResultWriter:
         self.records: list[dict[str, Any]] = []
         self.history: list[dict[str, Any]] = []
         self.status = "new"
-        self._csv: Any = None
+        self.opener: Opener = opener
+        self.write_failed: OSError | None = None
 
     @staticmethod
     def load(out: str | Path) -> dict[str, Any] | None:
@@ -161,8 +176,10 @@ class ResultWriter:
             doc = json.loads(path.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
             raise ExperimentError(f"{path}: cannot read the stored sweep ({exc})") from exc
-        if doc.get("format") != FORMAT:
+        if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise ExperimentError(f"{path}: not a {FORMAT} file")
+        if doc.get("status") == "running" and not _writer_alive(doc.get("history") or []):
+            doc["status"] = "stale"  # its writer was killed (or the disk filled at the end)
         return doc
 
     # -- subscriber -------------------------------------------------------------------------
@@ -171,7 +188,6 @@ class ResultWriter:
         self.out.mkdir(parents=True, exist_ok=True)
         header = json_safe(dict(header))
         stored = self.load(self.out)
-        csv_path = self.out / CSV_NAME
         if self.resume and stored is not None:
             if stored["header"].get("plan") != header.get("plan"):
                 raise ConfigError(
@@ -182,7 +198,9 @@ class ResultWriter:
             self.header = stored["header"]
             self.records = list(stored.get("points", []))
             self.history = list(stored.get("history", []))
-            fresh_csv = not csv_path.exists()
+            for h in self.history:
+                if h.get("status") == "running":  # its process died without closing it
+                    h["status"] = "stale"
         else:
             if stored is not None and stored.get("points"):
                 raise ConfigError(
@@ -191,41 +209,62 @@ class ResultWriter:
                 )
             self.header = header
             self.records, self.history = [], []
-            fresh_csv = True
-        self.history.append({"started": _now(), "status": "running", "link": header.get("link")})
+        self.history.append(
+            {
+                "started": _now(),
+                "status": "running",
+                "link": header.get("link"),
+                "pid": os.getpid(),
+                "host": socket.gethostname(),
+            }
+        )
         self.status = "running"
-        self._csv = csv_path.open("w" if fresh_csv else "a", encoding="utf-8", newline="")
-        if fresh_csv:
-            for key, value in self.header.items():
-                if key != "prediction_curve":
-                    self._csv.write(f"# {key}: {json.dumps(value)}\n")
-            csv.writer(self._csv).writerow(self.columns)
-            for rec in self.records:
-                self._write_row(rec)
-        self._csv.flush()
         self._write_json()
+        self._write_csv()  # from the JSON's points: never a row the JSON lacks
 
     def point(self, record: Mapping[str, Any]) -> None:
-        """Add one finished record: CSV row appended and flushed, JSON rewritten."""
+        """Add one finished record: JSON rewritten, then the CSV (both atomically).
+
+        Raises
+        ------
+        OSError
+            If the JSON cannot be written (e.g. the disk is full): the point is then
+            not kept, so memory matches the disk and ``--resume`` measures it again.
+        """
         rec = json_safe(dict(record))
         self.records.append(rec)
-        self._write_row(rec)
-        self._csv.flush()
-        os.fsync(self._csv.fileno())
-        self._write_json()
+        try:
+            self._write_json()
+        except OSError:
+            self.records.pop()
+            raise
+        self._write_csv()
 
     def stop(self, status: str) -> None:
-        """Close the run with ``status``."""
+        """Close the run with ``status``.
+
+        A failing disk is reported (logged once, :attr:`write_failed` set), not raised:
+        the files on disk stay the last complete ones, and their ``running`` status reads
+        back as ``stale`` once this process has ended.
+        """
         self.status = status
         if self.history:
             self.history[-1].update(status=status, stopped=_now())
-        self._write_json()
-        if self._csv is not None:
-            self._csv.close()
-            self._csv = None
+        try:
+            self._write_json()
+            self._write_csv()
+        except OSError as exc:
+            self.write_failed = exc
+            log.warning(
+                "%s: could not record the final status %r (%s); the files hold every point "
+                "saved before",
+                self.out,
+                status,
+                exc.strerror or exc,
+            )
 
     # -- files ------------------------------------------------------------------------------
-    def _write_row(self, rec: Mapping[str, Any]) -> None:
+    def _row(self, rec: Mapping[str, Any]) -> list[str]:
         row = []
         for c in self.columns:
             v = rec.get(c)
@@ -237,7 +276,17 @@ class ResultWriter:
                 row.append(f"{v:.10g}")
             else:
                 row.append(str(v))
-        csv.writer(self._csv).writerow(row)
+        return row
+
+    def _write_csv(self) -> None:
+        with atomic_open(self.out / CSV_NAME, "w", newline="", opener=self.opener) as fh:
+            for key, value in self.header.items():
+                if key != "prediction_curve":
+                    fh.write(f"# {key}: {json.dumps(value)}\n")
+            w = csv.writer(fh)
+            w.writerow(self.columns)
+            for rec in self.records:
+                w.writerow(self._row(rec))
 
     def _write_json(self) -> None:
         doc = {
@@ -247,10 +296,25 @@ class ResultWriter:
             "points": self.records,
             "history": self.history,
         }
-        path = self.out / JSON_NAME
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(doc, indent=1, allow_nan=False), encoding="utf-8")
-        os.replace(tmp, path)
+        text = json.dumps(doc, indent=1, allow_nan=False)
+        atomic_write_text(self.out / JSON_NAME, text, opener=self.opener)
+
+
+def _writer_alive(history: Sequence[Mapping[str, Any]]) -> bool:
+    """Whether the process of the last ``running`` history entry still runs (here)."""
+    if not history:
+        return False
+    last = history[-1]
+    pid, host = last.get("pid"), last.get("host")
+    if not isinstance(pid, int) or host != socket.gethostname():
+        return host is not None and host != socket.gethostname()  # another machine's: unknown
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _arr(points: Sequence[Mapping[str, Any]], key: str) -> NDArray[np.float64]:
@@ -277,7 +341,8 @@ class SweepResult:
     points : list of dict
         One record per measured point, in frequency-list order.
     status : str
-        ``complete``, ``interrupted``, ``aborted: ...``.
+        ``complete``, ``interrupted``, ``aborted: ...``; ``stale`` for a run whose
+        process ended without closing it (killed, or the disk filled).
     out : Path, optional
         The result directory.
     """
@@ -416,13 +481,16 @@ class SweepResult:
         )
 
     # -- figure -----------------------------------------------------------------------------
-    def plot(self, path: str | Path | None = None) -> Path:
+    def plot(self, path: str | Path | None = None, *, opener: Opener = open) -> Path:
         """Bode figure: measured points over the theory curves (thesis Figs. 4.7.4, 4.7.7/8).
 
         Parameters
         ----------
         path : str or Path, optional
             PNG to write (default ``bode.png`` in the result directory).
+        opener : callable
+            Opens the temporary PNG (the file is written atomically; see
+            :func:`guidectl.plots.save_figure`).
 
         Returns
         -------
@@ -461,7 +529,9 @@ class SweepResult:
                 resp = _complex(self.column(mk), self.column(pk))
                 pts.append(BodePoints(self.freq_hz, resp, f"{key} measured", marker=marker))
             title = f"{title}\n{where}"
-            return bode_figure(curves, path, title=title, xlabel="frequency (Hz)", points=pts)
+            return bode_figure(
+                curves, path, title=title, xlabel="frequency (Hz)", points=pts, opener=opener
+            )
         th = h.get("theory", {})
         params = WebParameters(
             KL=float(th["KL"]),
@@ -494,4 +564,6 @@ class SweepResult:
         if self.experiment == "steering-guide":
             kc = th.get("Kc_L_over_L1")
             desc += "" if kc is None else f", Kc L/L1 = {float(kc):.3g}"
-        return bode_figure(curves, path, title=f"{title}\n{desc}; {where}", points=pts)
+        return bode_figure(
+            curves, path, title=f"{title}\n{desc}; {where}", points=pts, opener=opener
+        )

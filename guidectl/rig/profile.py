@@ -211,6 +211,11 @@ def load_profile(profile: str | Path | None = None) -> RigProfile:
             text = path.read_text(encoding="utf-8")
         except OSError as exc:
             raise RigProfileError(f"rig profile {name!r}: cannot read ({exc.strerror})") from exc
+        except UnicodeDecodeError as exc:
+            raise RigProfileError(
+                f"{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
+                f"{exc.start}); save the profile as UTF-8"
+            ) from None
         source = str(path)
     else:
         res = resources.files("guidectl.rig") / "profiles" / f"{name}.toml"
