@@ -6,12 +6,19 @@ import argparse
 import math
 from typing import Any
 
-from guidectl.cli.common import emit_json
+from guidectl.cli.common import emit_json, finite_float
 from guidectl.errors import ConfigError
 from guidectl.rig.profile import DEFAULT_PROFILE, load_profile
 from guidectl.units import parse_quantity
 
-__all__ = ["add_parser", "parse_speed"]
+__all__ = ["MAX_DELAY_CYCLES", "MAX_LOOP_RATE", "MIN_LOOP_RATE", "add_parser", "parse_speed"]
+
+MIN_LOOP_RATE = 10.0
+"""Lowest loop rate, Hz (the web's time constants are tenths of a second)."""
+MAX_LOOP_RATE = 20_000.0
+"""Highest loop rate, Hz."""
+MAX_DELAY_CYCLES = 20
+"""Longest link delay, loop cycles."""
 
 
 def parse_speed(text: str) -> float:
@@ -24,10 +31,15 @@ def parse_speed(text: str) -> float:
     """
     t = str(text).strip()
     try:
-        return float(t)
+        v = float(t)
     except ValueError:
-        pass
-    return parse_quantity(t, "speed", "speed")
+        v = parse_quantity(t, "speed", "speed")
+    if not (math.isfinite(v) and 0 < v <= 50):
+        raise ConfigError(
+            f"speed: {text!r} must be a finite speed in (0, 50] m/s (50 m/s = 9840 ft/min, "
+            "beyond any web line)"
+        )
+    return v
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -49,7 +61,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="web speed in m/s or with a unit, e.g. '1500 ft/min' (default machine.speed)",
     )
     p.add_argument(
-        "--loop-rate", type=float, default=None, help="loop rate, Hz (default loop.rate)"
+        "--loop-rate",
+        type=finite_float(
+            MIN_LOOP_RATE,
+            MAX_LOOP_RATE,
+            why=f"the design's discrete loop model grows with the rate; {MAX_LOOP_RATE:g} Hz is "
+            "far beyond what a CAN or serial link carries",
+        ),
+        default=None,
+        help="loop rate, Hz (default loop.rate)",
     )
     p.add_argument(
         "--delay-cycles", type=int, default=1, help="link delay in loop cycles (default 1)"
@@ -79,8 +99,12 @@ def _design(args: argparse.Namespace) -> int:
 
     profile = load_profile(args.rig)
     speed = None if args.speed is None else parse_speed(args.speed)
-    if args.delay_cycles < 0:
-        raise ConfigError(f"delay_cycles: must be an integer >= 0 (got {args.delay_cycles!r})")
+    if not 0 <= args.delay_cycles <= MAX_DELAY_CYCLES:
+        raise ConfigError(
+            f"delay_cycles: must be an integer in 0..{MAX_DELAY_CYCLES} (got "
+            f"{args.delay_cycles!r}): each cycle of delay adds a state to the discrete loop "
+            "model, and beyond that no compensator holds the margins"
+        )
     design = design_for_profile(
         profile, speed, loop_rate=args.loop_rate, delay_cycles=args.delay_cycles
     )

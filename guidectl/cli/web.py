@@ -7,12 +7,18 @@ import math
 
 import numpy as np
 
-from guidectl.cli.common import emit_json
+from guidectl.cli.common import emit_json, finite_float, int_range
+from guidectl.errors import ConfigError
 from guidectl.plots import BodeCurve, bode_figure
 from guidectl.web import dynamics, static
 from guidectl.web.ends import end_functions
 
-__all__ = ["add_parser"]
+__all__ = ["MAX_POINTS", "add_parser"]
+
+MAX_POINTS = 100_000
+"""Most frequencies of ``web bode`` (each is a complex evaluation of two models)."""
+
+_WT1 = finite_float(1e-6, 1e6, why="omega T1 of a Bode plot lies within 1e-6 .. 1e6")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -29,9 +35,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     bode.add_argument("--KL", type=float, required=True, help="K L (K_e L with --shear)")
     bode.add_argument("--L-over-L1", type=float, required=True, help="L / L1 of the guide")
     bode.add_argument("--shear", type=float, default=0.0, help="nT/AG (default 0)")
-    bode.add_argument("--wT1-min", type=float, default=0.01)
-    bode.add_argument("--wT1-max", type=float, default=100.0)
-    bode.add_argument("--points", type=int, default=200, help="number of frequencies")
+    bode.add_argument("--wT1-min", type=_WT1, default=0.01)
+    bode.add_argument("--wT1-max", type=_WT1, default=100.0)
+    bode.add_argument(
+        "--points",
+        type=int_range(2, MAX_POINTS, why=f"a Bode plot needs 2 to {MAX_POINTS} frequencies"),
+        default=200,
+        help=f"number of frequencies (2..{MAX_POINTS})",
+    )
     bode.add_argument("--out", help="PNG file to write")
     bode.add_argument("--json", action="store_true", help="print the curves as one JSON line")
     bode.set_defaults(func=_bode)
@@ -50,6 +61,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _bode(args: argparse.Namespace) -> int:
+    if not args.wT1_min < args.wT1_max:
+        raise ConfigError(
+            f"--wT1-min ({args.wT1_min:g}) must be below --wT1-max ({args.wT1_max:g})"
+        )
     wT1 = np.logspace(math.log10(args.wT1_min), math.log10(args.wT1_max), args.points)
     g1 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, order=1)
     g2 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, shear=args.shear, order=2)
