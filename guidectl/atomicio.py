@@ -21,6 +21,15 @@ from typing import IO, Any
 
 __all__ = ["Opener", "atomic_open", "atomic_write_bytes", "atomic_write_text", "fsync_dir"]
 
+def _umask() -> int:
+    old = os.umask(0o022)
+    os.umask(old)
+    return old
+
+
+_MODE = 0o666 & ~_umask()
+"""Permissions of a new result file (as :func:`open` would give it; mkstemp gives 0600)."""
+
 Opener = Callable[..., IO[Any]]
 """Something that opens a file like :func:`open` (``opener(path, mode, **kw)``)."""
 
@@ -63,8 +72,9 @@ def atomic_open(
     Raises
     ------
     OSError
-        From the file system (e.g. ``ENOSPC``); the target is then unchanged and no
-        temporary file is left behind.
+        From the file system (e.g. ``ENOSPC``), with ``filename`` set to the target when
+        the file system did not name one; the target is then unchanged and no temporary
+        file is left behind.
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_open: mode must be 'w' or 'wb' (got {mode!r})")
@@ -73,6 +83,11 @@ def atomic_open(
     os.close(fd)
     tmp = Path(tmp_name)
     try:
+        try:
+            mode_bits = target.stat().st_mode & 0o777
+        except OSError:
+            mode_bits = _MODE
+        os.chmod(tmp, mode_bits)
         kw: dict[str, Any] = {} if mode == "wb" else {"encoding": encoding, "newline": newline}
         with opener(tmp, mode, **kw) as fh:
             yield fh
@@ -80,9 +95,11 @@ def atomic_open(
             if fsync:
                 os.fsync(fh.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(target)
         raise
     if fsync:
         fsync_dir(target.parent)

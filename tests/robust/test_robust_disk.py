@@ -12,6 +12,7 @@ import csv
 import errno
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -283,3 +284,88 @@ def test_killed_writer_reads_back_stale(tmp_path: Path) -> None:
     assert r.returncode == -9
     assert json.loads((tmp_path / JSON_NAME).read_text())["status"] == "running"
     assert SweepResult.load(tmp_path).status == "stale"
+
+
+# -- the commands on a full disk (real tmpfs, real virtual rig) ------------------------------
+
+SHORT = """\
+name = "short"
+duration = "1 s"
+[rig]
+noise = false
+[[expect]]
+check = "no_event"
+event = "web_lost"
+"""
+
+
+def _cmd(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", *args], capture_output=True, text=True, timeout=timeout, cwd=ROOT
+    )
+
+
+def _clean_error(r: subprocess.CompletedProcess[str]) -> str:
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: No space left on device"), last
+    return last
+
+
+@pytest.mark.integration
+def test_hil_sweep_on_a_full_disk_then_resume(tmp_path: Path) -> None:
+    with tmpfs("64k") as d:
+        out = d / "s"
+        r = _cmd("hil.cli", "sweep", "--experiment", "fixed-roller", "--points", "2,4",
+                 "--out", str(out), "--no-progress")  # fmt: skip
+        _clean_error(r)  # the 64 KiB hold the results, not the Bode PNG
+        assert not (out / "bode.png").exists() and _leftovers(out) == []
+        assert _json_indices(out) == _csv_indices(out) and len(_json_indices(out)) == 2
+        # a full disk part-way through the points: fill it after the first point
+        out2 = d / "s2"
+        shutil.rmtree(out)  # make room
+        _fill(d, leave=20480)
+        r = _cmd("hil.cli", "sweep", "--experiment", "fixed-roller", "--points", "1,2,4,8",
+                 "--out", str(out2), "--no-progress", "--no-plot")  # fmt: skip
+        if r.returncode == 0:
+            pytest.skip("the sweep fit in the space left; nothing failed")
+        _clean_error(r)
+        done = _consistent(out2) if out2.exists() else []
+        assert len(done) < 4 and _leftovers(out2) == [] if out2.exists() else True
+        (d / "filler").unlink()
+        r = _cmd("hil.cli", "sweep", "--experiment", "fixed-roller", "--points", "1,2,4,8",
+                 "--out", str(out2), "--no-progress", "--no-plot", "--resume")  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert _json_indices(out2) == _csv_indices(out2) == [0, 1, 2, 3]
+        assert json.loads((out2 / JSON_NAME).read_text())["status"] == "complete"
+
+
+@pytest.mark.integration
+def test_hil_bench_on_a_full_disk(tmp_path: Path) -> None:
+    sc = tmp_path / "short.toml"
+    sc.write_text(SHORT, encoding="utf-8")
+    with tmpfs("64k") as d:
+        _fill(d, leave=2048)
+        r = _cmd("hil.cli", "bench", str(sc), "--out", str(d / "bench"))
+        _clean_error(r)
+        assert not (d / "bench" / "short.png").exists()
+        assert _leftovers(d / "bench") == []
+        assert not (d / "bench" / "report.json").exists()
+
+
+def test_bench_fake_enospc_leaves_no_partial_files(tmp_path: Path) -> None:
+    """The same through the opener parameter (no rig needed: the trace fails first)."""
+    from hil.bench import CheckResult, Scenario, ScenarioResult, _trace
+
+    n = 100
+    t = np.arange(n) / 1000.0
+    z = np.zeros(n)
+    from hil.runner import LoopRecord
+
+    rec = LoopRecord(t, z, z, z, z, z, [""] * n, [{"t": 0.05, "name": "web_lost"}])
+    sc = Scenario("short", "", 0.1, "shelton1968", False, False, "second", {}, [], [])
+    res = ScenarioResult("short", True, [CheckResult("no_event", True, "none")], rec)
+    with pytest.raises(OSError):
+        _trace(res, sc, tmp_path / "short.png", FailingOpener(0, partial=100))
+    assert list(tmp_path.iterdir()) == []
