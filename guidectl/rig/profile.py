@@ -186,6 +186,19 @@ def list_profiles() -> list[str]:
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
 
 
+_UPPER: dict[str, tuple[float, str]] = {
+    "pressure": (1e12, "1000 GPa is stiffer than diamond"),
+    "length": (1e4, "10 km is beyond any web line"),
+    "speed": (50.0, "50 m/s (9840 ft/min) is beyond any web line"),
+    "force": (1e5, "a web tension beyond 100 kN (22 000 lbf) tears any web"),
+    "density": (3e4, "denser than any material"),
+    "angle": (3.141592653589793, "an angle beyond 180 deg"),
+    "frequency": (2e4, "above 20 kHz no link carries the loop"),
+    "time": (1e5, "more than a day"),
+}
+"""Upper bound (SI) of each dimension of a profile value, with the reason."""
+
+
 def load_profile(profile: str | Path | None = None) -> RigProfile:
     """Load a rig profile by shipped name or path.
 
@@ -270,6 +283,9 @@ def parse_profile(text: str, source: str = "<string>") -> RigProfile:
                 raise RigProfileError(f"{source}: {exc}") from None
             if v < 0 or (v == 0 and dotted not in _MAY_BE_ZERO) or not math.isfinite(v):
                 raise RigProfileError(f"{source}: {dotted} must be > 0 (got {raw!r})")
+            hi, why = _UPPER.get(dim, (math.inf, ""))
+            if v > hi:
+                raise RigProfileError(f"{source}: {dotted} = {raw!r} is too large: {why}")
             values[field] = v
     names = {f.name for f in fields(RigProfile)}
     prof = RigProfile(**{k: v for k, v in values.items() if k in names})
