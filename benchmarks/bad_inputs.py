@@ -135,7 +135,7 @@ def profile_cases() -> list[Case]:
             Case(
                 f"profile unknown key in [{section}]",
                 (*GUIDECTL, "design", "--rig", "p.toml"),
-                {"p.toml": base.replace(f"[{section}]\n", f"[{section}]\nbogus_key = 1\n", 1).encode()},
+                {"p.toml": base.replace(f"[{section}]\n", f"[{section}]\nbogus = 1\n", 1).encode()},
             )
         )
     cases += [
@@ -243,7 +243,8 @@ def scenario_cases() -> list[Case]:
         assert old in s, old
         cases.append(_bench(s.replace(old, new, 1), f"scenario {label}"))
     extra = [
-        (s + '\n[[events]]\nat = "1 s"\naction = "tension"\nvalue = "1e12 lbf"\n', "tension 1e12 lbf"),
+        (s + '\n[[events]]\nat = "1 s"\naction = "tension"\nvalue = "1e12 lbf"\n',
+         "tension 1e12 lbf"),
         (s + '\n[[events]]\nat = "1 s"\naction = "speed"\nvalue = "-3 m/s"\n', "negative speed"),
         (s + '\n[[events]]\nat = "1 s"\naction = "speed_ramp"\nvalue = "1 m/s"\nramp = "0 s"\n',
          "zero ramp"),
