@@ -464,10 +464,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--list", action="store_true", help="print the cases and stop")
     p.add_argument("--json", type=Path, help="write every outcome to this JSON file")
     p.add_argument("--no-lead", action="store_true", help="skip the cases the lead applies")
+    p.add_argument("--match", help="only cases whose label contains this text")
     args = p.parse_args(argv)
     cases = all_cases()
     if args.no_lead:
         cases = [c for c in cases if c.tag != "lead"]
+    if args.match:
+        cases = [c for c in cases if args.match in c.label]
     if args.sample:
         cases = random.Random(args.seed).sample(
             [c for c in cases if c.tag != "lead"], min(args.sample, len(cases))

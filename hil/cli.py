@@ -26,14 +26,14 @@ from guidectl.cli.common import (
     run_main,
     seed_value,
 )
-from guidectl.errors import ConfigError
+from guidectl.errors import ConfigError, ExperimentError
 from guidectl.rig import list_profiles
 from hil.experiments import DEFAULT_PROFILES, sweep
 from hil.fit import fit_sweep
 from hil.plans import SweepSettings
 from hil.progress import ProgressBar
 from hil.reproduce import ITEMS, reproduce
-from hil.results import SweepResult
+from hil.results import ResultWriter, SweepResult
 from hil.theory import EXPERIMENTS
 
 __all__ = ["build_parser", "main"]
@@ -286,6 +286,13 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
 
 def fit_command(args: argparse.Namespace) -> int:
     """``hil fit``."""
+    if not (math.isfinite(args.confidence) and 0 < args.confidence < 1):
+        raise ConfigError(f"--confidence must lie in (0, 1), e.g. 0.95 (got {args.confidence:g})")
+    try:  # a missing or unreadable result is the user's input: exit 2, not 1
+        if ResultWriter.load(args.dir) is None:
+            raise ConfigError(f"{args.dir}: no sweep.json here (give a sweep's --out directory)")
+    except ExperimentError as exc:
+        raise ConfigError(str(exc)) from None
     fit = fit_sweep(
         args.dir, shear=args.shear, skew=args.skew, order=args.order, confidence=args.confidence
     )

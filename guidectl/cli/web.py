@@ -61,6 +61,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _bode(args: argparse.Namespace) -> int:
+    if not (math.isfinite(args.L_over_L1) and args.L_over_L1 > 0):
+        raise ConfigError(f"--L-over-L1 must be finite and > 0 (got {args.L_over_L1!r})")
     if not args.wT1_min < args.wT1_max:
         raise ConfigError(
             f"--wT1-min ({args.wT1_min:g}) must be below --wT1-max ({args.wT1_max:g})"
