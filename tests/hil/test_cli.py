@@ -106,7 +106,7 @@ def test_usage_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> Non
         == 2
     )
     assert "cycles" in capsys.readouterr().err
-    assert main(["fit", str(tmp_path / "missing")]) == 1
+    assert main(["fit", str(tmp_path / "missing")]) == 2  # a usage error (issue 15)
 
 
 def test_bench_refuses_a_missing_scenario(capsys: pytest.CaptureFixture[str]) -> None:
