@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -194,8 +195,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.exit_with_stdin:
 
         def _watch_stdin() -> None:
-            while sys.stdin.buffer.read(4096):
-                pass
+            # os.read, not sys.stdin.buffer: a daemon thread blocked inside the buffered
+            # reader holds its lock, and the interpreter aborts at exit on SIGTERM
+            # ("Fatal Python error: _enter_buffered_busy")
+            fd = sys.stdin.fileno()
+            while True:
+                try:
+                    if not os.read(fd, 4096):
+                        break
+                except InterruptedError:
+                    continue
+                except OSError:
+                    break
             log.info("stdin closed: the parent is gone, stopping")
             node.stop()
 

@@ -223,3 +223,18 @@ def test_200_non_reading_clients_do_not_starve_a_good_client() -> None:
     print(f"good client: {base:.0f} frames/s alone, {during:.0f} under 200 clients, {after:.0f}")
     assert during >= 0.9 * base, (base, during)
     assert after >= 0.9 * base, (base, after)
+
+
+def test_firmware_sim_exit_with_stdin_stops_cleanly_on_sigterm() -> None:
+    """VirtualRig starts the sim with --exit-with-stdin and stops it with SIGTERM: before
+    the fix every stop aborted (rc -6, "Fatal Python error: _enter_buffered_busy")."""
+    for _ in range(3):
+        rig = VirtualRig("socketcand", clock="lockstep", extra_args=["--no-noise"])
+        rig.start()
+        try:
+            time.sleep(0.3)
+        finally:
+            rc = rig.stop()
+        text = rig.stderr_text()
+        assert rc == 0, text[-2000:]
+        assert "Fatal Python error" not in text
