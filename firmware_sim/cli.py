@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -24,6 +25,7 @@ from firmware_sim.transports import (
     SocketcandServerBus,
 )
 from guidectl.canopen.config import DEFAULT_EDS
+from guidectl.cli.common import finite_float, int_range, port_number, seed_value
 from guidectl.errors import ConfigError, GuidectlError
 from guidectl.rig import DEFAULT_PROFILE, list_profiles, load_profile
 
@@ -130,7 +132,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="CtrlHeartbeat silence that disables the drive, ms of rig time (default 300)",
     )
     parser.add_argument("--host", default="127.0.0.1", help="socketcand bind address")
-    parser.add_argument("--port", type=int, default=0, help="socketcand port (0: any free)")
+    parser.add_argument("--port", type=port_number, default=0, help="socketcand port (0: any free)")
+    parser.add_argument(
+        "--max-clients",
+        type=int_range(1, 256, why="each client costs the rig a writer thread"),
+        default=SocketcandServerBus.MAX_CLIENTS,
+        help=f"socketcand connection limit (default {SocketcandServerBus.MAX_CLIENTS})",
+    )
+    parser.add_argument(
+        "--idle-timeout",
+        type=finite_float(0.1, 3600, why="seconds a client may take to open the bus"),
+        default=SocketcandServerBus.HANDSHAKE_TIMEOUT,
+        help="seconds a socketcand client may stay connected without opening the bus "
+        f"(default {SocketcandServerBus.HANDSHAKE_TIMEOUT:g})",
+    )
     parser.add_argument("--channel", default="rig", help="bus / channel name")
     parser.add_argument(
         "--allow-remote",
@@ -139,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--seed",
-        type=int,
+        type=seed_value,
         default=0,
         help="seeds the truth draw, sensor noise, disturbance phases and faults (default 0)",
     )
@@ -152,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-noise", action="store_true", help="no sensor noise")
     parser.add_argument(
         "--dt",
-        type=float,
+        type=finite_float(1e-5, 5e-3, why="the plant step must resolve the 1 kHz loop"),
         default=None,
         help="plant step, s (default 1 ms for machine, 0.5 ms for the ideal fidelities)",
     )
@@ -183,6 +198,8 @@ def open_server_bus(args: argparse.Namespace) -> tuple[can.BusABC, dict[str, Any
             port=args.port,
             allow_remote=args.allow_remote,
             bitrate=args.bitrate,
+            max_clients=args.max_clients,
+            handshake_timeout=args.idle_timeout,
         )
         return sc, {"host": sc.host, "port": sc.port, "channel": args.channel}
     if args.link == "slcan":
@@ -234,6 +251,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # port in use, no permission for a low port, no pty
+        if args.debug:
+            raise
+        print(f"error: cannot open the {args.link} link: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     node = RigNode(
         bus,
         plant,
@@ -252,8 +274,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.exit_with_stdin:
 
         def _watch_stdin() -> None:
-            while sys.stdin.buffer.read(4096):
-                pass
+            # os.read, not sys.stdin.buffer: a daemon thread blocked inside the buffered
+            # reader holds its lock, and the interpreter aborts at exit on SIGTERM
+            # ("Fatal Python error: _enter_buffered_busy")
+            fd = sys.stdin.fileno()
+            while True:
+                try:
+                    if not os.read(fd, 4096):
+                        break
+                except InterruptedError:
+                    continue
+                except OSError:
+                    break
             log.info("stdin closed: the parent is gone, stopping")
             node.stop()
 

@@ -18,8 +18,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from guidectl.cli.common import add_common_options, emit_json, run_main
-from guidectl.errors import ConfigError
+from guidectl.cli.common import (
+    add_common_options,
+    emit_json,
+    int_range,
+    port_number,
+    run_main,
+    seed_value,
+)
+from guidectl.errors import ConfigError, ExperimentError
 from guidectl.rig import list_profiles
 from hil import autotune
 from hil.campaign import add_campaign_parser
@@ -28,7 +35,7 @@ from hil.fit import fit_sweep
 from hil.plans import SweepSettings
 from hil.progress import ProgressBar
 from hil.reproduce import ITEMS, reproduce
-from hil.results import SweepResult
+from hil.results import ResultWriter, SweepResult
 from hil.theory import EXPERIMENTS
 
 __all__ = ["build_parser", "main"]
@@ -82,7 +89,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--disturbance", action="store_true", help="keep the virtual rig's disturbance program"
     )
-    p.add_argument("--seed", type=int, default=0, help="the virtual rig's noise seed")
+    p.add_argument("--seed", type=seed_value, default=0, help="the virtual rig's noise seed")
     p.add_argument(
         "--virtual-link", choices=["socketcand", "slcan", "serial"], default="socketcand"
     )
@@ -119,9 +126,13 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--link", choices=["can", "serial"], help="python-can or serial link")
     r.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
     r.add_argument("--channel", help="python-can channel")
-    r.add_argument("--bitrate", type=int, help="CAN bitrate")
+    r.add_argument(
+        "--bitrate",
+        type=int_range(5_000, 1_000_000, why="classic CAN runs at 5 kbit/s to 1 Mbit/s"),
+        help="CAN bitrate",
+    )
     r.add_argument("--host", help="socketcand host")
-    r.add_argument("--port", type=int, help="socketcand port")
+    r.add_argument("--port", type=port_number, help="socketcand port")
     r.add_argument("--url", help="pyserial URL for --link serial")
     p.add_argument("--no-plot", action="store_true", help="do not draw bode.png")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -277,6 +288,13 @@ def _add_fit(sub: argparse._SubParsersAction) -> None:
 
 def fit_command(args: argparse.Namespace) -> int:
     """``hil fit``."""
+    if not (math.isfinite(args.confidence) and 0 < args.confidence < 1):
+        raise ConfigError(f"--confidence must lie in (0, 1), e.g. 0.95 (got {args.confidence:g})")
+    try:  # a missing or unreadable result is the user's input: exit 2, not 1
+        if ResultWriter.load(args.dir) is None:
+            raise ConfigError(f"{args.dir}: no sweep.json here (give a sweep's --out directory)")
+    except ExperimentError as exc:
+        raise ConfigError(str(exc)) from None
     fit = fit_sweep(
         args.dir, shear=args.shear, skew=args.skew, order=args.order, confidence=args.confidence
     )
