@@ -14,7 +14,15 @@ from typing import Any
 
 from guidectl.canopen import Cia402Config, load_canopen_config, open_cia402_actuator
 from guidectl.canopen.port import Cia402Port
-from guidectl.cli.common import emit_json
+from guidectl.cli.common import (
+    emit_json,
+    finite_float,
+    int_range,
+    nonneg_int,
+    port_number,
+    seed_value,
+)
+from guidectl.cli.design import MIN_LOOP_RATE
 from guidectl.design import CONTROLLERS, design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
@@ -51,9 +59,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
     p.add_argument("--channel", help="python-can channel")
-    p.add_argument("--bitrate", type=int, help="CAN bitrate")
+    p.add_argument("--bitrate", type=int_range(5000, 1_000_000), help="CAN bitrate")
     p.add_argument("--host", help="socketcand host (loopback for the virtual rig)")
-    p.add_argument("--port", type=int, help="socketcand port")
+    p.add_argument("--port", type=port_number, help="socketcand port")
     p.add_argument("--url", help="pyserial URL for --link serial (/dev/ttyUSB0, socket://...)")
     p.add_argument(
         "--virtual-link",
@@ -90,12 +98,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--soft-deadband",
-        type=float,
+        type=finite_float(0, 1e4),
         default=0.0,
         help="reduced-gain dead band, um (the gain inside is 0.25)",
     )
     p.add_argument(
-        "--seed", type=int, help="virtual rig: seed of its noise, disturbance phases and truth draw"
+        "--seed",
+        type=seed_value,
+        help="virtual rig: seed of its noise, disturbance phases and truth draw",
     )
     p.add_argument(
         "--actuator",
@@ -104,7 +114,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="the slider: the rig's own ActuatorCommand (default) or a CiA 402 drive over "
         "CANopen on the same CAN bus (the virtual rig then simulates one)",
     )
-    p.add_argument("--node-id", type=int, default=5, help="the CiA 402 drive's node ID (1-127)")
+    p.add_argument(
+        "--node-id", type=int_range(1, 127), default=5, help="the CiA 402 drive's node ID (1-127)"
+    )
     p.add_argument(
         "--canopen", metavar="TOML", help="[cia402] settings of the drive (scaling, mode, ...)"
     )
@@ -114,20 +126,35 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default="clock",
         help="run each cycle on the loop's own clock (default) or on the guiding head's frame",
     )
-    p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
+    p.add_argument(
+        "--duration",
+        type=finite_float(0, 1e6, lo_open=True),
+        help="seconds to run (default: until Ctrl-C)",
+    )
     p.add_argument("--mode", choices=[m.value for m in Mode], default="auto")
     p.add_argument("--source", choices=[s.value for s in GuideSource], default="edge1")
-    p.add_argument("--guide-point", type=float, default=0.0, help="guide point, um")
-    p.add_argument("--deadband", type=float, default=0.0, help="dead band, um")
-    p.add_argument("--jog-speed", type=float, default=0.0, help="manual jog speed, mm/s")
+    p.add_argument(
+        "--guide-point",
+        type=finite_float(-1e5, 1e5, why="beyond +-100 mm of centre is off the guide"),
+        default=0.0,
+        help="guide point, um",
+    )
+    p.add_argument("--deadband", type=finite_float(0, 1e4), default=0.0, help="dead band, um")
+    p.add_argument(
+        "--jog-speed", type=finite_float(-1000, 1000), default=0.0, help="manual jog speed, mm/s"
+    )
     p.add_argument("--stale-action", choices=["hold", "centre"], default="hold")
-    p.add_argument("--rate", type=float, help="loop rate, Hz (default: the profile's)")
+    p.add_argument(
+        "--rate",
+        type=finite_float(MIN_LOOP_RATE, MAX_LOOP_RATE),
+        help="loop rate, Hz (default: the profile's)",
+    )
     p.add_argument("--log-dir", default="guidectl-logs", help="where run logs go")
     p.add_argument(
         "--can-log", choices=["asc", "blf", "none"], default="asc", help="CAN traffic log format"
     )
-    p.add_argument("--sched-fifo", type=int, help="try SCHED_FIFO at this priority")
-    p.add_argument("--cpu", type=int, help="pin the loop to this CPU")
+    p.add_argument("--sched-fifo", type=int_range(1, 99), help="try SCHED_FIFO at this priority")
+    p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
     p.add_argument("--json", action="store_true", help="end with one JSON summary line")
     p.set_defaults(func=run_command)
 

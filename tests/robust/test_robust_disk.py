@@ -369,3 +369,30 @@ def test_bench_fake_enospc_leaves_no_partial_files(tmp_path: Path) -> None:
     with pytest.raises(OSError):
         _trace(res, sc, tmp_path / "short.png", FailingOpener(0, partial=100))
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.timeout(180)
+def test_guidectl_run_keeps_guiding_on_a_full_disk_and_reports_the_lost_rows():
+    """The cycle log fills a 64 KiB disk within a second; the loop guides on, says so
+    once, and the summary counts the rows that could not be written."""
+    import json
+    import sys
+
+    with tmpfs("64k") as disk:
+        r = subprocess.run(
+            [
+                sys.executable, "-m", "guidectl.cli.main", "run", "--lockstep",
+                "--duration", "5", "--json", "--can-log", "none", "--log-dir", str(disk),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=150,
+        )
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr
+    assert r.stderr.count("can no longer be written") == 1
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    rows = summary["log_rows"]
+    assert rows["rows_lost"] > 0 and rows["error"] is not None
+    assert rows["rows_written"] + rows["rows_lost"] >= 4990  # every cycle accounted for
+    assert summary["error_mm"]["samples"] > 4900  # the guide did not stop
