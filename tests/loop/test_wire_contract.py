@@ -75,3 +75,75 @@ def test_an_independent_client_sees_counters_step_by_one_and_a_10_hz_heartbeat(t
     span = beats[-1][0] - beats[0][0]
     assert 25 <= len(beats) <= 35 and (len(beats) - 1) / span == pytest.approx(10, rel=0.15)
     assert all((b[1] - a[1]) % 16 == 1 for a, b in itertools.pairwise(beats))
+
+
+def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_itself(tmp_path):
+    """SIGSTOP ``guidectl run`` for 1.5 s: within 0.5 s the rig says ``fault`` (its
+    heartbeat watchdog: no CtrlHeartbeat for 300 ms) and the slider stops; after
+    SIGCONT the loop asks for the drive again (Enable 0 -> 1) and the rig runs again."""
+    import os
+    import signal
+
+    with VirtualRig("socketcand", clock="realtime", extra_args=["--no-noise"]) as rig:
+        cfg = rig.link_config()
+        bystander = can.Bus(
+            interface="socketcand", host=cfg["host"], port=cfg["port"], channel=cfg["channel"]
+        )
+        run = subprocess.Popen(
+            [
+                sys.executable, "-m", "guidectl.cli.main", "run",
+                "--link", "can", "--interface", "socketcand",
+                "--host", cfg["host"], "--port", str(cfg["port"]), "--channel", cfg["channel"],
+                "--duration", "7", "--json", "--can-log", "none", "--mode", "manual",
+                "--jog-speed", "1", "--log-dir", str(tmp_path),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        states: list[tuple[float, str]] = []
+        strokes: list[tuple[float, int]] = []
+        stopped_at = resumed_at = first_command = None
+        try:
+            t0 = time.monotonic()
+            while run.poll() is None and time.monotonic() - t0 < 90:
+                now = time.monotonic()
+                # stop it once it has been guiding for a second (not during its start-up)
+                if stopped_at is None and first_command is not None and now - first_command > 1:
+                    os.kill(run.pid, signal.SIGSTOP)
+                    stopped_at = now
+                if stopped_at is not None and resumed_at is None and now - stopped_at > 1.5:
+                    os.kill(run.pid, signal.SIGCONT)
+                    resumed_at = now
+                msg = bystander.recv(0.05)
+                if msg is None or msg.is_error_frame:
+                    continue
+                try:
+                    name, signals = CODEC.decode(
+                        msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id
+                    )
+                except Exception:  # noqa: BLE001 - a bystander ignores what it cannot read
+                    continue
+                if name == "ActuatorCommand" and first_command is None:
+                    first_command = time.monotonic()
+                if name == "RigHeartbeat":
+                    states.append((time.monotonic(), str(signals["State"])))
+                elif name == "SliderFeedback":
+                    strokes.append((time.monotonic(), int(signals["Stroke"])))
+            out, err = run.communicate(timeout=60)
+        finally:
+            if run.poll() is None:
+                os.kill(run.pid, signal.SIGCONT)
+                run.kill()
+                run.wait(10)
+            bystander.shutdown()
+    assert stopped_at is not None and resumed_at is not None
+    assert run.returncode == 0, err
+    fault_at = next((t for t, s in states if s == "fault" and t > stopped_at), None)
+    assert fault_at is not None, "the rig never reported fault"
+    assert fault_at - stopped_at < 0.5 + 0.1  # 300 ms watchdog + a 100 ms heartbeat period
+    held = [s for t, s in strokes if fault_at + 0.05 < t < resumed_at]
+    assert held and max(held) - min(held) <= 2  # the drive is off: the slider stands (µm)
+    assert any(s == "running" for t, s in states if t > resumed_at)
+    names = [f["name"] for f in json.loads(out.strip().splitlines()[-1])["faults"]]
+    assert "rig_fault" in names and "rig_recovered" in names
