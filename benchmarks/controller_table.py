@@ -8,14 +8,11 @@ the last only when the path used can see the true web (see :data:`PATH`).
 
 Paths (``--path``):
 
-``lockstep-subprocess`` (default, the rig): the virtual rig
-(firmware-sim) started as a subprocess in lockstep (:class:`guidectl.rig.virtual.VirtualRig`)
-and :class:`guidectl.loop.engine.GuideLoop` with a :class:`~guidectl.loop.clock.LockstepClock`,
-i.e. what ``guidectl run --lockstep --json`` does. That path logs only what the
-controller measures, so the true-error columns print ``-``. When the in-process
-lockstep rig exists, :func:`run_case` is the one function to re-point. The loop on
-this branch does not pass the upstream head to the controller yet, so ``design`` runs
-without its feed-forward there.
+``rig`` (default): the honest virtual rig (``--fidelity machine``: the numeric web with
+web mass, a real drive, lagging heads, a truth drawn from the profile's tolerances by the
+seed, strict firmware) in this process, in lockstep, and
+:class:`guidectl.loop.engine.GuideLoop` -- what ``guidectl run --lockstep --seed N
+--json`` does; the true error comes from the rig's ``SimTruth``.
 
 ``model`` (:func:`run_case_model`, an estimate, not a measurement): the run-time
 :class:`~guidectl.design.Controller` against the *linear* discrete loop plant of a
@@ -45,15 +42,13 @@ from typing import Any
 import numpy as np
 
 from guidectl.design import design_for_profile
-from guidectl.link import open_link
-from guidectl.loop.clock import LockstepClock
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.recorder import CycleLog
 from guidectl.rig import load_profile
-from guidectl.rig.virtual import VirtualRig
 
-PATH = "lockstep-subprocess"
-CONTROLLERS = ("design", "simc-pi", "zn-pid")
+PATH = "rig"
+CONTROLLERS = ("design", "design-noff", "simc-pi", "zn-pid")
+"""``design-noff``: the design without its feed-forward from the upstream head."""
 
 
 def _read_log(path: Path) -> dict[str, np.ndarray]:
@@ -61,7 +56,7 @@ def _read_log(path: Path) -> dict[str, np.ndarray]:
     reader = csv.DictReader(rows)
     cols: dict[str, list[float]] = {}
     for r in reader:
-        for k in ("t_s", "error_m", "stroke_m", "mode"):
+        for k in ("t_s", "error_m", "stroke_m", "mode", "true_error_m"):
             v = r.get(k, "")
             try:
                 cols.setdefault(k, []).append(float(v))
@@ -70,50 +65,56 @@ def _read_log(path: Path) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in cols.items()}
 
 
+_DESIGNS: dict[str, Any] = {}
+
+
 def run_case(rig: str, controller: str, seed: int, duration: float) -> dict[str, Any]:
-    """One run: the rig profile, a controller name, the sim's seed, seconds -> metrics."""
+    """One run on the honest virtual rig, in this process, in lockstep (what ``guidectl
+    run --lockstep --seed N --controller C --json`` does): the rig profile, a controller
+    name, the rig's seed (its truth draw, noise and disturbance phases), seconds ->
+    metrics, the true web error (the rig's SimTruth) beside the measured one."""
+    from firmware_sim.inproc import open_inproc_rig
+
     profile = load_profile(rig)
-    design = design_for_profile(profile)
-    ctrl = design.controller(controller)
+    design = _DESIGNS.get(rig) or _DESIGNS.setdefault(rig, design_for_profile(profile))
+    name, ff = (controller[:-5], False) if controller.endswith("-noff") else (controller, None)
+    ctrl = design.controller(name, feedforward=ff)
     rate = profile.loop_rate
-    with (
-        tempfile.TemporaryDirectory() as tmp,
-        VirtualRig("socketcand", rig=rig, clock="lockstep", extra_args=["--seed", str(seed)]) as vr,
-    ):
-        cfg = vr.link_config()
-        link = open_link(cfg.pop("kind"), **cfg)
+    with tempfile.TemporaryDirectory() as tmp, open_inproc_rig(profile, seed=seed) as ip:
         log_path = Path(tmp) / "cycles.csv"
         loop = GuideLoop(
-            link,
+            ip.link,
             profile,
             ctrl,
             LoopConfig(rate_hz=rate, sensor_timeout=profile.sensors_timeout),
-            clock=LockstepClock(link, cycle_us=round(1e6 / rate)),
+            clock=ip.clock,
             cycle_log=CycleLog(log_path, LOG_COLUMNS, {"kind": "controller_table"}),
         )
-        try:
-            loop.run(duration)
-        finally:
-            link.shutdown()
+        loop.run(duration)
         summary = loop.summary(log_path)
         cols = _read_log(log_path)
-    e = cols["error_m"]
-    ok = np.isfinite(e)
     dt = 1.0 / rate
     stroke = cols["stroke_m"]
     rate_abs = np.abs(np.diff(stroke)) / dt
     at_limit = float(np.mean(rate_abs >= 0.98 * profile.servo_max_rate)) if rate_abs.size else 0.0
-    em = summary["error_mm"]
+    em, te = summary["error_mm"], summary["true_error_mm"]
+    true = cols["true_error_m"][np.isfinite(cols["true_error_m"])]
+    bias = float(np.mean(true)) if true.size else math.nan
     return {
         "controller": controller,
         "seed": seed,
         "measured_p99_um": em["p99"] * 1e3,
         "measured_max_um": em["max"] * 1e3,
-        "measured_iae_mm_s": float(np.sum(np.abs(e[ok])) * dt * 1e3),
+        "measured_iae_mm_s": em["iae"],
         "rate_limit_share": at_limit,
-        "true_p99_um": None,
-        "true_max_um": None,
-        "true_iae_mm_s": None,
+        "true_p99_um": te["p99"] * 1e3,
+        "true_max_um": te["max"] * 1e3,
+        "true_iae_mm_s": te["iae"],
+        # the part of the true error no controller can remove: the heads' drawn mounting
+        # offsets (the loop guides the measured edge), and what remains around it
+        "true_bias_um": bias * 1e6,
+        "true_dyn_p99_um": float(np.percentile(np.abs(true - bias), 99)) * 1e6,
+        "faults": len(summary["faults"]),
         "path": PATH,
     }
 
@@ -208,7 +209,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--seeds", default="1-5")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS))
-    ap.add_argument("--path", choices=["lockstep-subprocess", "model"], default=PATH)
+    ap.add_argument("--path", choices=["rig", "model"], default=PATH)
     ap.add_argument("--out", type=Path, help="also write the rows as JSON")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -224,20 +225,27 @@ def main() -> None:
         "true_p99_um",
         "true_max_um",
         "true_iae_mm_s",
+        "true_bias_um",
+        "true_dyn_p99_um",
         "rate_limit_share",
     )
     print(f"{args.rig}, {args.seconds:g} s, seeds {args.seeds}, path {args.path} (mean over seeds)")
     print(
         f"{'controller':12s}{'meas p99 um':>12s}{'meas max um':>12s}{'meas IAE mm.s':>14s}"
-        f"{'true p99 um':>12s}{'true max um':>12s}{'true IAE mm.s':>14s}{'at rate lim':>12s}"
+        f"{'true p99 um':>12s}{'true max um':>12s}{'true IAE mm.s':>14s}"
+        f"{'true bias um':>13s}{'true-bias p99':>14s}{'at rate lim':>12s}"
     )
     for name in args.controllers.split(","):
         rs = [r for r in rows if r["controller"] == name]
-        m = {k: (None if rs[0][k] is None else float(np.mean([r[k] for r in rs]))) for k in keys}
+        m = {
+            k: (None if rs[0].get(k) is None else float(np.mean([r[k] for r in rs])))
+            for k in keys
+        }
         print(
             f"{name:12s}{_fmt(m['measured_p99_um'], '12.1f')}{_fmt(m['measured_max_um'], '12.1f')}"
             f"{_fmt(m['measured_iae_mm_s'], '14.3f')}{_fmt(m['true_p99_um'], '12.1f')}"
             f"{_fmt(m['true_max_um'], '12.1f')}{_fmt(m['true_iae_mm_s'], '14.3f')}"
+            f"{_fmt(m.get('true_bias_um'), '13.1f')}{_fmt(m.get('true_dyn_p99_um'), '14.1f')}"
             f"{m['rate_limit_share'] * 100:11.1f}%"
         )
     if args.out:

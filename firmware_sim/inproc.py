@@ -54,7 +54,7 @@ from typing import Any, Self
 import can
 
 from firmware_sim.node import RigNode
-from firmware_sim.plant import Plant
+from firmware_sim.plant import DEFAULT_FIDELITY, Plant
 from guidectl.errors import ConfigError, LinkError, LinkTimeoutError
 from guidectl.link.base import Received, RigLink
 from guidectl.loop.clock import LockstepClock
@@ -306,7 +306,7 @@ def open_inproc_rig(
     profile: RigProfile,
     *,
     seed: int = 0,
-    fidelity: str = "second",
+    fidelity: str = DEFAULT_FIDELITY,
     noise: bool = True,
     disturbances: bool | Iterable[str] = True,
     dt: float = 5e-4,
