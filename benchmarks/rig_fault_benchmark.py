@@ -59,7 +59,9 @@ class Controller:
     def send(self, name: str, signals: dict[str, Any], counter: int | None = None) -> None:
         signals = dict(signals, Counter=next(self.gens[name]) if counter is None else counter)
         fid, data = CODEC.encode(name, signals)
-        self.node.handle(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+        self.node.handle(
+            can.Message(arbitration_id=fid, data=data, is_extended_id=fid > 0x7FF)
+        )
 
     def command(self, stroke_um: int, counter: int | None = None) -> None:
         self.send(

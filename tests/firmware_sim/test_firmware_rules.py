@@ -51,7 +51,11 @@ class LockstepClient:
     def send(self, name: str, signals: dict[str, Any], counter: int | None = None) -> None:
         signals = dict(signals, Counter=next(self.gens[name]) if counter is None else counter)
         frame_id, data = CODEC.encode(name, signals)
-        self.bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+        self.bus.send(
+            can.Message(
+                arbitration_id=frame_id, data=data, is_extended_id=CODEC.is_extended_id(frame_id)
+            )
+        )
 
     def advance(self, us: int) -> None:
         n = self.gens["SimControl"].peek()
