@@ -700,11 +700,70 @@ def _trace(res: ScenarioResult, sc: Scenario, path: Path, opener: Opener = open)
     return str(path)
 
 
+def _run_inproc(
+    sc: Scenario, profile: Any, cfg: LoopConfig, controller: Any, holder: dict[str, Any]
+) -> tuple[Any, int]:
+    """The scenario on the virtual rig in this process (lockstep; the default)."""
+    from firmware_sim.inproc import open_inproc_rig  # the virtual rig, as the CLI starts it
+
+    disturbances: bool | list[str] = (
+        sc.disturbance if isinstance(sc.disturbance, bool) else list(sc.disturbance)
+    )
+    with open_inproc_rig(
+        profile, seed=1, fidelity=sc.fidelity, noise=sc.noise, disturbances=disturbances
+    ) as ip:
+        runner = Runner(ip.link, profile, clock="lockstep")
+        rec = runner.run(scenario_plan(sc, cfg, controller, holder))
+        return rec, sum(ip.link.stats.rx_rejected.values())
+
+
+def _run_subprocess(
+    sc: Scenario,
+    profile: Any,
+    cfg: LoopConfig,
+    controller: Any,
+    holder: dict[str, Any],
+    link: str,
+    realtime: bool,
+    profile_override: str | None,
+    extra: list[str],
+) -> tuple[Any, int]:
+    """The scenario on a firmware-sim subprocess through ``link``."""
+    with VirtualRig(
+        link,
+        rig=profile_override or sc.profile,
+        clock="realtime" if realtime else "lockstep",
+        fidelity=sc.fidelity,
+        extra_args=extra,
+    ) as rig:
+        lc = rig.link_config()
+        kind = lc.pop("kind")
+        links: list[Any] = []
+
+        def factory() -> Any:
+            new = open_link(kind, **lc)
+            links.append(new)
+            return new
+
+        runner = Runner(
+            factory(),
+            profile,
+            clock="realtime" if realtime else "lockstep",
+            link_factory=factory,
+        )
+        try:
+            rec = runner.run(scenario_plan(sc, cfg, controller, holder))
+            return rec, sum(sum(ln.stats.rx_rejected.values()) for ln in links)
+        finally:
+            for ln in links:
+                ln.shutdown()
+
+
 def run_scenario(
     sc: Scenario,
     out: Path,
     *,
-    link: str = "socketcand",
+    link: str | None = None,
     realtime: bool = False,
     profile_override: str | None = None,
     opener: Opener = open,
@@ -714,6 +773,10 @@ def run_scenario(
     ``opener`` opens the trace's temporary file (see :func:`guidectl.plots.save_figure`).
     """
     trace_path = output_path(out, sc.name, ".png")
+    if link is None:  # in lockstep the virtual rig runs in this process by default
+        link = "socketcand" if realtime else "inproc"
+    if link == "inproc" and realtime:
+        raise ConfigError("the in-process virtual rig runs in lockstep only")
     profile = load_profile(profile_override or sc.profile)
     extra = ["--seed", "1"]
     if not sc.noise:
@@ -727,34 +790,12 @@ def run_scenario(
     cfg = LoopConfig(**{"sensor_timeout": profile.sensors_timeout, **sc.loop})
     holder: dict[str, Any] = {"speed": profile.machine_speed, "tension": profile.machine_tension}
     try:
-        with VirtualRig(
-            link,
-            rig=profile_override or sc.profile,
-            clock="realtime" if realtime else "lockstep",
-            fidelity=sc.fidelity,
-            extra_args=extra,
-        ) as rig:
-            lc = rig.link_config()
-            kind = lc.pop("kind")
-            links: list[Any] = []
-
-            def factory() -> Any:
-                new = open_link(kind, **lc)
-                links.append(new)
-                return new
-
-            runner = Runner(
-                factory(),
-                profile,
-                clock="realtime" if realtime else "lockstep",
-                link_factory=factory,
+        if link == "inproc":
+            rec, rejected = _run_inproc(sc, profile, cfg, controller, holder)
+        else:
+            rec, rejected = _run_subprocess(
+                sc, profile, cfg, controller, holder, link, realtime, profile_override, extra
             )
-            try:
-                rec = runner.run(scenario_plan(sc, cfg, controller, holder))
-                rejected = sum(sum(ln.stats.rx_rejected.values()) for ln in links)
-            finally:
-                for ln in links:
-                    ln.shutdown()
     except (GuidectlError, OSError) as exc:
         log.error("scenario %s could not run: %s", sc.name, exc)
         return ScenarioResult(sc.name, False, [], None, error=str(exc))
@@ -772,7 +813,7 @@ def run_bench(
     scenarios: Iterable[str | Path],
     out: str | Path,
     *,
-    link: str = "socketcand",
+    link: str | None = None,
     realtime: bool = False,
     profile: str | None = None,
     on_result: Callable[[ScenarioResult], None] | None = None,

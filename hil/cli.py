@@ -392,8 +392,8 @@ def bench_command(args: argparse.Namespace) -> int:
             )
         else:
             load_scenario(p)
-    if args.link not in ("socketcand", "slcan", "serial"):
-        raise ConfigError(f"--link must be socketcand, slcan or serial (got {args.link!r})")
+    if args.link == "inproc" and args.realtime:
+        raise ConfigError("--link inproc runs in lockstep only (drop --realtime)")
 
     def row(res: Any) -> None:
         if args.json:
@@ -462,7 +462,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("scenarios", nargs="*", metavar="SCENARIO", help="scenario file or directory")
     b.add_argument("--rig", help="rig profile overriding the scenarios' own")
-    b.add_argument("--link", default="socketcand", help="socketcand (default), slcan or serial")
+    b.add_argument(
+        "--link",
+        choices=["inproc", "socketcand", "slcan", "serial"],
+        help="the virtual rig in this process (inproc, the default in lockstep) or a "
+        "firmware-sim subprocess on socketcand (the default with --realtime), slcan or serial",
+    )
     b.add_argument("--realtime", action="store_true", help="timing-true run (default lockstep)")
     b.add_argument("--out", type=Path, default=Path("bench-out"), help="report directory")
     b.add_argument("--json", action="store_true", help="end with one JSON line")
