@@ -84,7 +84,10 @@ def _loop(
 
 def run_virtual(seconds: float, rate_hz: float, in_callback: bool) -> dict[str, float]:
     channel = "canopen-benchmark"
-    plant = Plant(load_profile(), dt=5e-4, seed=0, disturbances=False, noise=False)
+    # the ideal servo: these test the protocol and the 402 state machine, not drive physics
+    plant = Plant(
+        load_profile(), fidelity="second", dt=5e-4, seed=0, disturbances=False, noise=False
+    )
     drive = Cia402Drive(plant, NODE_ID)
     tap = drive.attach(can.Bus(interface="virtual", channel=channel, ignore_config=True))
     node = RigNode(tap, plant, clock="realtime")

@@ -176,7 +176,7 @@ class RigNode:
         self._reset_protocol_state()
         capacity = getattr(bus, "capacity", None)
         if capacity is not None:  # the emulated bus runs on the rig's clock
-            capacity.clock = lambda: self.sim_us * 1e-6
+            capacity.set_clock(lambda: self.sim_us * 1e-6)
             capacity.exempt_ids = frozenset(
                 self.codec.info(n).frame_id for n in ("SimControl", "SimStatus")
             )

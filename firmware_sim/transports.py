@@ -152,6 +152,15 @@ class BusCapacity:
         self.clock: Callable[[], float] = time.monotonic
         self.exempt_ids: frozenset[int] = frozenset()
 
+    def set_clock(self, clock: Callable[[], float]) -> None:
+        """Run on ``clock`` from now on (the rig node's sim time). Frames queued on the
+        old clock are forgotten: their completion times mean nothing on the new one (a
+        drive's boot-up frames, sent before the node existed, would otherwise wait
+        "forever" and fill the queue)."""
+        with self._lock:
+            self.clock = clock
+            self._done = []
+
     def set_bitrate(self, bitrate: float) -> None:
         """Change the bit rate (bit/s)."""
         if not (isinstance(bitrate, int | float) and bitrate > 0):

@@ -34,7 +34,10 @@ class SimRig:
 @pytest.fixture
 def sim_rig() -> Iterator[SimRig]:
     channel = f"cia402-{next(_channels)}"
-    plant = Plant(load_profile(), dt=5e-4, seed=0, disturbances=False, noise=False)
+    # the ideal servo: these test the protocol and the 402 state machine, not drive physics
+    plant = Plant(
+        load_profile(), fidelity="second", dt=5e-4, seed=0, disturbances=False, noise=False
+    )
     bus = can.Bus(interface="virtual", channel=channel, ignore_config=True)
     drive = Cia402Drive(plant, NODE_ID)
     tap = drive.attach(bus)

@@ -51,7 +51,10 @@ needs_vcan = pytest.mark.skipif(MISSING is not None, reason=MISSING or "")
 
 @needs_vcan
 def test_link_and_rig_on_vcan0() -> None:
-    plant = Plant(load_profile(), dt=5e-4, seed=0, disturbances=False, noise=False)
+    # the ideal servo: these test the protocol and the 402 state machine, not drive physics
+    plant = Plant(
+        load_profile(), fidelity="second", dt=5e-4, seed=0, disturbances=False, noise=False
+    )
     rig_bus = can.Bus(interface="socketcan", channel=CHANNEL, ignore_config=True)
     drive = Cia402Drive(plant, 11)
     tap = drive.attach(rig_bus)
