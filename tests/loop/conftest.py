@@ -36,7 +36,11 @@ class Bench:
         return link
 
     def loop(
-        self, config: LoopConfig | None = None, which: str = "design", logdir: Path | None = None
+        self,
+        config: LoopConfig | None = None,
+        which: str = "design",
+        logdir: Path | None = None,
+        feedforward: bool | None = None,
     ) -> GuideLoop:
         link = self.open()
         cycle_log = frame_log = None
@@ -46,7 +50,7 @@ class Bench:
         return GuideLoop(
             link,
             PROFILE,
-            DESIGN.controller(which),
+            DESIGN.controller(which, feedforward=feedforward),
             config or LoopConfig(),
             clock=LockstepClock(link, timeout=0.25),
             cycle_log=cycle_log,

@@ -77,7 +77,9 @@ def test_splice_bump_is_rejected(tmp_path: Path) -> None:
     gen = _bench("socketcand", "--no-noise", "--rig", str(rig_file))
     bench = next(gen)
     try:
-        loop = bench.loop(logdir=tmp_path)
+        # the feedback loop alone (with the design's feed-forward from head 1 the splice
+        # is cancelled before it reaches the guiding head: < 2 µm, see the controller table)
+        loop = bench.loop(logdir=tmp_path, feedforward=False)
         loop.run(3.0)  # belt revolution 40 ft / 1500 ft/min = 1.6 s: splices at 0 and 1.6 s
         _, cols, rows = read_cycle_log(tmp_path / "cycles.csv")
         e = [abs(float(r[cols.index("error_m")])) for r in rows]
