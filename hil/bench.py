@@ -59,6 +59,7 @@ from guidectl.atomicio import Opener, atomic_write_text  # noqa: E402
 from guidectl.design import design_for_profile  # noqa: E402
 from guidectl.errors import ConfigError, GuidectlError  # noqa: E402
 from guidectl.link import open_link  # noqa: E402
+from guidectl.loop.config import EVENTS  # noqa: E402
 from guidectl.loop.engine import GuideLoop, GuideSource, LoopConfig, Mode  # noqa: E402
 from guidectl.plots import save_figure  # noqa: E402
 from guidectl.protocol.messages import FAULT_CHANNELS, FaultCode, SimControl, SimWeb  # noqa: E402
@@ -99,23 +100,8 @@ CHECKS = (
     "rejected_frames",
     "within_limits",
 )
-LOOP_EVENTS = (
-    "actuator_fault",
-    "actuator_limit",
-    "actuator_off_limit",
-    "actuator_retry",
-    "link_lost",
-    "link_reconnected",
-    "link_recovered",
-    "mode",
-    "sensor_saturated",
-    "sensor_stuck",
-    "sensor_unsaturated",
-    "sensor_unstuck",
-    "web_lost",
-    "web_recovered",
-)
-"""Every event the guide loop can emit (a test keeps this list equal to the loop's)."""
+LOOP_EVENTS = EVENTS
+"""Every event the guide loop can emit (:data:`guidectl.loop.config.EVENTS`)."""
 
 _NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 """A scenario name: it becomes a file name in the output directory (``NAME.png``)."""

@@ -11,6 +11,7 @@ from guidectl.errors import ConfigError
 from guidectl.loop.timing import LatencyHistogram
 
 __all__ = [
+    "EVENTS",
     "SOURCE_HEADS",
     "ErrorStats",
     "GuideSource",
@@ -45,6 +46,28 @@ SOURCE_HEADS: dict[GuideSource, tuple[int, ...]] = {
 }
 """The sensing heads (1-based) each guide source averages: centre guiding averages the
 two edges of the exiting span."""
+
+
+EVENTS: tuple[str, ...] = (
+    "actuator_fault",
+    "actuator_limit",
+    "actuator_off_limit",
+    "actuator_retry",
+    "controller",
+    "link_lost",
+    "link_recovered",
+    "mode",
+    "rig_fault",
+    "rig_recovered",
+    "sensor_saturated",
+    "sensor_stuck",
+    "sensor_unsaturated",
+    "sensor_unstuck",
+    "web_lost",
+    "web_recovered",
+)
+"""Every named event the loop emits (the monitors' faults and recoveries, mode and
+controller changes); a test checks it against the loop's source."""
 
 
 class StaleAction(enum.StrEnum):

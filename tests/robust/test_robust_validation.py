@@ -181,7 +181,9 @@ def test_scenario_loop_sensor_timeout_is_accepted(tmp_path: Path) -> None:
 
 def test_loop_events_list_matches_the_loop() -> None:
     names: set[str] = set()
-    pattern = re.compile(r'\.event\(\s*("[a-z_]+"(?:\s+if\s+\w+\s+else\s+"[a-z_]+")?)')
+    pattern = re.compile(
+        r'(?:\.event|\.emit)\(\s*("[a-z_]+"(?:\s+if\s+[\w.]+\s+else\s+"[a-z_]+")?)'
+    )
     for f in (ROOT / "guidectl" / "loop").glob("*.py"):
         for m in pattern.finditer(f.read_text(encoding="utf-8")):
             names.update(re.findall(r'"([a-z_]+)"', m.group(1)))
@@ -204,7 +206,7 @@ def _record(
     t = np.arange(n) / rate
     e = np.full(n, err)
     z = np.zeros(n)
-    return LoopRecord(t, z, e, z, z, np.ones(n), [""] * n, list(events or []))
+    return LoopRecord(t, z, e, z, z, np.ones(n), z, [""] * n, list(events or []))
 
 
 def _checks(tmp_path: Path, expect: str, duration: str = "2 s") -> object:
