@@ -169,6 +169,9 @@ class Cia402Actuator:
         node, cfg = self.node, self.config
         node.nmt.add_heartbeat_callback(self._on_heartbeat)
         node.emcy.add_callback(self._on_emcy)
+        # a drive that has just (re)booted or a busy bus may miss the first request:
+        # canopen's SDO client retries each request (its MAX_RETRIES, default 1)
+        node.sdo.MAX_RETRIES = 3
         try:
             node.nmt.state = "PRE-OPERATIONAL"
             node.nmt.wait_for_heartbeat(timeout)

@@ -169,10 +169,12 @@ def test_frames_go_through_the_codec_both_ways() -> None:
 def test_sim_control_over_the_link_and_fault_injection() -> None:
     """hil's runner talks SimControl over the link: advance + ack, and faults."""
     with open_inproc_rig(PROFILE, seed=0, noise=False) as ip:
-        ip.link.send("SimControl", SimControl.advance(5000, 7))
+        # the link stamps the counter (its first SimControl: 0) and says which it used
+        counter = ip.link.send_numbered("SimControl", SimControl.advance(5000, 7))
         status = ip.link.latest("SimStatus")
-        assert status is not None
-        assert int(status.signals["StepAck"]) == 7 and int(status.signals["SimTimeUs"]) == 5000
+        assert status is not None and counter == 0
+        assert int(status.signals["StepAck"]) == counter
+        assert int(status.signals["SimTimeUs"]) == 5000
         ip.link.send("SimControl", SimControl.inject(FaultCode.SENSOR_SILENCE, 8, channel=3))
         before = ip.link.latest("EdgeSensor3")
         ip.clock.step(3000)
