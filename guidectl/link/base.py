@@ -565,6 +565,11 @@ class RigLink(abc.ABC):
         return self._closed
 
     @property
+    def healthy(self) -> bool:
+        """Open and not failed (cheap: for a per-cycle check, unlike :attr:`stats`)."""
+        return not self._closed and self._link_error is None
+
+    @property
     def stats(self) -> LinkStats:
         """A consistent snapshot of the counters."""
         with self._cond:

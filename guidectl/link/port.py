@@ -259,7 +259,7 @@ class LinkPort:
         inputs.rig_state = self._rig_state
         inputs.truth = self._truth
         link = self.link
-        inputs.link_ok = not link.closed and link.stats.link_error is None
+        inputs.link_ok = link.healthy
         inputs.link_fresh = self._frames != self._frames_seen
         self._frames_seen = self._frames
         return inputs
