@@ -308,16 +308,14 @@ class LinkPort:
 
     # -- reconnect --------------------------------------------------------------------
     def reconnect(self) -> bool:
-        """Start (with back-off) a background re-open of the link; ``True`` when a new
-        link was swapped in by this call's :meth:`read`."""
+        """Start a background re-open of the link unless one is running or the back-off
+        since the last attempt has not passed (first delay, doubling to the largest);
+        ``False`` (a new link is swapped in by a later :meth:`read`)."""
         if self.link_factory is None or self._closed:
             return False
-        now = time.monotonic()
         busy = self._worker is not None and self._worker.is_alive()
-        if busy or now < self._next_attempt:
+        if busy or time.monotonic() < self._next_attempt:
             return False
-        self._next_attempt = now + self._backoff
-        self._backoff = min(2 * self._backoff, self._backoff_max)
         self._worker = threading.Thread(
             target=self._reconnect_worker,
             args=(self.link,),
@@ -334,15 +332,20 @@ class LinkPort:
 
     def _reconnect_worker(self, old: RigLink) -> None:
         assert self.link_factory is not None
-        # release the device first: a pty/serial adapter has one owner
-        with contextlib.suppress(GuidectlError):
-            old.shutdown()
         try:
-            link = self.link_factory()
-        except (GuidectlError, OSError) as exc:
-            log.info("reconnect failed: %s", exc)
-            return
-        self._new_link = link
+            # release the device first: a pty/serial adapter has one owner
+            with contextlib.suppress(GuidectlError):
+                old.shutdown()
+            try:
+                link = self.link_factory()
+            except (GuidectlError, OSError) as exc:
+                log.info("reconnect failed: %s", exc)
+                return
+            self._new_link = link
+        finally:
+            # the back-off counts from the end of an attempt, however long it took
+            self._next_attempt = time.monotonic() + self._backoff
+            self._backoff = min(2 * self._backoff, self._backoff_max)
 
     def _swap_link(self) -> None:
         new, self._new_link = self._new_link, None

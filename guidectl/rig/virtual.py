@@ -98,7 +98,8 @@ class VirtualRig:
             prefix="firmware-sim-", suffix=".log", delete=False
         )
         # the log outlives stop() (its final statistics are read after it) and goes with
-        # this object; kept only when a ``with`` block ends in an exception (diagnosis)
+        # this object or the end of its ``with`` block (after a failure its last lines
+        # are logged first)
         self._cleanup = weakref.finalize(self, _remove, self._stderr.name)
 
     @property
@@ -210,8 +211,10 @@ class VirtualRig:
         tb: TracebackType | None,
     ) -> None:
         self.stop()
-        if exc_type is None:
-            self._cleanup()
-        else:
-            self._cleanup.detach()
-            log.warning("virtual rig log kept for diagnosis: %s", self.stderr_path)
+        if exc_type is not None:
+            # the run failed: the rig's last words go to the log, the file does not stay
+            # behind in the temp directory
+            tail = self.stderr_text().strip().splitlines()[-20:]
+            if tail:
+                log.warning("virtual rig's last log lines:\n%s", "\n".join(tail))
+        self._cleanup()

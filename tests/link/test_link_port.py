@@ -12,6 +12,7 @@ import time
 import can
 import pytest
 
+from guidectl.errors import LinkError
 from guidectl.link import open_link
 from guidectl.link.port import LinkPort, Plausibility
 from guidectl.port import RigCommand
@@ -118,3 +119,24 @@ def test_an_independent_client_sees_counters_step_by_one_and_the_heartbeat_at_10
     assert len(commands) > 300 and sum(s == 1 for s in steps) / len(steps) >= 0.99
     assert 9 <= len(beats) <= 11  # 10 Hz for 1 s
     assert all((b[1] - a[1]) % 16 == 1 for a, b in itertools.pairwise(beats))
+
+
+def test_reconnect_attempts_back_off_instead_of_hammering(bus_pair):
+    """The loop asks for a reconnect every cycle while the link is lost; the port tries
+    at once, then after 0.1 s, 0.2 s, ... (it used to try twice within 54 ms)."""
+    link, _peer = bus_pair
+    attempts: list[float] = []
+
+    def failing_factory():
+        attempts.append(time.monotonic())
+        raise LinkError("rig not there")
+
+    port = LinkPort(link, LIMITS, failing_factory, reconnect_backoff=(0.1, 2.0))
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.75:
+        port.reconnect()  # as the loop does, once a cycle
+        time.sleep(0.001)
+    gaps = [b - a for a, b in itertools.pairwise(attempts)]
+    assert 3 <= len(attempts) <= 4  # at 0, then 0.1, 0.2, 0.4 s after each attempt ended
+    assert all(g >= 0.09 for g in gaps), gaps
+    assert gaps == sorted(gaps)  # doubling

@@ -266,3 +266,16 @@ def test_sweep_frequencies_bounded() -> None:
         _frequencies([1e-9], None)
     with pytest.raises(ConfigError, match="at most 100"):
         _frequencies([1.0] * 101, None)
+
+
+def test_a_failed_run_leaves_no_virtual_rig_log_behind() -> None:
+    """A ``with VirtualRig`` block that fails logs the rig's last lines and removes its
+    stderr file from the temp directory (it used to stay, one per failed run)."""
+    from guidectl.rig.virtual import VirtualRig
+
+    rig = VirtualRig("socketcand", clock="lockstep", extra_args=["--no-noise"])
+    with pytest.raises(RuntimeError, match="the run failed"), rig:
+        path = rig.stderr_path
+        assert path.exists()
+        raise RuntimeError("the run failed")
+    assert not path.exists()
