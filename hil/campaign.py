@@ -46,7 +46,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from guidectl.atomicio import atomic_write_text
 from guidectl.errors import ConfigError, ExperimentError
+from guidectl.plots import save_figure
 from guidectl.rig.profile import _SCHEMA, RigProfile, load_profile, parse_profile
 from guidectl.units import parse_quantity
 
@@ -1006,7 +1008,7 @@ def _claim(out_dir: Path, spec: CampaignSpec, columns: Sequence[str], runs: int)
         "columns": list(columns),
         "units": spec.units(),
     }
-    manifest.write_text(json.dumps(meta, indent=2))
+    atomic_write_text(manifest, json.dumps(meta, indent=2))
 
 
 def run_campaign(
@@ -1076,7 +1078,7 @@ def run_campaign(
         summary["parquet"] = str(out_dir / "results.parquet")
     if plot and rows:
         summary["plot"] = _plot(rows, out_dir / "p99.png", spec)
-    (out_dir / "summary.json").write_text(json.dumps(_no_nan(summary), indent=2))
+    atomic_write_text(out_dir / "summary.json", json.dumps(_no_nan(summary), indent=2))
     return CampaignResult(out_dir, len(tasks), len(todo), skipped, errors, wall, n_workers, summary)
 
 
@@ -1179,8 +1181,7 @@ def _plot(rows: Sequence[Mapping[str, str]], path: Path, spec: CampaignSpec) -> 
     if sc is not None:
         fig.colorbar(sc, ax=axes[0].tolist(), label="KL (rig)")
     fig.suptitle(f"{spec.name}: {len(ok)} runs ({spec.scenario_name})")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)  # atomic, and closes the figure
     return str(path)
 
 

@@ -37,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from guidectl.atomicio import atomic_write_text
 from guidectl.errors import ConfigError
 from guidectl.rig.profile import load_profile
 from hil.experiments import sweep
@@ -108,7 +109,7 @@ def kl2_profile(directory: str | Path) -> Path:
     )
     path = Path(directory) / "shelton1968-kl2.toml"
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text, encoding="utf-8")
+    atomic_write_text(path, text)
     load_profile(path)  # validate
     return path
 
@@ -251,8 +252,8 @@ def reproduce(
         if key in results and results[key].out is not None:
             shutil.copyfile(results[key].out / "bode.png", out / fig)
     summary = json_safe(summary)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
-    (out / "summary.md").write_text(_markdown(summary), encoding="utf-8")
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
+    atomic_write_text(out / "summary.md", _markdown(summary))
     return summary
 
 

@@ -451,10 +451,9 @@ class Design:
             f"{self.profile.rig_name}: discrete loop at V = {p.speed:.3g} m/s "
             f"(T1 = {p.T1:.3g} s), {p.loop_rate:g} Hz, {p.delay_cycles} cycle delay"
         )
-        out = Path(path)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, dpi=110)
-        return out
+        from guidectl.plots import save_figure  # atomic: the PNG is complete or absent
+
+        return save_figure(fig, Path(path), dpi=110)
 
 
 def _plant_at(
