@@ -279,3 +279,38 @@ def test_a_failed_run_leaves_no_virtual_rig_log_behind() -> None:
         assert path.exists()
         raise RuntimeError("the run failed")
     assert not path.exists()
+
+
+@pytest.mark.timeout(120)
+def test_lockstep_without_duration_runs_until_interrupted(tmp_path: Path) -> None:
+    """``guidectl run --lockstep`` with no ``--duration`` runs until Ctrl-C, as the README
+    says (it used to die at once with an OverflowError), then stops cleanly."""
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "guidectl.cli.main", "run", "--lockstep", "--json",
+         "--can-log", "none", "--log-dir", str(tmp_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and not list(tmp_path.glob("run-*/cycles.csv")):
+            time.sleep(0.2)
+        time.sleep(2.0)
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["duration_s"] > 0.5 and summary["error_mm"]["samples"] > 0
