@@ -40,7 +40,7 @@ __all__ = ["add_parser", "console_command"]
 SWITCH_INTERVAL = 0.0005
 """Interpreter thread switch interval while the console serves, s."""
 
-CONTROLLERS = {"pi-lead": "design", "zn-pid": "zn-pid"}
+CONTROLLERS = {"pi-lead": "design", "simc-pi": "simc-pi", "zn-pid": "zn-pid"}
 """Controller names offered on the page -> the design's name for them."""
 
 
@@ -97,7 +97,11 @@ def console_command(args: argparse.Namespace) -> int:
         raise ConfigError(f"--controller must be one of {', '.join(CONTROLLERS)} (got {first!r})")
     design = design_for_profile(profile, loop_rate=rate)
     controllers = {name: design.controller(which) for name, which in CONTROLLERS.items()}
-    margins = {"pi-lead": design.design.to_dict(), "zn-pid": design.zn.to_dict()}
+    margins = {
+        "pi-lead": design.design.to_dict(),
+        "simc-pi": design.simc.to_dict(),
+        "zn-pid": design.zn.to_dict(),
+    }
     settings = LoopSettings(
         rate_hz=rate,
         mode=args.mode,

@@ -12,7 +12,7 @@ Starlette app served by uvicorn in its own thread (never the loop's). Routes:
 ``POST /api/guide-point`` token  ``{"mm": 1.5}``
 ``POST /api/jog``         token  ``{"mm_s": -2}`` (used in manual mode)
 ``POST /api/deadband``    token  ``{"mm": 0.05}``
-``POST /api/controller``  token  ``{"controller": "pi-lead"|"zn-pid"}``
+``POST /api/controller``  token  ``{"controller": "pi-lead"|"simc-pi"|"zn-pid"}``
 ``POST /api/log``         token  ``{"record": true|false}`` (cycle log start/stop)
 ========================  =====  ==========================================================
 
