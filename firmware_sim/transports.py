@@ -237,9 +237,11 @@ class _SocketcandClient:
     """One TCP client of the socketcand server, with its own writer thread.
 
     The rig thread only queues text (:meth:`send_text` never blocks), so a client that
-    stops reading cannot stall the rig or the other clients: when its queue of
-    :attr:`QUEUE_LIMIT` items fills, it is disconnected (``too_slow``), as a socketcand
-    daemon drops a dead peer.
+    stops reading cannot stall the rig or the other clients. When its queue of
+    :attr:`QUEUE_LIMIT` items is full, further bus frames are dropped for it and counted
+    (:attr:`frames_dropped`), as a CAN socket's receive queue overflows for a reader that
+    falls behind; a client whose write stays blocked for :attr:`STALL_TIMEOUT` (it reads
+    nothing) is disconnected (``too_slow``), as a socketcand daemon drops a dead peer.
     """
 
     QUEUE_LIMIT = 8192
@@ -262,6 +264,7 @@ class _SocketcandClient:
         self.raw = False
         self.alive = True
         self.too_slow = False
+        self.frames_dropped = 0
         self.drop_reason = ""
         self.connected_at = time.monotonic()
         self.ready_at = 0.0  # frames wait until the handshake has settled
@@ -283,6 +286,9 @@ class _SocketcandClient:
         try:
             self._out.put_nowait((text, frame))
         except queue.Full:
+            if frame:  # a reader that fell behind loses frames, not its connection
+                self.frames_dropped += 1
+                return
             self.too_slow = True
             self.close()
 
@@ -296,6 +302,15 @@ class _SocketcandClient:
         self.alive = False
         with contextlib.suppress(OSError):
             self.sock.shutdown(socket.SHUT_RDWR)
+
+    def _send_all(self, data: bytes) -> None:
+        """Send ``data``; :exc:`TimeoutError` only if the client takes *nothing* for
+        :attr:`STALL_TIMEOUT` (``sendall``'s timeout is the total time, which would drop a
+        client that reads, only slower than a burst is written)."""
+        view = memoryview(data)
+        while view:
+            sent = self.sock.send(view)  # the socket's timeout: STALL_TIMEOUT per call
+            view = view[sent:]
 
     def _write_loop(self) -> None:
         while self.alive:
@@ -314,7 +329,7 @@ class _SocketcandClient:
                         batch.append(self._out.get_nowait()[0])
                 text = "".join(batch)
             try:
-                self.sock.sendall(text.encode("ascii"))
+                self._send_all(text.encode("ascii"))
             except TimeoutError:
                 # the client read nothing for STALL_TIMEOUT: drop it, free its slot
                 self.too_slow = True

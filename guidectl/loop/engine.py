@@ -440,6 +440,7 @@ class GuideLoop:
                 t = clock.now_s()
                 if t >= end - 1e-9:
                     break
+                self._t = t  # events of on_cycle carry the cycle they take effect in
                 if on_cycle is not None:
                     on_cycle(self, t)
                 self.cycle(t, lateness_ns / 1000.0)

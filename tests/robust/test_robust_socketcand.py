@@ -7,7 +7,9 @@ python-can's own ``socketcand`` interface (not written here).
 from __future__ import annotations
 
 import contextlib
+import logging
 import socket
+import threading
 import time
 from collections.abc import Iterator
 
@@ -197,6 +199,10 @@ def _rate(bus: can.BusABC, seconds: float) -> float:
 
 @pytest.mark.integration
 def test_200_non_reading_clients_do_not_starve_a_good_client() -> None:
+    # python-can's socketcand client logs a warning whenever a TCP read ends inside a
+    # frame; at 6 000 frames/s, captured by pytest, that logging alone slows the good
+    # client below the rig's rate (guidectl's own link silences it the same way)
+    logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
     rig = VirtualRig("socketcand", clock="realtime", extra_args=["--no-noise"])
     rig.start()
     socks: list[socket.socket] = []
@@ -207,8 +213,13 @@ def test_200_non_reading_clients_do_not_starve_a_good_client() -> None:
             _rate(good, 1.0)  # warm up
             base = _rate(good, 3.0)
             assert base > 1000, base
-            socks = _attack(host, port, 200)
+            # the attack runs beside the good client, which keeps reading all along (a
+            # client that itself stops reading while 200 connects go through is rightly
+            # dropped as too slow)
+            attacker = threading.Thread(target=lambda: socks.extend(_attack(host, port, 200)))
+            attacker.start()
             during = _rate(good, 3.0)
+            attacker.join(60)
             after = _rate(good, 2.0)
         finally:
             good.shutdown()
