@@ -560,8 +560,9 @@ class Runner:
         rec = _LoopRecorder()
         clock: LockstepClock | RealtimeClock = (
             # a missed acknowledgement inside the loop is a link fault the loop handles:
-            # wait briefly, not the runner's full timeout
-            LockstepClock(LockstepStepper(self.link, timeout=min(self.timeout_s, 0.25)))
+            # wait up to 1 s (a loaded machine can delay an acknowledgement by a few
+            # hundred ms without any fault), not the runner's full timeout
+            LockstepClock(LockstepStepper(self.link, timeout=min(self.timeout_s, 1.0)))
             if self.lockstep
             else RealtimeClock(spec.config.rate_hz)
         )
