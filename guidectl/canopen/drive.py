@@ -441,12 +441,12 @@ class Cia402Actuator:
         self._fb_callbacks.append(callback)
 
     def link_ok(self) -> bool:
-        """The drive's heartbeat arrives (within ``heartbeat_timeout``)."""
+        """The drive's heartbeat arrives (within ``heartbeat_timeout``). A heartbeat found
+        stale here is the ``link_lost`` event at once (not only at the SYNC thread's next
+        check), so the answer and :meth:`events` agree."""
+        self._check_heartbeat()
         with self._lock:
-            if self._last_hb is None:
-                return False
-            fresh = self._clock() - self._last_hb <= self.config.heartbeat_timeout_s
-            return self._link_ok and fresh
+            return self._last_hb is not None and self._link_ok
 
     def fault(self) -> DriveFault | None:
         """The drive's fault, or ``None``."""
