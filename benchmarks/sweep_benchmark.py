@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.experiments import sweep
-from hil.results import SweepResult
+from hil.sweep_results import SweepResult
 from hil.theory import EXPERIMENTS
 
 TARGET_S = 20.0

@@ -4,9 +4,9 @@
   velocity loop (motor encoder), the commanded acceleration limited, Coulomb friction
   (stick below the breakaway), backlash between the screw and the slider, end stops.
 * :class:`MachineWeb` -- the entering and exiting spans from the numeric beam model
-  (:class:`guidectl.web.numeric.NumericSpan`, with shear and the velocity-corrected
+  (:class:`guidectl.physics.numeric.NumericSpan`, with shear and the velocity-corrected
   tension of Eq. 2.5.4) and the web-mass correction of Ch. V
-  (:func:`guidectl.web.mass.moment_ratios`), integrated in plain floats.
+  (:func:`guidectl.physics.mass.moment_ratios`), integrated in plain floats.
 
 No physics is written here: the span's state equation is *probed* from the numeric
 model once per speed / tension (it is linear, so its coefficients are the accelerations
@@ -17,7 +17,7 @@ Web mass: for a steady sine the end moment of a span with mass is the massless o
 ``MR_tr`` (translation) and ``MR_ro`` (rotation), both ``1 + c (omega T1)^2 W4 + ...`` at
 low frequency. The translation term is realised in the time domain with
 ``(omega T1)^2 -> -T1^2 d^2/dt^2``, i.e. an added inertia of the span end
-``mu = -(a_y T1^2) c_tr W4``; ``c_tr`` is read off :func:`~guidectl.web.mass.moment_ratios`
+``mu = -(a_y T1^2) c_tr W4``; ``c_tr`` is read off :func:`~guidectl.physics.mass.moment_ratios`
 at ``omega T1 = 0.1``. The rotation ratio (a third derivative in the time domain) is
 left out; at the W4 of a plastic belt (1e-4) both corrections are below 1 % up to
 ``omega T1 = 3``.
@@ -30,9 +30,9 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from guidectl.web.mass import moment_ratios
-from guidectl.web.numeric import NumericSpan, SpanInput
-from guidectl.web.span import Span
+from guidectl.physics.mass import moment_ratios
+from guidectl.physics.numeric import NumericSpan, SpanInput
+from guidectl.physics.span import Span
 
 __all__ = ["MachineWeb", "ServoDrive"]
 

@@ -37,8 +37,8 @@ default) is the adversary the controller does not assume (:mod:`firmware_sim.mac
 * the truth drawn from the profile's ``[tolerances]`` with the seed
   (:mod:`firmware_sim.truth`, :meth:`Plant.truth`).
 
-Physics comes from :mod:`guidectl.web` (transfer functions, numeric beam) and
-:mod:`guidectl.kinematics`; this module only connects the blocks and integrates
+Physics comes from :mod:`guidectl.physics` (transfer functions, numeric beam) and
+:mod:`guidectl.physics.kinematics`; this module only connects the blocks and integrates
 them. The linear blocks are realised with states that keep their meaning when the
 web speed or tension changes (filtered inputs ``x, x'``), and discretised exactly
 (zero-order hold) at the plant step.
@@ -60,6 +60,8 @@ from scipy.linalg import expm
 from firmware_sim.machine import MachineWeb, ServoDrive
 from firmware_sim.truth import Truth, draw_truth, seed_streams
 from guidectl.errors import ConfigError
+from guidectl.physics import dynamics
+from guidectl.physics.numeric import NumericSpan
 from guidectl.protocol.messages import (
     EDGE_SENSOR_MESSAGES,
     FAULT_CHANNELS,
@@ -69,8 +71,6 @@ from guidectl.protocol.messages import (
     SliderStatus,
 )
 from guidectl.rig.profile import RigProfile
-from guidectl.web import dynamics
-from guidectl.web.numeric import NumericSpan
 
 __all__ = ["FIDELITIES", "Fidelity", "Plant", "PlantOutputs", "SensorReading"]
 
@@ -193,7 +193,7 @@ class Plant:
     fidelity : {"machine", "first", "second", "numeric"}
         ``machine`` (default): the richer model of the module notes. The ideal ones:
         Ch. III, Ch. IV (massless, with shear when the profile gives a shear modulus),
-        or the numeric beam model of :mod:`guidectl.web.numeric`.
+        or the numeric beam model of :mod:`guidectl.physics.numeric`.
     dt : float
         Plant integration step in s (default 1 ms for ``machine``, whose parts are
         discretised exactly or sub-stepped, 0.5 ms for the ideal fidelities).

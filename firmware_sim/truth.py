@@ -22,8 +22,8 @@ from typing import Any, cast
 
 import numpy as np
 
+from guidectl.physics.span import Span
 from guidectl.rig.profile import TOLERANCE_KEYS, RigProfile
-from guidectl.web.span import Span
 
 __all__ = ["N_HEADS", "Truth", "draw_truth", "seed_streams"]
 

@@ -1,7 +1,7 @@
 """guidectl: a hardware-in-the-loop controller for servo-positioned web guides.
 
 The physics is J. J. Shelton, *Lateral Dynamics of a Moving Web*, PhD thesis,
-Oklahoma State University, 1968 (see :mod:`guidectl.web`).
+Oklahoma State University, 1968 (see :mod:`guidectl.physics`).
 """
 
 from guidectl.errors import (

@@ -5,7 +5,7 @@ Every error raised on purpose by guidectl, firmware_sim or hil derives from
 catch either::
 
     GuidectlError
-    ├── PhysicsInputError   (ValueError)   non-physical argument to guidectl.web
+    ├── PhysicsInputError   (ValueError)   non-physical argument to guidectl.physics
     ├── StrokeRangeError    (ValueError)   stroke / angle beyond the mechanism's reach
     ├── ConfigError         (ValueError)   bad configuration value or type
     │   └── RigProfileError                bad rig profile (names the key)

@@ -1,13 +1,13 @@
 """hil: automated experiments (sine sweeps, bench scenarios) against a real or virtual rig.
 
-* :mod:`hil.messages` -- the plan vocabulary (:class:`~hil.messages.Msg` and its
+* :mod:`hil.steps` -- the plan vocabulary (:class:`~hil.steps.Msg` and its
   constructors);
 * :mod:`hil.runner` -- :class:`~hil.runner.Runner`, the one executor of plans
   (startup, execute, shutdown always);
 * :mod:`hil.plans` -- the §4.7 experiments (fixed roller, steering guide) and the
   closed-loop measurement as plans;
-* :mod:`hil.analysis` -- the frequency-response analyser's arithmetic;
-* :mod:`hil.results` -- :class:`~hil.results.SweepResult` and the point-by-point writer;
+* :mod:`hil.frequency_response` -- the frequency-response analyser's arithmetic;
+* :mod:`hil.sweep_results` -- :class:`~hil.sweep_results.SweepResult` and the point-by-point writer;
 * :mod:`hil.experiments` -- :func:`~hil.experiments.sweep`, one experiment from start to result;
 * :mod:`hil.fit` -- :func:`~hil.fit.fit_sweep`, KL / T1 / L/L1 from a sweep.
 
@@ -16,10 +16,10 @@ See docs/hil.md.
 
 from hil.experiments import sweep, virtual_rig_info
 from hil.fit import FitParameter, FitResult, fit_sweep
-from hil.messages import COMMANDS, Msg
 from hil.plans import THESIS_POINTS, Frequency, SweepSettings
-from hil.results import ResultWriter, SweepResult
 from hil.runner import Block, LoopRecord, LoopRun, RigState, Runner
+from hil.steps import COMMANDS, Msg
+from hil.sweep_results import ResultWriter, SweepResult
 
 __all__ = [
     "COMMANDS",

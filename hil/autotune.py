@@ -37,8 +37,8 @@ from guidectl.rig.virtual import VirtualRig
 from hil.experiments import RX_BUFFER, sweep, virtual_rig_info
 from hil.fit import fit_sweep
 from hil.plans import SweepSettings
-from hil.results import SweepResult, json_safe
 from hil.runner import ProgressCallback
+from hil.sweep_results import SweepResult, json_safe
 
 __all__ = ["AutotuneResult", "achieved_margins", "autotune", "write_fitted_profile"]
 

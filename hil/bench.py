@@ -66,8 +66,8 @@ from guidectl.protocol.messages import FAULT_CHANNELS, FaultCode, SimControl, Si
 from guidectl.rig import load_profile  # noqa: E402
 from guidectl.rig.virtual import VirtualRig  # noqa: E402
 from guidectl.units import parse_quantity  # noqa: E402
-from hil.messages import Msg, close_run, open_run, run_loop, save  # noqa: E402
 from hil.runner import LoopRecord, LoopRun, Runner  # noqa: E402
+from hil.steps import Msg, close_run, open_run, run_loop, save  # noqa: E402
 
 __all__ = [
     "CheckResult",

@@ -35,7 +35,7 @@ from hil.fit import fit_sweep
 from hil.plans import SweepSettings
 from hil.progress import ProgressBar
 from hil.reproduce import ITEMS, reproduce
-from hil.results import ResultWriter, SweepResult
+from hil.sweep_results import ResultWriter, SweepResult
 from hil.theory import EXPERIMENTS
 
 __all__ = ["build_parser", "main"]

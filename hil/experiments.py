@@ -2,9 +2,9 @@
 
 It picks the rig (a profile; with no real link it starts the virtual rig,
 ``firmware-sim``, itself), opens the link, writes the results point by point
-(:class:`~hil.results.ResultWriter`), runs the experiment's plan
+(:class:`~hil.sweep_results.ResultWriter`), runs the experiment's plan
 (:mod:`hil.plans`) with the :class:`~hil.runner.Runner`, and returns a
-:class:`~hil.results.SweepResult` (after drawing ``bode.png``).
+:class:`~hil.sweep_results.SweepResult` (after drawing ``bode.png``).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ from guidectl.protocol.codec import get_codec
 from guidectl.rig.profile import RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
 from hil.plans import THESIS_POINTS, Frequency, SweepSettings, closed_loop_plan, web_sweep_plan
-from hil.results import ResultWriter, SweepResult
 from hil.runner import ProgressCallback, Runner
+from hil.sweep_results import ResultWriter, SweepResult
 from hil.theory import EXPERIMENTS
 
 __all__ = ["DEFAULT_PROFILES", "TITLES", "sweep", "virtual_rig_info"]

@@ -8,7 +8,7 @@ least squares (:func:`scipy.optimize.least_squares`) on the complex response in
 logarithmic form: for each point the residual is ``log(H_model / H_measured)``,
 whose real part is the amplitude error in nepers and whose imaginary part the phase
 error in radians, each divided by the point's 1-sigma noise (from
-:mod:`hil.analysis`) combined with a floor of ``floor`` (0.3 %, 0.026 dB / 0.17 deg)
+:mod:`hil.frequency_response`) combined with a floor of ``floor`` (0.3 %, 0.026 dB / 0.17 deg)
 for what the noise figure does not cover (the rig's own discretisation, residual
 transients). The parameters are fitted as logarithms (they are positive and span
 decades), starting from the best point of a coarse grid, so no prior value is needed.
@@ -47,8 +47,8 @@ from scipy import stats
 from scipy.optimize import least_squares
 
 from guidectl.errors import ConfigError, ExperimentError, PhysicsInputError
-from guidectl.web.static import curvature_factor
-from hil.results import SweepResult, json_safe
+from guidectl.physics.static import curvature_factor
+from hil.sweep_results import SweepResult, json_safe
 from hil.theory import WebParameters, web_response
 
 __all__ = ["FIT_PARAMETERS", "FitParameter", "FitResult", "fit_sweep"]

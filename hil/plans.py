@@ -1,6 +1,6 @@
 """Experiment plans: the thesis' §4.7 tests and the closed-loop measurement.
 
-Every plan is a generator of :mod:`hil.messages` steps run by :class:`hil.runner.Runner`:
+Every plan is a generator of :mod:`hil.steps` steps run by :class:`hil.runner.Runner`:
 
 * :func:`web_sweep_plan` -- stepped-sine sweeps of the open web:
 
@@ -36,7 +36,7 @@ Per point (:func:`measure_point`), as a frequency-response analyser does:
    sensing heads' band; after the measurement a level far off target, a saturated
    head or distortion above ``thd_limit`` re-measures at a corrected amplitude;
 3. settle ``max(settle_cycles periods, settle_T1 * T1)`` of rig time, then integrate
-   over ``max(cycles, ceil(min_time f))`` whole cycles (:mod:`hil.analysis`: the
+   over ``max(cycles, ceil(min_time f))`` whole cycles (:mod:`hil.frequency_response`: the
    single-bin DFT of every channel, ratio, 2nd/3rd-harmonic distortion, noise and
    coherence); the two halves of the window are compared, and a point that is still
    moving is measured again (``retries``);
@@ -57,8 +57,8 @@ from numpy.typing import NDArray
 from guidectl.design.controller import Controller
 from guidectl.design.schedule import GainSchedule
 from guidectl.errors import ConfigError, ExperimentError
-from guidectl.kinematics import DoubleSlider
 from guidectl.loop.engine import GuideLoop, GuideSource, LoopConfig, Mode
+from guidectl.physics.kinematics import DoubleSlider
 from guidectl.protocol.messages import (
     ActuatorCommand,
     ActuatorMode,
@@ -66,8 +66,9 @@ from guidectl.protocol.messages import (
     ExciterTarget,
 )
 from guidectl.rig.profile import RigProfile
-from hil.analysis import Ratio, SineFit, fit_sine, ratio
-from hil.messages import (
+from hil.frequency_response import Ratio, SineFit, fit_sine, ratio
+from hil.runner import Block, LoopRecord, LoopRun, RigState
+from hil.steps import (
     Msg,
     acquire,
     close_run,
@@ -82,7 +83,6 @@ from hil.messages import (
     state,
     wait,
 )
-from hil.runner import Block, LoopRecord, LoopRun, RigState
 from hil.theory import WebParameters, loop_prediction, web_response
 
 __all__ = [
@@ -420,7 +420,7 @@ def measure_point(
     Returns
     -------
     dict
-        The record (see :data:`hil.results.POINT_COLUMNS`).
+        The record (see :data:`hil.sweep_results.POINT_COLUMNS`).
     """
     s = ctx.settings
     profile = ctx.profile

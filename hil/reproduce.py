@@ -43,8 +43,8 @@ from guidectl.rig.profile import load_profile
 from hil.experiments import sweep
 from hil.fit import fit_sweep
 from hil.plans import SweepSettings
-from hil.results import SweepResult, json_safe
 from hil.runner import ProgressCallback
+from hil.sweep_results import SweepResult, json_safe
 from hil.theory import WebParameters, web_response
 
 __all__ = ["ITEMS", "Item", "kl2_profile", "reproduce"]

@@ -1,7 +1,7 @@
 """The one runner of hil plans: startup, execute, shutdown (always).
 
-:class:`Runner` executes any plan (a generator of :class:`~hil.messages.Msg`, see
-:mod:`hil.messages` for the vocabulary) against one open rig link, in either clock:
+:class:`Runner` executes any plan (a generator of :class:`~hil.steps.Msg`, see
+:mod:`hil.steps` for the vocabulary) against one open rig link, in either clock:
 
 * **lockstep** (the virtual rig): rig time advances only when the runner asks
   (``SimControl advance``), in steps of at most ``max_step_s`` (80 ms by default,
@@ -55,7 +55,7 @@ from guidectl.protocol.messages import (
     from_signals,
 )
 from guidectl.rig.profile import RigProfile
-from hil.messages import Command, Msg
+from hil.steps import Command, Msg
 
 __all__ = [
     "CHANNELS",
@@ -500,14 +500,14 @@ class Runner:
 
     # -- dispatch ---------------------------------------------------------------------------
     def dispatch(self, msg: Msg) -> Any:
-        """Execute one message (see :mod:`hil.messages`) and return its result."""
+        """Execute one message (see :mod:`hil.steps`) and return its result."""
         if not isinstance(msg, Msg):
             raise ExperimentError(f"a plan must yield Msg objects (got {msg!r})")
         return self._handlers[msg.command](*msg.args, **msg.kwargs)
 
     @property
     def _handlers(self) -> dict[Command, Callable[..., Any]]:
-        """The handler of each plan command (every :class:`~hil.messages.Command`)."""
+        """The handler of each plan command (every :class:`~hil.steps.Command`)."""
         return {
             Command.HOLD: self._do_hold,
             Command.RELEASE: self._do_release,

@@ -1,9 +1,9 @@
 """Theory curves the sweeps are compared with (and fitted to).
 
 * ``fixed-roller`` -- ``Y_L/Y_0``, Eq. 4.2.7 (second order; 4.3.8 with shear) and
-  Eq. 3.2.3 (first order), :func:`guidectl.web.dynamics.fixed_roller`;
+  Eq. 3.2.3 (first order), :func:`guidectl.physics.dynamics.fixed_roller`;
 * ``steering-guide`` -- ``Y_L/Z``, Eq. 4.4.4 (4.5.5 with shear) and Eq. 3.3.4,
-  :func:`guidectl.web.dynamics.steering_guide`;
+  :func:`guidectl.physics.dynamics.steering_guide`;
 * ``closed-loop`` -- the design's prediction of the discrete loop: loop gain
   ``L = C(z) P(z)``, sensitivity ``S = 1/(1+L)``, complementary sensitivity
   ``T = L/(1+L)`` at ``z = exp(j omega Ts)``, with the compensator the gain schedule
@@ -19,11 +19,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from guidectl.design.plant import build_plant
+from guidectl.design.model import build_plant
 from guidectl.design.schedule import GainSchedule
 from guidectl.errors import ConfigError
+from guidectl.physics import dynamics
 from guidectl.rig.profile import RigProfile
-from guidectl.web import dynamics
 
 __all__ = [
     "EXPERIMENTS",

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 
 from guidectl.errors import RigProfileError
+from guidectl.physics import static
 from guidectl.rig import list_profiles, load_profile
 from guidectl.units import INCH
-from guidectl.web import static
 
 DEFAULT = (Path(__file__).parents[1] / "guidectl/rig/profiles/shelton1968.toml").read_text()
 

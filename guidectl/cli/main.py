@@ -6,7 +6,7 @@ import argparse
 from collections.abc import Sequence
 
 from guidectl import __version__
-from guidectl.cli import console, design, run, web
+from guidectl.cli import console, design, physics, run
 from guidectl.cli.common import add_common_options, run_main
 
 __all__ = ["build_parser", "main"]
@@ -21,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"guidectl {__version__}")
     add_common_options(parser)
     sub = parser.add_subparsers(dest="command", required=True)
-    web.add_parser(sub)
+    physics.add_parser(sub)
     design.add_parser(sub)
     run.add_parser(sub)
     console.add_parser(sub)

@@ -1,6 +1,6 @@
 """Loop design for the steering guide (thesis plant, PI-lead design, ZN baseline, schedule).
 
-* :mod:`~guidectl.design.plant` -- the linearised loop plant of a rig profile
+* :mod:`~guidectl.design.model` -- the linearised loop plant of a rig profile
   (:func:`build_plant` -> :class:`LoopPlant`), with the exact ``z^-k`` link delay;
 * :mod:`~guidectl.design.compensator` -- the automatic PI-with-lead design (and why
   that structure), the Ziegler-Nichols PID baseline, Tustin pre-warped discretisation;
@@ -36,7 +36,7 @@ from guidectl.design.compensator import (
 )
 from guidectl.design.controller import Controller
 from guidectl.design.feedforward import FeedForward
-from guidectl.design.plant import LoopPlant, build_plant, check_speed
+from guidectl.design.model import LoopPlant, build_plant, check_speed
 from guidectl.design.result import (
     CONTROLLERS,
     Design,

@@ -19,7 +19,7 @@ import control
 import numpy as np
 from numpy.typing import NDArray
 
-from guidectl.design.plant import LoopPlant
+from guidectl.design.model import LoopPlant
 
 __all__ = [
     "DisturbanceMetrics",

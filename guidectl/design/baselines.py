@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 
 from guidectl.design.compensator import Compensator
-from guidectl.design.plant import LoopPlant
+from guidectl.design.model import LoopPlant
 from guidectl.errors import ConfigError
 
 __all__ = ["FOPDT", "fit_fopdt", "fit_fopdt_step", "simc_pi"]

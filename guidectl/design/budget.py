@@ -46,7 +46,7 @@ from scipy.linalg import solve_discrete_lyapunov
 
 from guidectl.design.analysis import closed_loop, fast_margins, frequency_grid
 from guidectl.design.compensator import Compensator, DesignSpec, _phase_at
-from guidectl.design.plant import LoopPlant
+from guidectl.design.model import LoopPlant
 from guidectl.errors import ConfigError
 from guidectl.rig.profile import RigProfile
 

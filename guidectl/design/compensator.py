@@ -90,7 +90,7 @@ from guidectl.design.analysis import (
     frequency_grid,
     peak_rate_for_upstream_step,
 )
-from guidectl.design.plant import LoopPlant
+from guidectl.design.model import LoopPlant
 from guidectl.errors import ConfigError
 
 __all__ = [

@@ -1,13 +1,13 @@
 """Feed-forward from the upstream sensing head (y0, EdgeSensor1) through the span dynamics.
 
 The web at the sensing head is ``y2 = P(s) u + Pd(s) y0`` with (see
-:mod:`guidectl.design.plant`)::
+:mod:`guidectl.design.model`)::
 
     P  = S(s) (y_L/d)(s) W2(s),   y_L/d = dz (1 - W_e0) + L dth W_Ltheta
     Pd = W_e0(s) W2(s)
 
 (``S = 1/(tau s + 1)`` the servo, ``W_e0``, ``W_Ltheta`` the thesis' web-at-the-roller
-transfer functions, :func:`guidectl.web.dynamics.web_at_roller`, ``W2`` the exiting span).
+transfer functions, :func:`guidectl.physics.dynamics.web_at_roller`, ``W2`` the exiting span).
 The stroke that cancels the upstream web's effect on ``y2`` is therefore::
 
     u_ff = F(s) y0,   F = -Pd/P = -(tau s + 1) W_e0 / (y_L/d)
@@ -38,8 +38,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from guidectl.errors import ConfigError
+from guidectl.physics import dynamics
 from guidectl.rig.profile import RigProfile
-from guidectl.web import dynamics
 
 __all__ = ["FeedForward", "bilinear"]
 

@@ -36,7 +36,7 @@ from guidectl.design.compensator import (
 )
 from guidectl.design.controller import Controller
 from guidectl.design.feedforward import FeedForward
-from guidectl.design.plant import LoopPlant, build_plant, check_speed
+from guidectl.design.model import LoopPlant, build_plant, check_speed
 from guidectl.design.schedule import GainSchedule, ScheduleCheck, build_schedule
 from guidectl.errors import ConfigError
 from guidectl.rig.profile import RigProfile, load_profile
@@ -558,7 +558,7 @@ def design_schedules(
     profile : RigProfile or str, optional
         The rig or a profile name / path (default ``shelton1968``).
     loop_rate, delay_cycles, stroke, order
-        As for :func:`~guidectl.design.plant.build_plant`.
+        As for :func:`~guidectl.design.model.build_plant`.
     spec : DesignSpec, optional
     crawl_fraction : float
         Lowest scheduled speed as a fraction of ``machine.max_speed`` (default 0.1).

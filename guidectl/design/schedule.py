@@ -26,7 +26,7 @@ import numpy as np
 
 from guidectl.design.analysis import closed_loop, fast_margins, frequency_grid
 from guidectl.design.compensator import Compensator
-from guidectl.design.plant import LoopPlant
+from guidectl.design.model import LoopPlant
 from guidectl.errors import ConfigError
 
 __all__ = ["GainSchedule", "ScheduleCheck", "build_schedule", "verify_schedule"]

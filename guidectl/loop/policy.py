@@ -29,12 +29,12 @@ import enum
 from dataclasses import dataclass
 
 from guidectl.design.controller import Controller
-from guidectl.kinematics import DoubleSlider
 from guidectl.loop.config import LoopConfig, Mode, StaleAction
+from guidectl.physics import static
+from guidectl.physics.kinematics import DoubleSlider
 from guidectl.port import RigCommand
 from guidectl.protocol.messages import ActuatorMode
 from guidectl.rig.profile import RigProfile
-from guidectl.web import static
 
 __all__ = ["STOP_MARGIN", "AngleLimits", "Faults", "ModePolicy", "Source"]
 

@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from guidectl.errors import ConfigError, PhysicsInputError, RigProfileError
-from guidectl.kinematics import DoubleSlider
+from guidectl.physics.kinematics import DoubleSlider
+from guidectl.physics.span import Span
 from guidectl.units import parse_quantity
-from guidectl.web.span import Span
 
 __all__ = [
     "DEFAULT_PROFILE",
@@ -177,7 +177,7 @@ class RigProfile:
 
     # -- physics views -----------------------------------------------------------------
     def entering_span(self, speed: float | None = None, tension: float | None = None) -> Span:
-        """The test guide's entering span as a :class:`~guidectl.web.Span`.
+        """The test guide's entering span as a :class:`~guidectl.physics.Span`.
 
         Parameters
         ----------

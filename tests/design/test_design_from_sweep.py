@@ -13,7 +13,7 @@ from guidectl.design import profile_from_fit
 from guidectl.errors import ConfigError
 from guidectl.rig import load_profile
 from hil.autotune import achieved_margins, write_fitted_profile
-from hil.results import SweepResult
+from hil.sweep_results import SweepResult
 
 
 def test_profile_from_fit_takes_the_fitted_modulus() -> None:

@@ -16,6 +16,7 @@ import serial
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
 from guidectl.loop.clock import LockstepClock
+from guidectl.physics import dynamics, static
 from guidectl.protocol import get_codec
 from guidectl.protocol.counters import CounterGen
 from guidectl.protocol.messages import (
@@ -30,7 +31,6 @@ from guidectl.protocol.messages import (
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 from guidectl.units import INCH
-from guidectl.web import dynamics, static
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 

@@ -1,5 +1,5 @@
 """The ``machine`` plant: what the design model leaves out, checked against what we did
-not write here (closed-form thesis theory in guidectl.web, kinematics, the profile's own
+not write here (closed-form thesis theory in guidectl.physics, kinematics, the profile's own
 numbers), and the truth drawn from the tolerances."""
 
 from __future__ import annotations
@@ -12,12 +12,12 @@ import pytest
 
 from firmware_sim.plant import Plant
 from firmware_sim.truth import draw_truth
+from guidectl.physics import dynamics, static
 from guidectl.protocol.messages import EdgeStatus, ExciterTarget
 from guidectl.rig import load_profile
 from guidectl.rig.profile import TOLERANCE_KEYS
 from guidectl.rig.virtual import VirtualRig
 from guidectl.units import INCH
-from guidectl.web import dynamics, static
 
 PROFILE = load_profile()
 IDEAL_PARTS = dataclasses.replace(

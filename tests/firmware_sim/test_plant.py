@@ -1,4 +1,4 @@
-"""The virtual rig's plant against guidectl.web (independent plant, same physics)."""
+"""The virtual rig's plant against guidectl.physics (independent plant, same physics)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import pytest
 
 from firmware_sim.plant import Plant
 from guidectl.errors import ConfigError
+from guidectl.physics import dynamics, static
 from guidectl.protocol.messages import EdgeStatus, ExciterTarget, SliderStatus
 from guidectl.rig import load_profile
 from guidectl.units import INCH
-from guidectl.web import dynamics, static
 
 PROFILE = load_profile()
 

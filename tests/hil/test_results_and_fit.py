@@ -14,7 +14,7 @@ import pytest
 from guidectl.errors import ConfigError, ExperimentError
 from guidectl.rig import load_profile
 from hil.fit import fit_sweep
-from hil.results import ResultWriter, SweepResult
+from hil.sweep_results import ResultWriter, SweepResult
 from hil.theory import WebParameters, web_response
 
 

@@ -17,7 +17,7 @@ from guidectl.protocol.messages import (
     FaultCode,
 )
 from guidectl.rig import load_profile
-from hil import messages as m
+from hil import steps as m
 from hil.runner import MISSING, Block, Runner
 
 PROFILE = "shelton1968"

@@ -25,7 +25,7 @@ import pytest
 
 from guidectl.atomicio import atomic_write_text
 from guidectl.plots import BodeCurve, bode_figure
-from hil.results import CSV_NAME, JSON_NAME, ResultWriter, SweepResult
+from hil.sweep_results import CSV_NAME, JSON_NAME, ResultWriter, SweepResult
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -276,7 +276,7 @@ def test_sweep_writer_on_a_full_tmpfs() -> None:
 
 def test_killed_writer_reads_back_stale(tmp_path: Path) -> None:
     code = (
-        "import os, sys; from hil.results import ResultWriter; "
+        "import os, sys; from hil.sweep_results import ResultWriter; "
         "w = ResultWriter(sys.argv[1]); w.start({'plan': {}}); w.point({'index': 0}); "
         "os.kill(os.getpid(), 9)"
     )

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web import dynamics, static
+from guidectl.physics import dynamics, static
 
 W = np.logspace(-2, 2, 81)  # omega T1 values
 

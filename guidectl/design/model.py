@@ -33,8 +33,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from guidectl.errors import ConfigError, StrokeRangeError
+from guidectl.physics import dynamics
 from guidectl.rig.profile import RigProfile
-from guidectl.web import dynamics
 
 __all__ = ["LoopPlant", "build_plant", "check_speed", "ss_response"]
 

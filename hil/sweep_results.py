@@ -337,7 +337,7 @@ class SweepResult:
     Attributes
     ----------
     header : dict
-        Run description (see :mod:`hil.results`).
+        Run description (see :mod:`hil.sweep_results`).
     points : list of dict
         One record per measured point, in frequency-list order.
     status : str

@@ -1,9 +1,9 @@
 """The closed-form Ch. IV transfer functions against an independent numeric span model.
 
-:mod:`guidectl.web.numeric` solves the static beam boundary-value problem numerically
+:mod:`guidectl.physics.numeric` solves the static beam boundary-value problem numerically
 and integrates the steering laws 4.1.2 / 4.1.6 in time (ERRATA, "A check that needs no
 formula from the text"); its simulated frequency response must reproduce
-:mod:`guidectl.web.dynamics`.
+:mod:`guidectl.physics.dynamics`.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ import pytest
 from scipy.integrate import solve_bvp
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web import dynamics, static
-from guidectl.web.ends import end_functions, span_point_functions
-from guidectl.web.numeric import NumericSpan, SpanInput, simulate_frequency_response
+from guidectl.physics import dynamics, static
+from guidectl.physics.ends import end_functions, span_point_functions
+from guidectl.physics.numeric import NumericSpan, SpanInput, simulate_frequency_response
 
 TOL = 1e-3  # relative complex error demanded of the frequency responses
 WT1 = np.array([0.3, 1.0, 3.0])
@@ -172,7 +172,7 @@ def test_influence_coefficients_match_scipy_solve_bvp(KeL: float, shear: float) 
     ("KeL", "shear"), [(0.01, 0.0), (0.3, 0.25), (1.0, 0.1), (2.0, 0.0), (10.0, 0.25), (40.0, 0.1)]
 )
 def test_influence_coefficients_agree_with_end_functions(KeL: float, shear: float) -> None:
-    """Cross-check of :mod:`guidectl.web.ends`: I = [[-f1, f2], [g1, -g2]]."""
+    """Cross-check of :mod:`guidectl.physics.ends`: I = [[-f1, f2], [g1, -g2]]."""
     ef = end_functions(KeL, shear)
     closed = np.array([[-ef.f1, ef.f2], [ef.g1, -ef.g2]], dtype=float)
     got = NumericSpan(KeL, T1, shear).influence
@@ -279,8 +279,8 @@ def test_independent_roller_angle_input_matches_web_at_roller() -> None:
     model a nonlinear double slider needs (angle and lateral shift not proportional)."""
     import numpy as np
 
-    from guidectl.web import dynamics
-    from guidectl.web.numeric import NumericSpan, SpanInput
+    from guidectl.physics import dynamics
+    from guidectl.physics.numeric import NumericSpan, SpanInput
 
     for kl, phi in [(2.0, 0.0), (0.6, 0.2)]:
         T1, L, w = 0.5, 1.3, 2.0  # omega = 2 rad/s, omega T1 = 1

@@ -9,7 +9,7 @@ import pytest
 from thesis_data import TABLE_II
 
 from guidectl.errors import PhysicsInputError, StrokeRangeError
-from guidectl.kinematics import DoubleSlider
+from guidectl.physics.kinematics import DoubleSlider
 from guidectl.units import INCH
 
 GUIDE = DoubleSlider(13.75 * INCH, math.radians(15.0))

@@ -6,8 +6,8 @@ import math
 from dataclasses import dataclass
 
 from guidectl.errors import PhysicsInputError
+from guidectl.physics._hyper import check_positive
 from guidectl.units import INCH, LB_PER_IN3_WEIGHT, LBF, PSI
-from guidectl.web._hyper import check_positive
 
 __all__ = ["Span"]
 

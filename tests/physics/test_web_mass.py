@@ -7,8 +7,8 @@ import pytest
 from scipy.integrate import solve_bvp
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web import dynamics, mass, static
-from guidectl.web.ends import end_functions
+from guidectl.physics import dynamics, mass, static
+from guidectl.physics.ends import end_functions
 
 
 def _numeric_end_curvature(KL: float, wT1: float, W4: float, translate: bool) -> float:

@@ -2,7 +2,7 @@
 
 Nothing here is transcribed from the OCR text: the beam solution, its boundary
 conditions and the steering laws are written down and solved from scratch, and
-the implementation in guidectl.web is compared with the result.
+the implementation in guidectl.physics is compared with the result.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from guidectl.web import dynamics, static
-from guidectl.web.ends import end_functions
+from guidectl.physics import dynamics, static
+from guidectl.physics.ends import end_functions
 
 
 @pytest.fixture(scope="module")

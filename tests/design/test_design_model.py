@@ -9,8 +9,8 @@ import pytest
 
 from guidectl.design import build_plant
 from guidectl.errors import ConfigError
+from guidectl.physics import dynamics
 from guidectl.rig import RigProfile
-from guidectl.web import dynamics
 
 
 def test_dc_gain_is_the_static_steering_factor(profiles: dict[str, RigProfile]) -> None:

@@ -23,9 +23,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web._hyper import as_result, check_kl
-from guidectl.web.ends import end_functions
-from guidectl.web.static import curvature_factor
+from guidectl.physics._hyper import as_result, check_kl
+from guidectl.physics.ends import end_functions
+from guidectl.physics.static import curvature_factor
 
 __all__ = ["moment_ratios", "root_ratios", "steering_guide_with_mass"]
 

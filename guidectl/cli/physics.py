@@ -9,9 +9,9 @@ import numpy as np
 
 from guidectl.cli.common import emit_json, finite_float, int_range
 from guidectl.errors import ConfigError
+from guidectl.physics import dynamics, static
+from guidectl.physics.ends import end_functions
 from guidectl.plots import BodeCurve, bode_figure
-from guidectl.web import dynamics, static
-from guidectl.web.ends import end_functions
 
 __all__ = ["MAX_POINTS", "add_parser"]
 

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError, StrokeRangeError
-from guidectl.web._hyper import as_result
+from guidectl.physics._hyper import as_result
 
 __all__ = ["DoubleSlider"]
 

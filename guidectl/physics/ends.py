@@ -25,7 +25,7 @@ corrected), ``f2`` is Eq. 4.1.24, and ``g1 = g2 = 0``; ``f1 -> 6``, ``f2 -> 4`` 
 ``KL -> 0``.
 
 The shear model is the thesis' own (§2.4): the shear angle is ``n N / AG`` with
-``N = -EI y'''``; see :mod:`guidectl.web.static`.
+``N = -EI y'''``; see :mod:`guidectl.physics.static`.
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web._hyper import as_result, check_kl, check_shear, sech, x_minus_tanh
-from guidectl.web.static import curvature_factor
+from guidectl.physics._hyper import as_result, check_kl, check_shear, sech, x_minus_tanh
+from guidectl.physics.static import curvature_factor
 
 __all__ = ["EndFunctions", "end_functions", "f1", "f2", "span_point_functions"]
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from guidectl.errors import ExperimentError
-from hil.analysis import fit_sine, ratio
+from hil.frequency_response import fit_sine, ratio
 
 TS = 1e-3
 

@@ -12,12 +12,14 @@ dynamics
     Ch. III / IV: transfer functions of rollers and guides (python-control).
 mass
     Ch. V: moment ratios and the steering guide with web inertia.
+kinematics
+    App. A: the double slider's exact kinematics (stroke to roller angle and shift).
 numeric
     An independent numeric model: the beam boundary-value problem solved at every
     time step plus the steering laws, integrated in time.
 """
 
-from guidectl.web import dynamics, ends, mass, static
-from guidectl.web.span import Span
+from guidectl.physics import dynamics, ends, mass, static
+from guidectl.physics.span import Span
 
 __all__ = ["Span", "dynamics", "ends", "mass", "static"]

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web._hyper import (
+from guidectl.physics._hyper import (
     as_result,
     check_kl,
     check_shear,

@@ -11,8 +11,8 @@ from scipy.optimize import brentq
 from thesis_data import TABLE_I
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web import Span, static
-from guidectl.web.ends import end_functions
+from guidectl.physics import Span, static
+from guidectl.physics.ends import end_functions
 
 
 def test_table_I_normal_force_within_scatter() -> None:

@@ -10,7 +10,7 @@ The second-order (massless) theory rests on the steering laws::
     d2y_L/dt2   = V^2 d2y/dx2|_L + d2z/dt2 - V d(gamma_L)/dt           (4.1.5 / 4.1.6)
 
 with the span's end curvature and end shear angle given, at every instant, by
-the static beam under the current end conditions (:mod:`guidectl.web.ends`).
+the static beam under the current end conditions (:mod:`guidectl.physics.ends`).
 For the steering guide this gives (re-derived, it agrees with Eq. 4.5.5)::
 
     Y_L     (1+g2)/f1 T1^2 s^2 + (Kc + (L/L1) g2/f1) T1 s + L Kc/L1
@@ -35,9 +35,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web._hyper import check_finite, check_positive
-from guidectl.web.ends import end_functions, span_point_functions
-from guidectl.web.static import curvature_factor
+from guidectl.physics._hyper import check_finite, check_positive
+from guidectl.physics.ends import end_functions, span_point_functions
+from guidectl.physics.static import curvature_factor
 
 __all__ = [
     "between_rollers",

@@ -11,9 +11,9 @@ under its current end conditions, and that the downstream end obeys the steering
     d2y_L/dt2 = V**2 y''(L) + d2z/dt2 - V d(gamma_L)/dt              (4.1.5 / 4.1.6)
 
 This module solves that problem *numerically*; it uses none of the closed-form
-functions (``f1``, ``f2``, ``g1``, ``g2``, ``K_c``) of :mod:`guidectl.web.ends` and
-:mod:`guidectl.web.static`, so that the transfer functions of
-:mod:`guidectl.web.dynamics` can be checked against it.
+functions (``f1``, ``f2``, ``g1``, ``g2``, ``K_c``) of :mod:`guidectl.physics.ends` and
+:mod:`guidectl.physics.static`, so that the transfer functions of
+:mod:`guidectl.physics.dynamics` can be checked against it.
 
 Beam problem
 ------------
@@ -24,7 +24,7 @@ With ``xi = x/L``, ``Y = y/L`` and ``u = K_e L`` the beam is ``Y'''' = u**2 Y''`
     Y(1) = (y_L - y_0)/L,      Y'(1) = theta_L                 (total slope)
 
 and the thesis' own shear model (the one that reproduces §2.4, see
-:mod:`guidectl.web.static`): the shear angle is
+:mod:`guidectl.physics.static`): the shear angle is
 ``gamma = -(phi/(1+phi)) y'''/K_e**2 = -(phi/(1+phi)) Y'''/u**2``.
 
 It is discretised by Chebyshev spectral *integration* (not differentiation, which is
@@ -71,7 +71,7 @@ from numpy.polynomial import chebyshev as cheb
 from numpy.typing import ArrayLike, NDArray
 
 from guidectl.errors import PhysicsInputError
-from guidectl.web._hyper import check_finite
+from guidectl.physics._hyper import check_finite
 
 __all__ = ["NumericSpan", "SpanInput", "default_nodes", "simulate_frequency_response"]
 
