@@ -106,7 +106,7 @@ class LockstepStepper:
         Seconds to wait for each acknowledgement, and for the first one (set-up).
     """
 
-    def __init__(self, link: RigLink, timeout: float = 0.5, first_timeout: float = 3.0) -> None:
+    def __init__(self, link: RigLink, timeout: float = 1.0, first_timeout: float = 3.0) -> None:
         self.link = link
         self.timeout = float(timeout)
         self.first_timeout = float(first_timeout)
@@ -180,7 +180,7 @@ class LockstepClock:
         self,
         stepper: Stepper | RigLink,
         cycle_us: int = RIG_CYCLE_US,
-        timeout: float = 0.5,
+        timeout: float = 1.0,
         first_timeout: float = 3.0,
     ) -> None:
         if isinstance(stepper, RigLink):

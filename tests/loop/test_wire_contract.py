@@ -9,11 +9,17 @@ bus. It must see every ``ActuatorCommand``'s rolling counter step by one and the
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import can
 import pytest
@@ -26,8 +32,16 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 CODEC = get_codec()
 
 
-def test_an_independent_client_sees_counters_step_by_one_and_a_10_hz_heartbeat(tmp_path):
-    with VirtualRig("socketcand", clock="realtime") as rig:
+@contextlib.contextmanager
+def _guided_rig(
+    tmp_path: Path, run_args: list[str], rig_args: list[str] | None = None
+) -> Iterator[tuple[subprocess.Popen[str], can.BusABC]]:
+    """A stand-alone rig, ``guidectl run`` on it, and a bystander on a second connection.
+
+    Whatever happens in the test, the run is resumed (it may be stopped), killed if it
+    still runs, and the bystander's connection closed.
+    """
+    with VirtualRig("socketcand", clock="realtime", extra_args=rig_args or []) as rig:
         cfg = rig.link_config()
         bystander = can.Bus(
             interface="socketcand", host=cfg["host"], port=cfg["port"], channel=cfg["channel"]
@@ -37,34 +51,42 @@ def test_an_independent_client_sees_counters_step_by_one_and_a_10_hz_heartbeat(t
                 sys.executable, "-m", "guidectl.cli.main", "run",
                 "--link", "can", "--interface", "socketcand",
                 "--host", cfg["host"], "--port", str(cfg["port"]), "--channel", cfg["channel"],
-                "--duration", "3", "--json", "--can-log", "none",
-                "--log-dir", str(tmp_path),
+                "--json", "--can-log", "none", "--log-dir", str(tmp_path), *run_args,
             ],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
         )
-        frames: dict[str, list[tuple[float, int]]] = {"ActuatorCommand": [], "CtrlHeartbeat": []}
         try:
-            deadline = time.monotonic() + 60
-            while run.poll() is None and time.monotonic() < deadline:
-                msg = bystander.recv(0.1)
-                if msg is None or msg.is_error_frame:
-                    continue
-                try:
-                    name, signals = CODEC.decode(
-                        msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id
-                    )
-                except Exception:  # noqa: BLE001 - a bystander ignores what it cannot read
-                    continue
-                if name in frames:
-                    frames[name].append((time.monotonic(), int(signals["Counter"])))
-            out, err = run.communicate(timeout=30)
+            yield run, bystander
         finally:
             if run.poll() is None:
+                os.kill(run.pid, signal.SIGCONT)
                 run.kill()
                 run.wait(10)
             bystander.shutdown()
+
+
+def _decoded(bystander: can.BusABC, timeout: float) -> tuple[str, dict[str, Any]] | None:
+    """The next frame the bystander can read, decoded with the DBC, or ``None``."""
+    msg = bystander.recv(timeout)
+    if msg is None or msg.is_error_frame:
+        return None
+    try:
+        return CODEC.decode(msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id)
+    except Exception:  # noqa: BLE001 - a bystander ignores what it cannot read
+        return None
+
+
+def test_an_independent_client_sees_counters_step_by_one_and_a_10_hz_heartbeat(tmp_path):
+    frames: dict[str, list[tuple[float, int]]] = {"ActuatorCommand": [], "CtrlHeartbeat": []}
+    with _guided_rig(tmp_path, ["--duration", "3"]) as (run, bystander):
+        deadline = time.monotonic() + 60
+        while run.poll() is None and time.monotonic() < deadline:
+            decoded = _decoded(bystander, 0.1)
+            if decoded is not None and decoded[0] in frames:
+                frames[decoded[0]].append((time.monotonic(), int(decoded[1]["Counter"])))
+        out, err = run.communicate(timeout=30)
     assert run.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["error_mm"]["samples"] > 200  # it guided (a loaded machine runs late)
@@ -81,62 +103,32 @@ def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_it
     """SIGSTOP ``guidectl run`` for 1.5 s: within 0.5 s the rig says ``fault`` (its
     heartbeat watchdog: no CtrlHeartbeat for 300 ms) and the slider stops; after
     SIGCONT the loop asks for the drive again (Enable 0 -> 1) and the rig runs again."""
-    import os
-    import signal
-
-    with VirtualRig("socketcand", clock="realtime", extra_args=["--no-noise"]) as rig:
-        cfg = rig.link_config()
-        bystander = can.Bus(
-            interface="socketcand", host=cfg["host"], port=cfg["port"], channel=cfg["channel"]
-        )
-        run = subprocess.Popen(
-            [
-                sys.executable, "-m", "guidectl.cli.main", "run",
-                "--link", "can", "--interface", "socketcand",
-                "--host", cfg["host"], "--port", str(cfg["port"]), "--channel", cfg["channel"],
-                "--duration", "7", "--json", "--can-log", "none", "--mode", "manual",
-                "--jog-speed", "1", "--log-dir", str(tmp_path),
-            ],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        states: list[tuple[float, str]] = []
-        strokes: list[tuple[float, int]] = []
-        stopped_at = resumed_at = first_command = None
-        try:
-            t0 = time.monotonic()
-            while run.poll() is None and time.monotonic() - t0 < 90:
-                now = time.monotonic()
-                # stop it once it has been guiding for a second (not during its start-up)
-                if stopped_at is None and first_command is not None and now - first_command > 1:
-                    os.kill(run.pid, signal.SIGSTOP)
-                    stopped_at = now
-                if stopped_at is not None and resumed_at is None and now - stopped_at > 1.5:
-                    os.kill(run.pid, signal.SIGCONT)
-                    resumed_at = now
-                msg = bystander.recv(0.05)
-                if msg is None or msg.is_error_frame:
-                    continue
-                try:
-                    name, signals = CODEC.decode(
-                        msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id
-                    )
-                except Exception:  # noqa: BLE001 - a bystander ignores what it cannot read
-                    continue
-                if name == "ActuatorCommand" and first_command is None:
-                    first_command = time.monotonic()
-                if name == "RigHeartbeat":
-                    states.append((time.monotonic(), str(signals["State"])))
-                elif name == "SliderFeedback":
-                    strokes.append((time.monotonic(), int(signals["Stroke"])))
-            out, err = run.communicate(timeout=60)
-        finally:
-            if run.poll() is None:
+    run_args = ["--duration", "7", "--mode", "manual", "--jog-speed", "1"]
+    states: list[tuple[float, str]] = []
+    strokes: list[tuple[float, int]] = []
+    stopped_at = resumed_at = first_command = None
+    with _guided_rig(tmp_path, run_args, ["--no-noise"]) as (run, bystander):
+        t0 = time.monotonic()
+        while run.poll() is None and time.monotonic() - t0 < 90:
+            now = time.monotonic()
+            # stop it once it has been guiding for a second (not during its start-up)
+            if stopped_at is None and first_command is not None and now - first_command > 1:
+                os.kill(run.pid, signal.SIGSTOP)
+                stopped_at = now
+            if stopped_at is not None and resumed_at is None and now - stopped_at > 1.5:
                 os.kill(run.pid, signal.SIGCONT)
-                run.kill()
-                run.wait(10)
-            bystander.shutdown()
+                resumed_at = now
+            decoded = _decoded(bystander, 0.05)
+            if decoded is None:
+                continue
+            name, signals = decoded
+            if name == "ActuatorCommand" and first_command is None:
+                first_command = time.monotonic()
+            if name == "RigHeartbeat":
+                states.append((time.monotonic(), str(signals["State"])))
+            elif name == "SliderFeedback":
+                strokes.append((time.monotonic(), int(signals["Stroke"])))
+        out, err = run.communicate(timeout=60)
     assert stopped_at is not None and resumed_at is not None
     assert run.returncode == 0, err
     fault_at = next((t for t, s in states if s == "fault" and t > stopped_at), None)
