@@ -102,8 +102,8 @@ class DriveTapBus(can.BusABC):
     def __init__(self, inner: can.BusABC, drive: Cia402Drive) -> None:
         self.inner = inner
         self.drive = drive
-        self.channel_info = getattr(inner, "channel_info", "drive tap")
-        super().__init__(channel=getattr(inner, "channel", None))
+        self.channel_info: str = str(getattr(inner, "channel_info", "drive tap"))
+        super().__init__(channel=self.channel_info)
 
     def __getattr__(self, name: str) -> Any:  # rejected, dropped_clients, send_corrupted ...
         return getattr(self.inner, name)
@@ -311,8 +311,9 @@ class Cia402Drive:
         if len(data) * 8 < pdo_map.length:
             self.node.emcy.send(0x8210, 0x11)  # PDO not processed due to length error
             return
-        if pdo_map.trans_type is not None and pdo_map.trans_type <= 240:
-            self._rpdo_pending[pdo_map.cob_id] = data  # applied at the next SYNC
+        cob_id, tt = pdo_map.cob_id, pdo_map.trans_type
+        if cob_id is not None and tt is not None and tt <= 240:
+            self._rpdo_pending[cob_id] = data  # applied at the next SYNC
         else:
             self._apply_rpdo(pdo_map, data)
 
@@ -325,7 +326,7 @@ class Cia402Drive:
             except canopen.sdo.SdoAbortedError as exc:
                 log.debug("drive: RPDO write 0x%04X refused: %s", var.index, exc)
 
-    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.stats.syncs += 1
         self._last_sync = self.clock()
         if not self._pdos_ready:
@@ -469,7 +470,7 @@ class Cia402Drive:
             if self.state in _VOLTAGE:
                 self.fault(EMCY_HEARTBEAT, "heartbeat_lost")
 
-    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         entry = self._raw(0x1016, 1)
         if can_id == 0x700 + ((entry >> 16) & 0x7F):
             self._hb_seen = self.clock()

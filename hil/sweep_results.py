@@ -186,10 +186,10 @@ class ResultWriter:
     def start(self, header: Mapping[str, Any]) -> None:
         """Open the run (or re-open the stored one when resuming)."""
         self.out.mkdir(parents=True, exist_ok=True)
-        header = json_safe(dict(header))
+        safe: dict[str, Any] = json_safe(dict(header))
         stored = self.load(self.out)
         if self.resume and stored is not None:
-            if stored["header"].get("plan") != header.get("plan"):
+            if stored["header"].get("plan") != safe.get("plan"):
                 raise ConfigError(
                     f"{self.out}: the stored sweep was planned differently; resume it with the "
                     "same experiment, rig, frequencies and settings (or use another output "
@@ -207,13 +207,13 @@ class ResultWriter:
                     f"{self.out} already holds a sweep; resume it (--resume; "
                     "resume=True in Python) or use another output directory"
                 )
-            self.header = header
+            self.header = safe
             self.records, self.history = [], []
         self.history.append(
             {
                 "started": _now(),
                 "status": "running",
-                "link": header.get("link"),
+                "link": safe.get("link"),
                 "pid": os.getpid(),
                 "host": socket.gethostname(),
             }
@@ -324,7 +324,7 @@ def _arr(points: Sequence[Mapping[str, Any]], key: str) -> NDArray[np.float64]:
 
 
 def _complex(mag: NDArray[np.float64], deg: NDArray[np.float64]) -> NDArray[np.complex128]:
-    return mag * np.exp(1j * np.radians(deg))
+    return np.asarray(mag * np.exp(1j * np.radians(deg)), dtype=np.complex128)
 
 
 @dataclass

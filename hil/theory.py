@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -69,11 +70,13 @@ class WebParameters:
         )
 
 
-def _tf_response(tf: object, omega: NDArray[np.float64]) -> NDArray[np.complex128]:
-    num = np.asarray(tf.num[0][0], dtype=float)  # type: ignore[attr-defined]
-    den = np.asarray(tf.den[0][0], dtype=float)  # type: ignore[attr-defined]
-    s = 1j * omega
-    return np.polyval(num, s) / np.polyval(den, s)
+def _tf_response(
+    tf: control.TransferFunction, omega: NDArray[np.float64]
+) -> NDArray[np.complex128]:
+    num = np.asarray(tf.num[0][0], dtype=np.float64)
+    den = np.asarray(tf.den[0][0], dtype=np.float64)
+    s = np.asarray(1j * omega, dtype=np.complex128)
+    return np.asarray(np.polyval(num, s) / np.polyval(den, s), dtype=np.complex128)
 
 
 def web_response(
