@@ -25,6 +25,7 @@ from guidectl.design.schedule import GainSchedule
 from guidectl.errors import ConfigError
 from guidectl.physics import dynamics
 from guidectl.rig.profile import RigProfile
+from hil.kinds import Experiment
 
 __all__ = [
     "EXPERIMENTS",
@@ -34,7 +35,8 @@ __all__ = [
     "web_response",
 ]
 
-EXPERIMENTS: tuple[str, ...] = ("fixed-roller", "steering-guide", "closed-loop")
+EXPERIMENTS: tuple[Experiment, ...] = tuple(Experiment)
+"""Every experiment (:class:`hil.kinds.Experiment`)."""
 
 
 @dataclass(frozen=True)
@@ -80,14 +82,14 @@ def _tf_response(
 
 
 def web_response(
-    experiment: str, omega: ArrayLike, params: WebParameters, order: int = 2
+    experiment: Experiment | str, omega: ArrayLike, params: WebParameters, order: int = 2
 ) -> NDArray[np.complex128]:
     """Theoretical ``Y_L/Y_0`` (fixed roller) or ``Y_L/Z`` (steering guide) at ``omega``.
 
     Parameters
     ----------
-    experiment : {"fixed-roller", "steering-guide"}
-        Which transfer function.
+    experiment : Experiment
+        ``FIXED_ROLLER`` or ``STEERING_GUIDE`` (or their strings): which transfer function.
     omega : array_like
         Angular frequencies, rad/s.
     params : WebParameters
@@ -100,9 +102,9 @@ def web_response(
     ndarray of complex
     """
     w = np.atleast_1d(np.asarray(omega, dtype=float))
-    if experiment == "fixed-roller":
+    if experiment == Experiment.FIXED_ROLLER:
         tf = dynamics.fixed_roller(params.KL, params.T1, shear=params.shear, order=order)
-    elif experiment == "steering-guide":
+    elif experiment == Experiment.STEERING_GUIDE:
         tf = dynamics.steering_guide(
             params.KL, params.T1, params.L_over_L1, shear=params.shear, order=order
         )
