@@ -32,7 +32,7 @@ import math
 import os
 import socket
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -42,8 +42,9 @@ from numpy.typing import NDArray
 
 from guidectl.atomicio import Opener, atomic_open, atomic_write_text
 from guidectl.errors import ConfigError, ExperimentError
+from hil.kinds import Experiment
 
-__all__ = ["POINT_COLUMNS", "ResultWriter", "SweepResult", "json_safe"]
+__all__ = ["POINT_COLUMNS", "ResultWriter", "SweepPoint", "SweepResult", "json_safe"]
 
 log = logging.getLogger(__name__)
 
@@ -52,53 +53,175 @@ JSON_NAME = "sweep.json"
 CSV_NAME = "points.csv"
 PLOT_NAME = "bode.png"
 
-POINT_COLUMNS: tuple[str, ...] = (
-    "index",
-    "wT1",
-    "freq_hz",
-    "omega_rad_s",
-    "mag",
-    "phase_deg",
-    "theory_mag",
-    "theory_phase_deg",
-    "theory1_mag",
-    "theory1_phase_deg",
-    "err_db",
-    "err_deg",
-    "mag_err_db",
-    "phase_err_deg",
-    "coherence",
-    "thd",
-    "thd_in",
-    "amplitude_m",
-    "input_amp_m",
-    "output_amp_m",
-    "cycles",
-    "samples",
-    "settle_s",
-    "settled",
-    "attempts",
-    "speed_m_s",
-    "tension_N",
-    "T1_s",
-    "rel_mag",
-    "rel_phase_deg",
-    "linearity_db",
-    "linearity_deg",
-    "linearity_err_db",
-    "linearity_err_deg",
-    "S_mag",
-    "S_phase_deg",
-    "T_mag",
-    "T_phase_deg",
-    "theory_S_mag",
-    "theory_S_phase_deg",
-    "theory_T_mag",
-    "theory_T_phase_deg",
-    "t_start_s",
-    "notes",
-)
-"""Columns of ``points.csv`` (experiment-specific ones are empty where they do not apply)."""
+
+@dataclass(frozen=True, kw_only=True)
+class SweepPoint:
+    """One measured point of a sweep: the schema of ``points.csv`` and of ``sweep.json``.
+
+    Every field is a column of ``points.csv``, in this order
+    (:data:`POINT_COLUMNS`); a point's record in ``sweep.json`` is :meth:`to_record`
+    (the fields that apply, JSON-safe). Fields that only one experiment measures are
+    ``None`` (an empty cell) for the others. SI units; phases in degrees.
+
+    Attributes
+    ----------
+    index : int
+        Position in the sweep's frequency list.
+    wT1, freq_hz, omega_rad_s : float
+        The point's ``omega T1`` (with the measured ``T1``), Hz, rad/s.
+    wT1_requested, hz_requested : float, optional
+        What the frequency list asked for (one of them).
+    mag, phase_deg : float
+        The measured response (web sweeps ``Y_L/Y_0`` or ``Y_L/Z``; closed loop ``L``).
+    theory_mag, theory_phase_deg : float
+        The theory at the point (second order; closed loop: the design's prediction).
+    theory1_mag, theory1_phase_deg : float, optional
+        First-order theory (web sweeps).
+    err_db, err_deg : float
+        Measured minus theory.
+    mag_err_db, phase_err_deg, coherence : float
+        Noise figures of the response (:class:`hil.frequency_response.Ratio`).
+    thd, thd_in : float
+        Harmonic distortion, worst of input and output / the input's.
+    amplitude_m, input_amp_m, output_amp_m : float
+        Excitation amplitude (closed loop: the guide point's), fitted input and output
+        amplitudes.
+    noise_in_m, noise_out_m : float, optional
+        Residual noise of the input and output fits (web sweeps).
+    cycles, samples, attempts : int
+        Integrated cycles, samples in the window, measurements made.
+    lost_samples : int, optional
+        Rig cycles missing from the window (web sweeps).
+    settle_s : float
+        Settling time before the window.
+    settled : bool
+        Whether the window's two halves agreed.
+    halves_differ : float, optional
+        Their relative difference (web sweeps).
+    speed_m_s, tension_N, T1_s : float
+        The web during the window.
+    KL : float, optional
+        ``K L`` at the measured speed and tension (web sweeps).
+    exciter : str, optional
+        ``"fixed Hz"`` or ``"rig-locked wT1"`` (web sweeps).
+    rel_mag, rel_phase_deg : float, optional
+        Steering guide: ``(Y_L - Z)/Z``, what the roller-mounted head saw (Eq. 4.7.1).
+    linearity_amplitude_m, linearity_db, linearity_deg, linearity_err_db, linearity_err_deg
+        The linearity repeat (``SweepSettings.linearity``): its amplitude, the change of
+        the response and the noise of that change.
+    S_*, T_*, theory_S_*, theory_T_*, S_err_*, T_err_*, S_coherence, T_coherence
+        Closed loop: sensitivity and complementary sensitivity, measured and predicted.
+    C_*, theory_C_*, P_*, theory_P_*, u_per_r
+        Closed loop: compensator ``U/E`` and plant ``Y/U``, measured and predicted, and
+        the command amplitude per guide-point amplitude.
+    t_start_s : float
+        Rig time at the start of the point.
+    notes : list of str
+        What the measurement had to do (re-levelled, re-locked, ...).
+    """
+
+    index: int
+    wT1: float
+    wT1_requested: float | None = None
+    hz_requested: float | None = None
+    freq_hz: float
+    omega_rad_s: float
+    mag: float
+    phase_deg: float
+    theory_mag: float
+    theory_phase_deg: float
+    theory1_mag: float | None = None
+    theory1_phase_deg: float | None = None
+    err_db: float
+    err_deg: float
+    mag_err_db: float
+    phase_err_deg: float
+    coherence: float
+    thd: float
+    thd_in: float
+    amplitude_m: float
+    input_amp_m: float
+    output_amp_m: float
+    noise_in_m: float | None = None
+    noise_out_m: float | None = None
+    cycles: int
+    samples: int
+    lost_samples: int | None = None
+    settle_s: float
+    settled: bool
+    halves_differ: float | None = None
+    attempts: int
+    speed_m_s: float
+    tension_N: float
+    T1_s: float
+    KL: float | None = None
+    exciter: str | None = None
+    # steering guide
+    rel_mag: float | None = None
+    rel_phase_deg: float | None = None
+    # linearity repeat
+    linearity_amplitude_m: float | None = None
+    linearity_db: float | None = None
+    linearity_deg: float | None = None
+    linearity_err_db: float | None = None
+    linearity_err_deg: float | None = None
+    # closed loop
+    S_mag: float | None = None
+    S_phase_deg: float | None = None
+    T_mag: float | None = None
+    T_phase_deg: float | None = None
+    theory_S_mag: float | None = None
+    theory_S_phase_deg: float | None = None
+    theory_T_mag: float | None = None
+    theory_T_phase_deg: float | None = None
+    S_err_db: float | None = None
+    S_err_deg: float | None = None
+    T_err_db: float | None = None
+    T_err_deg: float | None = None
+    S_coherence: float | None = None
+    T_coherence: float | None = None
+    C_mag: float | None = None
+    C_phase_deg: float | None = None
+    theory_C_mag: float | None = None
+    theory_C_phase_deg: float | None = None
+    P_mag: float | None = None
+    P_phase_deg: float | None = None
+    theory_P_mag: float | None = None
+    theory_P_phase_deg: float | None = None
+    u_per_r: float | None = None
+    t_start_s: float
+    notes: list[str] = field(default_factory=list)
+
+    def to_record(self) -> dict[str, Any]:
+        """The point's ``sweep.json`` record: every field that applies (not ``None``)."""
+        rec: dict[str, Any] = json_safe({f.name: getattr(self, f.name) for f in fields(self)})
+        return {k: v for k, v in rec.items() if v is not None}
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> SweepPoint:
+        """A stored record back as a point (``null`` in a float field: not finite).
+
+        Raises
+        ------
+        ExperimentError
+            If the record lacks a field every point has.
+        """
+        required = {f.name for f in fields(cls) if f.default is MISSING}
+        required -= {f.name for f in fields(cls) if f.default_factory is not MISSING}
+        missing = sorted(required - set(record))
+        if missing:
+            raise ExperimentError(f"a stored sweep point lacks {', '.join(missing)}")
+        kw: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name in record:
+                v = record[f.name]
+                kw[f.name] = math.nan if v is None and f.name in required else v
+        return cls(**kw)
+
+
+POINT_COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(SweepPoint))
+"""Columns of ``points.csv``: the fields of :class:`SweepPoint` (experiment-specific ones
+are empty where they do not apply)."""
 
 
 def json_safe(obj: Any) -> Any:
@@ -466,7 +589,7 @@ class SweepResult:
         pts = []
         for p in self.points:
             d = {k: p.get(k) for k in keys}
-            if self.experiment == "closed-loop":
+            if self.experiment == Experiment.CLOSED_LOOP:
                 d.update({k: p.get(k) for k in extra})
             pts.append(d)
         return json_safe(
@@ -496,9 +619,6 @@ class SweepResult:
         -------
         Path
         """
-        from guidectl.plots import BodeCurve, BodePoints, bode_figure
-        from hil.theory import WebParameters, web_response
-
         if path is None:
             if self.out is None:
                 raise ConfigError("plot: give a path (this result has no directory)")
@@ -509,30 +629,42 @@ class SweepResult:
         where = f"{rig.get('name', '?')}" + (
             f" (virtual, {rig.get('fidelity')})" if rig.get("virtual") else ""
         )
-        if self.experiment == "closed-loop":
-            curve = h.get("prediction_curve") or {}
-            fhz = np.asarray(curve.get("freq_hz", []), dtype=float)
-            curves = []
-            for key, style in (("L", "-"), ("S", "--"), ("T", ":")):
-                if fhz.size:
-                    resp = _complex(
-                        np.asarray(curve[f"{key}_mag"], dtype=float),
-                        np.asarray(curve[f"{key}_phase_deg"], dtype=float),
-                    )
-                    curves.append(BodeCurve(fhz, resp, f"{key} predicted (design)", style))
-            pts = []
-            for key, marker, mk, pk in (
-                ("L", "o", "mag", "phase_deg"),
-                ("S", "s", "S_mag", "S_phase_deg"),
-                ("T", "^", "T_mag", "T_phase_deg"),
-            ):
-                resp = _complex(self.column(mk), self.column(pk))
-                pts.append(BodePoints(self.freq_hz, resp, f"{key} measured", marker=marker))
-            title = f"{title}\n{where}"
-            return bode_figure(
-                curves, path, title=title, xlabel="frequency (Hz)", points=pts, opener=opener
-            )
-        th = h.get("theory", {})
+        if self.experiment == Experiment.CLOSED_LOOP:
+            return self._plot_loop(Path(path), f"{title}\n{where}", opener)
+        return self._plot_web(Path(path), title, where, opener)
+
+    def _plot_loop(self, path: Path, title: str, opener: Opener) -> Path:
+        """``L, S, T`` measured over the design's predicted curves."""
+        from guidectl.plots import BodeCurve, BodePoints, bode_figure
+
+        curve = self.header.get("prediction_curve") or {}
+        fhz = np.asarray(curve.get("freq_hz", []), dtype=float)
+        curves = []
+        for key, style in (("L", "-"), ("S", "--"), ("T", ":")):
+            if fhz.size:
+                resp = _complex(
+                    np.asarray(curve[f"{key}_mag"], dtype=float),
+                    np.asarray(curve[f"{key}_phase_deg"], dtype=float),
+                )
+                curves.append(BodeCurve(fhz, resp, f"{key} predicted (design)", style))
+        pts = []
+        for key, marker, mk, pk in (
+            ("L", "o", "mag", "phase_deg"),
+            ("S", "s", "S_mag", "S_phase_deg"),
+            ("T", "^", "T_mag", "T_phase_deg"),
+        ):
+            resp = _complex(self.column(mk), self.column(pk))
+            pts.append(BodePoints(self.freq_hz, resp, f"{key} measured", marker=marker))
+        return bode_figure(
+            curves, path, title=title, xlabel="frequency (Hz)", points=pts, opener=opener
+        )
+
+    def _plot_web(self, path: Path, title: str, where: str, opener: Opener) -> Path:
+        """The web sweep over the second- and first-order theory (Figs. 4.7.4, 4.7.7/8)."""
+        from guidectl.plots import BodeCurve, BodePoints, bode_figure
+        from hil.theory import WebParameters, web_response
+
+        th = self.header.get("theory", {})
         params = WebParameters(
             KL=float(th["KL"]),
             T1=float(th["T1_s"]),
@@ -544,7 +676,10 @@ class SweepResult:
         hi = float(np.nanmax(w)) * 2 if w.size else 20.0
         x = np.logspace(np.log10(lo), np.log10(hi), 300)
         omega = x / params.T1
-        eqs = {"fixed-roller": ("4.2.7", "3.2.3"), "steering-guide": ("4.4.4", "3.3.4")}
+        eqs: dict[str, tuple[str, str]] = {
+            Experiment.FIXED_ROLLER: ("4.2.7", "3.2.3"),
+            Experiment.STEERING_GUIDE: ("4.4.4", "3.3.4"),
+        }
         e2, e1 = eqs.get(self.experiment, ("2nd order", "1st order"))
         curves = [
             BodeCurve(x, web_response(self.experiment, omega, params, 2), f"Eq. {e2} (2nd order)"),
@@ -561,7 +696,7 @@ class SweepResult:
             )
         ]
         desc = f"KL = {params.KL:.3g}"
-        if self.experiment == "steering-guide":
+        if self.experiment == Experiment.STEERING_GUIDE:
             kc = th.get("Kc_L_over_L1")
             desc += "" if kc is None else f", Kc L/L1 = {float(kc):.3g}"
         return bode_figure(
