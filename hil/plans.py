@@ -46,8 +46,9 @@ Per point (:func:`measure_point`), as a frequency-response analyser does:
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Generator, Mapping, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
@@ -67,6 +68,7 @@ from guidectl.protocol.messages import (
 )
 from guidectl.rig.profile import RigProfile
 from hil.frequency_response import Ratio, SineFit, fit_sine, ratio
+from hil.kinds import Experiment, Lock
 from hil.runner import Block, LoopRecord, LoopRun, RigState
 from hil.steps import (
     Msg,
@@ -83,7 +85,8 @@ from hil.steps import (
     state,
     wait,
 )
-from hil.theory import WebParameters, loop_prediction, web_response
+from hil.sweep_results import SweepPoint
+from hil.theory import LoopPrediction, WebParameters, loop_prediction, web_response
 
 __all__ = [
     "THESIS_POINTS",
@@ -123,6 +126,13 @@ class Frequency:
         """``wT1=2`` or ``0.5 Hz``."""
         return f"wT1={self.wT1:g}" if self.wT1 is not None else f"{self.hz:g} Hz"
 
+    def hz_at(self, T1: float) -> float:
+        """The frequency in Hz for a web whose ``T1`` is ``T1`` s."""
+        if self.hz is not None:
+            return self.hz
+        assert self.wT1 is not None  # __post_init__: exactly one of the two
+        return self.wT1 / (2 * math.pi * T1)
+
     def to_dict(self) -> dict[str, float | None]:
         return {"wT1": self.wT1, "hz": self.hz}
 
@@ -156,8 +166,9 @@ class SweepSettings:
         Repeat each point at this fraction of its amplitude (linearity check).
     thd_limit : float
         Distortion above this re-measures at half the amplitude (auto-level).
-    lock : {"host", "rig"}
-        Who keeps ``omega T1`` locked to the speed (see :mod:`hil.plans`).
+    lock : Lock
+        Who keeps ``omega T1`` locked to the speed (see :mod:`hil.plans`; the strings
+        ``"host"`` and ``"rig"`` are accepted).
     speed_tolerance : float
         Relative speed change that re-locks a point.
     retries : int
@@ -175,7 +186,7 @@ class SweepSettings:
     rate_fraction: float = 0.5
     linearity: float | None = None
     thd_limit: float = 0.05
-    lock: str = "host"
+    lock: Lock = Lock.HOST
     speed_tolerance: float = 2e-3
     retries: int = 2
 
@@ -216,8 +227,7 @@ class SweepSettings:
             raise ConfigError(f"amplitude must lie in (0, 0.05] m (got {self.amplitude!r})")
         if self.linearity is not None and not (0 < self.linearity < 10 and self.linearity != 1):
             raise ConfigError(f"linearity must be a positive factor != 1 (got {self.linearity!r})")
-        if self.lock not in ("host", "rig"):
-            raise ConfigError(f"lock must be 'host' or 'rig' (got {self.lock!r})")
+        object.__setattr__(self, "lock", Lock.parse(self.lock))  # e.g. "rig" from sweep.json
         if isinstance(self.retries, bool) or int(self.retries) != self.retries or self.retries < 0:
             raise ConfigError(f"retries must be an integer >= 0 (got {self.retries!r})")
 
@@ -259,7 +269,7 @@ class _Lock:
         return ExciterCommand(amplitude, frequency_hz=self.f_hz, enable=True, target=target)
 
 
-def _lock(freq: Frequency, speed: float, span_length: float, lock: str) -> _Lock:
+def _lock(freq: Frequency, speed: float, span_length: float, lock: Lock) -> _Lock:
     T1 = span_length / speed
     if freq.hz is not None:
         f = round(freq.hz / EXCITER_HZ_RESOLUTION) * EXCITER_HZ_RESOLUTION
@@ -268,7 +278,7 @@ def _lock(freq: Frequency, speed: float, span_length: float, lock: str) -> _Lock
         omega = 2 * math.pi * f
         return _Lock(f, omega, omega * T1, T1, None)
     assert freq.wT1 is not None
-    if lock == "rig":
+    if lock is Lock.RIG:
         wq = round(freq.wT1 / EXCITER_WT1_RESOLUTION) * EXCITER_WT1_RESOLUTION
         omega = wq / T1
         return _Lock(omega / (2 * math.pi), omega, wq, T1, wq)
@@ -354,9 +364,9 @@ class _Measured:
     drift: float
 
 
-def _analyse(experiment: str, blk: Block, omega: float, guide: DoubleSlider) -> _Measured:
+def _analyse(experiment: Experiment, blk: Block, omega: float, guide: DoubleSlider) -> _Measured:
     """Fit the window: ``Y_L/Y_0`` or, via Eq. 4.7.1, ``Y_L/Z``."""
-    if experiment == "fixed-roller":
+    if experiment is Experiment.FIXED_ROLLER:
         ok = blk.valid("y0", "yL")
         t, x, y = blk.t[ok], blk["y0"][ok], blk["yL"][ok]
         fx, fy = fit_sine(t, x, omega), fit_sine(t, y, omega)
@@ -379,23 +389,69 @@ def _analyse(experiment: str, blk: Block, omega: float, guide: DoubleSlider) -> 
 class PointContext:
     """What :func:`measure_point` needs to know about the experiment."""
 
-    experiment: str
+    experiment: Experiment
     profile: RigProfile
     settings: SweepSettings
     total: int = 1
 
+    def __post_init__(self) -> None:
+        if not Experiment.parse(self.experiment).is_web:
+            raise ConfigError(f"measure_point measures web sweeps, not {self.experiment!r}")
+        object.__setattr__(self, "experiment", Experiment(self.experiment))
+
     @property
     def target(self) -> ExciterTarget:
-        if self.experiment == "fixed-roller":
+        if self.experiment is Experiment.FIXED_ROLLER:
             return ExciterTarget.ERROR_INPUT_GUIDE
         return ExciterTarget.STEERING_GUIDE
 
     @property
     def input_per_command(self) -> float:
         """Input per unit exciter amplitude (``dz/dd`` at mid-stroke for the steering guide)."""
-        if self.experiment == "fixed-roller":
+        if self.experiment is Experiment.FIXED_ROLLER:
             return 1.0
         return float(self.profile.guide().pose(0.0)[3])
+
+
+def _window(s: SweepSettings, f_hz: float, T1: float) -> tuple[int, float]:
+    """Integration cycles and settling time (s) of a point at ``f_hz`` on a web of ``T1``."""
+    cycles = max(s.cycles, math.ceil(s.min_time * f_hz - 1e-9))
+    settle = max(s.settle_cycles / f_hz, s.settle_T1 * T1)
+    return int(cycles), settle
+
+
+def _db(measured: complex, theory: complex) -> float:
+    return 20 * math.log10(abs(measured) / abs(theory))
+
+
+def _err_deg(measured: complex, theory: complex) -> float:
+    return _wrap_deg(_deg(measured) - _deg(theory))
+
+
+@dataclass
+class _Attempts:
+    """One web-sweep point while it is measured (and re-measured)."""
+
+    lk: _Lock
+    amp: float
+    speed: float
+    notes: list[str]
+    attempts: int = 0
+    cycles: int = 0
+    settle: float = 0.0
+    need_settle: bool = True
+    result: _Measured | None = None
+    blk: Block | None = None
+
+    @property
+    def window(self) -> float:
+        """The integration window, s."""
+        return self.cycles / self.lk.f_hz
+
+    def measured(self) -> tuple[_Measured, Block]:
+        """The last analysed window and its block."""
+        assert self.result is not None and self.blk is not None
+        return self.result, self.blk
 
 
 def measure_point(
@@ -403,8 +459,8 @@ def measure_point(
     index: int,
     freq: Frequency,
     gain_estimate: float | None,
-) -> Generator[Msg, Any, dict[str, Any]]:
-    """Plan piece: measure one point of a web sweep; returns its record.
+) -> Generator[Msg, Any, SweepPoint]:
+    """Plan piece: measure one point of a web sweep; returns it.
 
     Parameters
     ----------
@@ -419,156 +475,257 @@ def measure_point(
 
     Returns
     -------
-    dict
-        The record (see :data:`hil.sweep_results.POINT_COLUMNS`).
+    SweepPoint
+        The point (a row of ``points.csv``).
     """
-    s = ctx.settings
-    profile = ctx.profile
-    guide = profile.guide()
-    L = profile.spans_entering
-    notes: list[str] = []
     st: RigState = yield state()
-    speed, tension = _speed(st, profile)
-    lk = _lock(freq, speed, L, s.lock)
-    requested = freq.hz if freq.hz is not None else freq.wT1 / (2 * math.pi * lk.T1)
+    speed, tension = _speed(st, ctx.profile)
+    run = _first_attempt(ctx, freq, speed, gain_estimate)
+    yield from _measure_until_good(ctx, index, freq, run)
+    point = _web_point(ctx, index, freq, run, st.t, tension)
+    if ctx.settings.linearity is not None:
+        point = yield from _linearity(ctx, index, freq, run, point)
+    return point
+
+
+def _first_attempt(
+    ctx: PointContext, freq: Frequency, speed: float, gain_estimate: float | None
+) -> _Attempts:
+    """Lock the frequency at the measured speed and choose the first amplitude."""
+    s = ctx.settings
+    lk = _lock(freq, speed, ctx.profile.spans_entering, s.lock)
+    notes: list[str] = []
+    requested = freq.hz_at(lk.T1)
     if abs(lk.f_hz - requested) > 0.01 * requested:
         notes.append(f"frequency quantised to {lk.f_hz:.3f} Hz (asked {requested:.4g} Hz)")
-    amp, n = _amplitude(s, lk.omega, gain_estimate, profile, ctx.input_per_command)
-    notes += n
-    t_start = st.t
-    attempts = 0
-    result: _Measured | None = None
-    cycles = settle = 0.0
-    blk: Block | None = None
-    need_settle = True
+    amp, n = _amplitude(s, lk.omega, gain_estimate, ctx.profile, ctx.input_per_command)
+    return _Attempts(lk, amp, speed, notes + n)
+
+
+def _measure_until_good(
+    ctx: PointContext, index: int, freq: Frequency, run: _Attempts
+) -> Generator[Msg, Any, None]:
+    """Settle, integrate and analyse until the window is good or the retries are used up."""
+    s = ctx.settings
+    guide = ctx.profile.guide()
     while True:
-        attempts += 1
-        cycles = max(s.cycles, math.ceil(s.min_time * lk.f_hz - 1e-9))
-        window = cycles / lk.f_hz
-        settle = max(s.settle_cycles / lk.f_hz, s.settle_T1 * lk.T1)
-        yield progress(index, ctx.total, freq.label, (settle if need_settle else 0.0) + window)
-        yield hold("ExciterCommand", lk.command(amp, ctx.target))
-        if need_settle:
-            yield wait(settle)
-        blk = yield acquire(window)
-        need_settle = True
-        v = float(np.nanmedian(blk.speed))
-        last = attempts > s.retries
-        if math.isfinite(v) and abs(v - speed) > s.speed_tolerance * speed and not last:
-            notes.append(f"speed moved {speed:.4g} -> {v:.4g} m/s: re-locked")
-            speed = v
-            lk = _lock(freq, speed, L, s.lock)
+        run.attempts += 1
+        run.cycles, run.settle = _window(s, run.lk.f_hz, run.lk.T1)
+        span = (run.settle if run.need_settle else 0.0) + run.window
+        yield progress(index, ctx.total, freq.label, span)
+        yield hold("ExciterCommand", run.lk.command(run.amp, ctx.target))
+        if run.need_settle:
+            yield wait(run.settle)
+        blk: Block = yield acquire(run.window)
+        run.blk, run.need_settle = blk, True
+        last = run.attempts > s.retries
+        if not last and _relocked(ctx, freq, run, blk):
             continue
-        chans = ("y0", "yL") if ctx.experiment == "fixed-roller" else ("yL",)
-        if blk.saturated(*chans) or blk.saturated("stroke"):
-            if last or s.amplitude is not None:
-                notes.append("a sensing head or the slider saturated")
-            else:
-                notes.append(f"saturation at {amp * 1e3:.3g} mm: halved")
-                amp = _round_um(amp / 2)
-                continue
-        result = _analyse(ctx.experiment, blk, lk.omega, guide)
-        if last:
-            break
-        if s.amplitude is None:
-            out = result.fy.amplitude
-            thd = max(result.quality.thd_in, result.quality.thd_out)
-            if thd > s.thd_limit and amp / 2 >= s.min_amplitude:
-                notes.append(f"THD {thd:.1%} at {amp * 1e3:.3g} mm: halved")
-                amp = _round_um(amp / 2)
-                continue
-            g = abs(result.H)
-            new_amp, _ = _amplitude(s, lk.omega, g, profile, ctx.input_per_command)
-            if (out < s.level / 4 or out > s.level * 4) and abs(new_amp - amp) > 0.2 * amp:
-                notes.append(f"level {out * 1e3:.3g} mm at {amp * 1e3:.3g} mm: re-levelled")
-                amp = new_amp
-                continue
-        if not result.settled:
-            notes.append(f"not settled (halves differ by {result.drift:.2%}): measured again")
-            need_settle = False
+        if _halved_for_saturation(ctx, run, blk, last):
             continue
-        break
-    assert result is not None and blk is not None
+        run.result = _analyse(ctx.experiment, blk, run.lk.omega, guide)
+        if last or not _measure_again(ctx, run, run.result):
+            return
+
+
+def _relocked(ctx: PointContext, freq: Frequency, run: _Attempts, blk: Block) -> bool:
+    """If the web speed moved during the window: lock the frequency again."""
+    v = float(np.nanmedian(blk.speed))
+    if not (math.isfinite(v) and abs(v - run.speed) > ctx.settings.speed_tolerance * run.speed):
+        return False
+    run.notes.append(f"speed moved {run.speed:.4g} -> {v:.4g} m/s: re-locked")
+    run.speed = v
+    run.lk = _lock(freq, v, ctx.profile.spans_entering, ctx.settings.lock)
+    return True
+
+
+def _halved_for_saturation(ctx: PointContext, run: _Attempts, blk: Block, last: bool) -> bool:
+    """If a head or the slider saturated: halve the amplitude (unless it is fixed or final)."""
+    chans = ("y0", "yL") if ctx.experiment is Experiment.FIXED_ROLLER else ("yL",)
+    if not (blk.saturated(*chans) or blk.saturated("stroke")):
+        return False
+    if last or ctx.settings.amplitude is not None:
+        run.notes.append("a sensing head or the slider saturated")
+        return False
+    run.notes.append(f"saturation at {run.amp * 1e3:.3g} mm: halved")
+    run.amp = _round_um(run.amp / 2)
+    return True
+
+
+def _measure_again(ctx: PointContext, run: _Attempts, result: _Measured) -> bool:
+    """Auto-level (distortion, level far off target) and settling: measure once more?"""
+    s = ctx.settings
+    if s.amplitude is None:
+        out = result.fy.amplitude
+        thd = max(result.quality.thd_in, result.quality.thd_out)
+        if thd > s.thd_limit and run.amp / 2 >= s.min_amplitude:
+            run.notes.append(f"THD {thd:.1%} at {run.amp * 1e3:.3g} mm: halved")
+            run.amp = _round_um(run.amp / 2)
+            return True
+        new_amp, _ = _amplitude(s, run.lk.omega, abs(result.H), ctx.profile, ctx.input_per_command)
+        if (out < s.level / 4 or out > s.level * 4) and abs(new_amp - run.amp) > 0.2 * run.amp:
+            run.notes.append(f"level {out * 1e3:.3g} mm at {run.amp * 1e3:.3g} mm: re-levelled")
+            run.amp = new_amp
+            return True
+    if not result.settled:
+        run.notes.append(f"not settled (halves differ by {result.drift:.2%}): measured again")
+        run.need_settle = False
+        return True
+    return False
+
+
+def _web_point(
+    ctx: PointContext,
+    index: int,
+    freq: Frequency,
+    run: _Attempts,
+    t_start: float,
+    tension: float,
+) -> SweepPoint:
+    """The measured point beside the theory at the speed and tension of its window."""
+    result, blk = run.measured()
+    notes, lk, q = run.notes, run.lk, result.quality
     if not result.settled:
         notes.append(f"not settled: halves differ by {result.drift:.2%}")
-    if result.quality.thd_out > s.thd_limit or result.quality.thd_in > s.thd_limit:
+    if q.thd_out > ctx.settings.thd_limit or q.thd_in > ctx.settings.thd_limit:
         notes.append("harmonic distortion above the limit")
     v = float(np.nanmedian(blk.speed))
     tn = float(np.nanmedian(blk.tension))
     if not (math.isfinite(tn) and tn > 0):
         tn = tension
-    params = WebParameters.from_profile(profile, v, tn)
+    params = WebParameters.from_profile(ctx.profile, v, tn)
     th2 = complex(web_response(ctx.experiment, [lk.omega], params, 2)[0])
     th1 = complex(web_response(ctx.experiment, [lk.omega], params, 1)[0])
-    H = result.H
-    rec: dict[str, Any] = {
-        "index": index,
-        "wT1": lk.omega * params.T1,
-        "wT1_requested": freq.wT1,
-        "hz_requested": freq.hz,
-        "freq_hz": lk.f_hz,
-        "omega_rad_s": lk.omega,
-        "mag": abs(H),
-        "phase_deg": _deg(H),
-        "theory_mag": abs(th2),
-        "theory_phase_deg": _deg(th2),
-        "theory1_mag": abs(th1),
-        "theory1_phase_deg": _deg(th1),
-        "err_db": 20 * math.log10(abs(H) / abs(th2)),
-        "err_deg": _wrap_deg(_deg(H) - _deg(th2)),
-        "mag_err_db": result.quality.mag_err_db,
-        "phase_err_deg": result.quality.phase_err_deg,
-        "coherence": result.quality.coherence,
-        "thd": max(result.quality.thd_out, result.quality.thd_in),
-        "thd_in": result.quality.thd_in,
-        "amplitude_m": amp,
-        "input_amp_m": result.fx.amplitude,
-        "output_amp_m": result.fy.amplitude,
-        "noise_in_m": result.fx.sigma,
-        "noise_out_m": result.fy.sigma,
-        "cycles": int(cycles),
-        "samples": len(blk),
-        "lost_samples": blk.lost,
-        "settle_s": settle,
-        "settled": result.settled,
-        "halves_differ": result.drift,
-        "attempts": attempts,
-        "speed_m_s": v,
-        "tension_N": tn,
-        "T1_s": params.T1,
-        "KL": params.KL,
-        "exciter": "rig-locked wT1" if lk.omega_t1_cmd is not None else "fixed Hz",
-        "t_start_s": t_start,
-        "notes": notes,
-    }
-    if result.rel is not None:
-        rec["rel_mag"] = abs(result.rel)
-        rec["rel_phase_deg"] = _deg(result.rel)
-    if s.linearity is not None:
-        amp2 = _round_um(amp * s.linearity)
-        yield hold("ExciterCommand", lk.command(amp2, ctx.target))
-        yield progress(
-            index, ctx.total, f"{freq.label} x{s.linearity:g}", settle + cycles / lk.f_hz
-        )
-        yield wait(settle)
-        blk2 = yield acquire(cycles / lk.f_hz)
-        r2 = _analyse(ctx.experiment, blk2, lk.omega, guide)
-        rec["linearity_amplitude_m"] = amp2
-        rec["linearity_db"] = 20 * math.log10(abs(r2.H) / abs(H))
-        rec["linearity_deg"] = _wrap_deg(_deg(r2.H) - _deg(H))
-        rec["linearity_err_db"] = math.hypot(result.quality.mag_err_db, r2.quality.mag_err_db)
-        rec["linearity_err_deg"] = math.hypot(
-            result.quality.phase_err_deg, r2.quality.phase_err_deg
-        )
-    return rec
+    H, rel = result.H, result.rel
+    return SweepPoint(
+        index=index,
+        wT1=lk.omega * params.T1,
+        wT1_requested=freq.wT1,
+        hz_requested=freq.hz,
+        freq_hz=lk.f_hz,
+        omega_rad_s=lk.omega,
+        mag=abs(H),
+        phase_deg=_deg(H),
+        theory_mag=abs(th2),
+        theory_phase_deg=_deg(th2),
+        theory1_mag=abs(th1),
+        theory1_phase_deg=_deg(th1),
+        err_db=_db(H, th2),
+        err_deg=_err_deg(H, th2),
+        mag_err_db=q.mag_err_db,
+        phase_err_deg=q.phase_err_deg,
+        coherence=q.coherence,
+        thd=max(q.thd_out, q.thd_in),
+        thd_in=q.thd_in,
+        amplitude_m=run.amp,
+        input_amp_m=result.fx.amplitude,
+        output_amp_m=result.fy.amplitude,
+        noise_in_m=result.fx.sigma,
+        noise_out_m=result.fy.sigma,
+        cycles=run.cycles,
+        samples=len(blk),
+        lost_samples=blk.lost,
+        settle_s=run.settle,
+        settled=result.settled,
+        halves_differ=result.drift,
+        attempts=run.attempts,
+        speed_m_s=v,
+        tension_N=tn,
+        T1_s=params.T1,
+        KL=params.KL,
+        exciter="rig-locked wT1" if lk.omega_t1_cmd is not None else "fixed Hz",
+        rel_mag=None if rel is None else abs(rel),
+        rel_phase_deg=None if rel is None else _deg(rel),
+        t_start_s=t_start,
+        notes=notes,
+    )
+
+
+def _linearity(
+    ctx: PointContext, index: int, freq: Frequency, run: _Attempts, point: SweepPoint
+) -> Generator[Msg, Any, SweepPoint]:
+    """Plan piece: the point again at ``linearity`` times its amplitude; the change."""
+    factor = ctx.settings.linearity
+    assert factor is not None
+    first, _ = run.measured()
+    amp2 = _round_um(run.amp * factor)
+    yield hold("ExciterCommand", run.lk.command(amp2, ctx.target))
+    yield progress(index, ctx.total, f"{freq.label} x{factor:g}", run.settle + run.window)
+    yield wait(run.settle)
+    blk2 = yield acquire(run.window)
+    again = _analyse(ctx.experiment, blk2, run.lk.omega, ctx.profile.guide())
+    q1, q2 = first.quality, again.quality
+    return dataclasses.replace(
+        point,
+        linearity_amplitude_m=amp2,
+        linearity_db=_db(again.H, first.H),
+        linearity_deg=_err_deg(again.H, first.H),
+        linearity_err_db=math.hypot(q1.mag_err_db, q2.mag_err_db),
+        linearity_err_deg=math.hypot(q1.phase_err_deg, q2.phase_err_deg),
+    )
 
 
 def _exciter_off() -> ExciterCommand:
     return ExciterCommand(0.0, frequency_hz=0.0, enable=False)
 
 
+MeasureFn = Callable[[int, Frequency, Mapping[str, Any] | None], Generator[Msg, Any, SweepPoint]]
+"""``measure(index, frequency, previous record)``: a plan piece measuring one point."""
+
+
+def _each_point(
+    freqs: Sequence[Frequency], done: Sequence[Mapping[str, Any]], measure: MeasureFn
+) -> Generator[Msg, Any, list[dict[str, Any]]]:
+    """Plan piece: measure every point not ``done``, saving each as it finishes.
+
+    ``measure`` gets the previous point's record (measured now or before a resume), from
+    which a point takes its estimates (the gain for auto-level, the command amplitude).
+    Returns every record (old and new) in frequency-list order.
+    """
+    records = [dict(r) for r in done]
+    by_index = {int(r["index"]): r for r in records}
+    total = len(freqs)
+    previous: Mapping[str, Any] | None = None
+    for i, fr in enumerate(freqs):
+        if i in by_index:
+            previous = by_index[i]
+            continue
+        yield progress(i, total, fr.label)
+        point = yield from measure(i, fr, previous)
+        for note in point.notes:
+            yield log(f"{fr.label}: {note}")
+        rec = point.to_record()
+        yield save(rec)
+        records.append(rec)
+        previous = rec
+    yield progress(total, total, "done")
+    return sorted(records, key=lambda r: int(r["index"]))
+
+
+def _web_header(
+    experiment: Experiment, profile: RigProfile, header: Mapping[str, Any], st: RigState
+) -> dict[str, Any]:
+    """The run header with the measured start state and the theory's parameters."""
+    speed, tension = _speed(st, profile)
+    params = WebParameters.from_profile(profile, speed, tension)
+    steering = experiment is Experiment.STEERING_GUIDE
+    full = dict(header)
+    full["start"] = {"speed_m_s": speed, "tension_N": tension, "t_s": st.t}
+    full["theory"] = {
+        "KL": params.KL,
+        "T1_s": params.T1,
+        "L_over_L1": params.L_over_L1 if steering else None,
+        "Kc_L_over_L1": (
+            float(abs(web_response(experiment, [1e-9], params, 2)[0])) if steering else None
+        ),
+        "shear": params.shear,
+        "span_m": profile.spans_entering,
+    }
+    return full
+
+
 def web_sweep_plan(
-    experiment: str,
+    experiment: Experiment | str,
     profile: RigProfile,
     freqs: Sequence[Frequency],
     settings: SweepSettings,
@@ -579,8 +736,8 @@ def web_sweep_plan(
 
     Parameters
     ----------
-    experiment : {"fixed-roller", "steering-guide"}
-        Which test.
+    experiment : Experiment
+        ``FIXED_ROLLER`` or ``STEERING_GUIDE`` (or their strings).
     profile : RigProfile
         The rig.
     freqs : sequence of Frequency
@@ -597,49 +754,145 @@ def web_sweep_plan(
     list of dict
         Every record (old and new), via ``StopIteration.value``.
     """
-    if experiment not in ("fixed-roller", "steering-guide"):
-        raise ConfigError(f"web_sweep_plan: unknown experiment {experiment!r}")
-    ctx = PointContext(experiment, profile, settings, len(freqs))
+    exp = Experiment.parse(experiment)
+    if not exp.is_web:
+        raise ConfigError(f"web_sweep_plan: {exp} is not a web sweep")
+    ctx = PointContext(exp, profile, settings, len(freqs))
     # guide locked at centre (fixed roller) / servo holding centre, exciter on top (steering)
     yield hold("ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION))
     st: RigState = yield wait(0.05)
-    speed, tension = _speed(st, profile)
-    params = WebParameters.from_profile(profile, speed, tension)
-    full = dict(header)
-    full["start"] = {"speed_m_s": speed, "tension_N": tension, "t_s": st.t}
-    full["theory"] = {
-        "KL": params.KL,
-        "T1_s": params.T1,
-        "L_over_L1": params.L_over_L1 if experiment == "steering-guide" else None,
-        "Kc_L_over_L1": (
-            float(abs(web_response(experiment, [1e-9], params, 2)[0]))
-            if experiment == "steering-guide"
-            else None
-        ),
-        "shear": params.shear,
-        "span_m": profile.spans_entering,
-    }
-    yield open_run(full)
-    records = [dict(r) for r in done]
-    by_index = {int(r["index"]): r for r in records}
-    gain: float | None = None
-    total = len(freqs)
-    for i, fr in enumerate(freqs):
-        if i in by_index:
-            gain = float(by_index[i]["mag"])
-            continue
-        yield progress(i, total, fr.label)
-        rec = yield from measure_point(ctx, i, fr, gain)
-        for w in rec["notes"]:
-            yield log(f"{fr.label}: {w}")
-        yield save(rec)
-        records.append(rec)
-        gain = float(rec["mag"])
-    yield progress(total, total, "done")
+    yield open_run(_web_header(exp, profile, header, st))
+
+    def measure(
+        i: int, fr: Frequency, previous: Mapping[str, Any] | None
+    ) -> Generator[Msg, Any, SweepPoint]:
+        gain = None if previous is None or previous.get("mag") is None else previous["mag"]
+        return measure_point(ctx, i, fr, None if gain is None else float(gain))
+
+    records = yield from _each_point(freqs, done, measure)
     yield release("ExciterCommand")
     yield send("ExciterCommand", _exciter_off())
     yield close_run("complete")
-    return sorted(records, key=lambda r: int(r["index"]))
+    return records
+
+
+# -- the closed loop ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class _LoopContext:
+    """What a closed-loop point needs: the rig, the design and how to measure."""
+
+    profile: RigProfile
+    schedule: GainSchedule
+    controller: Controller
+    settings: SweepSettings
+    total: int
+    rate: float
+    delay_cycles: int
+
+    def predict(
+        self, omega: Sequence[float] | NDArray[np.float64], speed: float, tension: float
+    ) -> LoopPrediction:
+        """The design's ``L, S, T, C, P`` at ``omega`` (rad/s) for the measured web."""
+        return loop_prediction(
+            self.profile,
+            self.schedule,
+            omega,
+            speed=speed,
+            tension=tension,
+            loop_rate=self.rate,
+            delay_cycles=self.delay_cycles,
+        )
+
+
+@dataclass(frozen=True)
+class _GuidePointSine:
+    """The ``on_cycle`` hook: the guide point ``r(t) = A sin(omega t)``."""
+
+    amplitude: float
+    omega: float
+
+    def __call__(self, loop: GuideLoop, t: float) -> None:
+        loop.config.guide_point = self.amplitude * math.sin(self.omega * t)
+
+
+@dataclass(frozen=True)
+class _LoopFit:
+    """Sine fits of the guide point ``r``, the guiding sensor ``y``, ``e`` and ``u``."""
+
+    r: SineFit
+    y: SineFit
+    e: SineFit
+    u: SineFit
+    samples: int
+
+    @classmethod
+    def of(cls, rec: LoopRecord, settle: float, sine: _GuidePointSine, label: str) -> _LoopFit:
+        """Fit the cycles after ``settle`` s of the loop's log."""
+        sel = (rec.t >= rec.t[0] + settle - 1e-9) & np.isfinite(rec.y)
+        t = rec.t[sel]
+        if t.size < 10:
+            raise ExperimentError(f"{label}: the guide loop logged no usable cycles")
+        w = sine.omega
+        r = sine.amplitude * np.sin(w * t)
+        return cls(
+            r=fit_sine(t, r, w),
+            y=fit_sine(t, rec.y[sel], w),
+            e=fit_sine(t, rec.error[sel], w),
+            u=fit_sine(t, rec.command[sel], w),
+            samples=int(t.size),
+        )
+
+    @property
+    def L(self) -> Ratio:
+        """Loop gain ``Y/E``."""
+        return ratio(self.e, self.y)
+
+    @property
+    def S(self) -> Ratio:
+        """Sensitivity ``E/R``."""
+        return ratio(self.r, self.e)
+
+    @property
+    def T(self) -> Ratio:
+        """Complementary sensitivity ``Y/R``."""
+        return ratio(self.r, self.y)
+
+    @property
+    def C(self) -> complex:
+        """Compensator ``U/E``."""
+        return complex(self.u.fundamental / self.e.fundamental)
+
+    @property
+    def P(self) -> complex:
+        """Plant ``Y/U``."""
+        return complex(self.y.fundamental / self.u.fundamental)
+
+    @property
+    def u_per_r(self) -> float:
+        """Command amplitude per guide-point amplitude."""
+        return float(abs(self.u.fundamental / self.r.fundamental))
+
+
+def _closed_loop_header(
+    ctx: _LoopContext, header: Mapping[str, Any], st: RigState
+) -> dict[str, Any]:
+    """The run header with the start state and the design's predicted curves."""
+    speed, tension = _speed(st, ctx.profile)
+    fr_grid = np.logspace(-1.5, 2.0, 240)
+    pred = ctx.predict(2 * math.pi * fr_grid, speed, tension)
+    full = dict(header)
+    full["start"] = {"speed_m_s": speed, "tension_N": tension, "t_s": st.t}
+    full["theory"] = {
+        "T1_s": ctx.profile.spans_entering / speed,
+        "delay_cycles": ctx.delay_cycles,
+        "loop_rate_hz": ctx.rate,
+    }
+    full["prediction_curve"] = {
+        "freq_hz": fr_grid,
+        **{f"{k}_mag": np.abs(getattr(pred, k)) for k in "LST"},
+        **{f"{k}_phase_deg": np.degrees(np.unwrap(np.angle(getattr(pred, k)))) for k in "LST"},
+    }
+    return full
 
 
 def closed_loop_plan(
@@ -687,148 +940,132 @@ def closed_loop_plan(
     list of dict
     """
     rate = float(profile.loop_rate if loop_rate is None else loop_rate)
+    ctx = _LoopContext(profile, schedule, controller, settings, len(freqs), rate, int(delay_cycles))
     yield release("ActuatorCommand")
     st: RigState = yield wait(0.05)
-    speed, tension = _speed(st, profile)
-    L = profile.spans_entering
-    fr_grid = np.logspace(-1.5, 2.0, 240)
-    pred = loop_prediction(
-        profile,
-        schedule,
-        2 * math.pi * fr_grid,
-        speed=speed,
-        tension=tension,
-        loop_rate=rate,
-        delay_cycles=delay_cycles,
-    )
-    full = dict(header)
-    full["start"] = {"speed_m_s": speed, "tension_N": tension, "t_s": st.t}
-    full["theory"] = {"T1_s": L / speed, "delay_cycles": delay_cycles, "loop_rate_hz": rate}
-    full["prediction_curve"] = {
-        "freq_hz": fr_grid,
-        **{f"{k}_mag": np.abs(getattr(pred, k)) for k in "LST"},
-        **{f"{k}_phase_deg": np.degrees(np.unwrap(np.angle(getattr(pred, k)))) for k in "LST"},
-    }
-    yield open_run(full)
-    records = [dict(r) for r in done]
-    by_index = {int(r["index"]): r for r in records}
-    total = len(freqs)
-    s = settings
-    u_per_r: float | None = None
-    for i, fr in enumerate(freqs):
-        if i in by_index:
-            u_per_r = by_index[i].get("u_per_r")
-            continue
-        yield progress(i, total, fr.label)
-        st = yield state()
-        speed, tension = _speed(st, profile)
-        T1 = L / speed
-        f = fr.hz if fr.hz is not None else fr.wT1 / (2 * math.pi * T1)
-        omega = 2 * math.pi * f
-        amp = s.amplitude if s.amplitude is not None else s.level
-        notes: list[str] = []
-        if u_per_r is not None and s.amplitude is None:
-            cap = s.rate_fraction * profile.servo_max_rate / (omega * max(u_per_r, 1e-6))
-            if cap < amp:
-                amp = cap
-                notes.append(f"guide-point amplitude {amp * 1e3:.3g} mm (servo rate)")
-        cycles = max(s.cycles, math.ceil(s.min_time * f - 1e-9))
-        window = cycles / f
-        settle = max(s.settle_cycles / f, s.settle_T1 * T1)
-        cfg = LoopConfig(
-            rate_hz=rate,
-            mode=Mode.AUTO,
-            source=GuideSource.EDGE1,
-            sensor_timeout=profile.sensors_timeout,
-        )
-        a, w = float(amp), float(omega)
+    yield open_run(_closed_loop_header(ctx, header, st))
 
-        def inject(loop: GuideLoop, t: float, a: float = a, w: float = w) -> None:
-            loop.config.guide_point = a * math.sin(w * t)
+    def measure(
+        i: int, fr: Frequency, previous: Mapping[str, Any] | None
+    ) -> Generator[Msg, Any, SweepPoint]:
+        u_per_r = None if previous is None else previous.get("u_per_r")
+        return _loop_point(ctx, i, fr, None if u_per_r is None else float(u_per_r))
 
-        yield progress(i, total, fr.label, settle + window)
-        rec_loop: LoopRecord = yield run_loop(LoopRun(controller, cfg, settle + window, inject))
-        sel = (rec_loop.t >= rec_loop.t[0] + settle - 1e-9) & np.isfinite(rec_loop.y)
-        t = rec_loop.t[sel]
-        if t.size < 10:
-            raise ExperimentError(f"{fr.label}: the guide loop logged no usable cycles")
-        r = a * np.sin(w * t)
-        fr_, fy = fit_sine(t, r, w), fit_sine(t, rec_loop.y[sel], w)
-        fe, fu = fit_sine(t, rec_loop.error[sel], w), fit_sine(t, rec_loop.command[sel], w)
-        q_L, q_S, q_T = ratio(fe, fy), ratio(fr_, fe), ratio(fr_, fy)
-        Lm, Sm, Tm = q_L.H, q_S.H, q_T.H
-        p = loop_prediction(
-            profile,
-            schedule,
-            [w],
-            speed=speed,
-            tension=tension,
-            loop_rate=rate,
-            delay_cycles=delay_cycles,
-        )
-        Lp, Sp, Tp = complex(p.L[0]), complex(p.S[0]), complex(p.T[0])
-        u_per_r = abs(fu.fundamental / fr_.fundamental)
-        faults = [e for e in rec_loop.events if e.get("name") != "mode"]
-        notes += [f"loop event {e['name']} at {e['t']:.3f} s" for e in faults]
-        rec: dict[str, Any] = {
-            "index": i,
-            "wT1": w * T1,
-            "wT1_requested": fr.wT1,
-            "hz_requested": fr.hz,
-            "freq_hz": f,
-            "omega_rad_s": w,
-            "mag": abs(Lm),
-            "phase_deg": _deg(Lm),
-            "theory_mag": abs(Lp),
-            "theory_phase_deg": _deg(Lp),
-            "err_db": 20 * math.log10(abs(Lm) / abs(Lp)),
-            "err_deg": _wrap_deg(_deg(Lm) - _deg(Lp)),
-            "mag_err_db": q_L.mag_err_db,
-            "phase_err_deg": q_L.phase_err_deg,
-            "coherence": q_L.coherence,
-            "thd": max(fy.thd, fe.thd),
-            "thd_in": fe.thd,
-            "amplitude_m": a,
-            "input_amp_m": fe.amplitude,
-            "output_amp_m": fy.amplitude,
-            "cycles": int(cycles),
-            "samples": int(t.size),
-            "settle_s": settle,
-            "settled": True,
-            "attempts": 1,
-            "speed_m_s": speed,
-            "tension_N": tension,
-            "T1_s": T1,
-            "S_mag": abs(Sm),
-            "S_phase_deg": _deg(Sm),
-            "T_mag": abs(Tm),
-            "T_phase_deg": _deg(Tm),
-            "theory_S_mag": abs(Sp),
-            "theory_S_phase_deg": _deg(Sp),
-            "theory_T_mag": abs(Tp),
-            "theory_T_phase_deg": _deg(Tp),
-            "S_err_db": 20 * math.log10(abs(Sm) / abs(Sp)),
-            "S_err_deg": _wrap_deg(_deg(Sm) - _deg(Sp)),
-            "T_err_db": 20 * math.log10(abs(Tm) / abs(Tp)),
-            "T_err_deg": _wrap_deg(_deg(Tm) - _deg(Tp)),
-            "S_coherence": q_S.coherence,
-            "T_coherence": q_T.coherence,
-            "C_mag": abs(fu.fundamental / fe.fundamental),
-            "C_phase_deg": _deg(fu.fundamental / fe.fundamental),
-            "theory_C_mag": abs(complex(p.C[0])),
-            "theory_C_phase_deg": _deg(complex(p.C[0])),
-            "P_mag": abs(fy.fundamental / fu.fundamental),
-            "P_phase_deg": _deg(fy.fundamental / fu.fundamental),
-            "theory_P_mag": abs(complex(p.P[0])),
-            "theory_P_phase_deg": _deg(complex(p.P[0])),
-            "u_per_r": u_per_r,
-            "t_start_s": st.t,
-            "notes": notes,
-        }
-        for note in notes:
-            yield log(f"{fr.label}: {note}")
-        yield save(rec)
-        records.append(rec)
-    yield progress(total, total, "done")
+    records = yield from _each_point(freqs, done, measure)
     yield close_run("complete")
-    return sorted(records, key=lambda r: int(r["index"]))
+    return records
+
+
+def _loop_point(
+    ctx: _LoopContext, index: int, fr: Frequency, u_per_r: float | None
+) -> Generator[Msg, Any, SweepPoint]:
+    """Plan piece: run the loop with the guide point modulated at one frequency; fit it."""
+    s, profile = ctx.settings, ctx.profile
+    st: RigState = yield state()
+    speed, tension = _speed(st, profile)
+    T1 = profile.spans_entering / speed
+    f = fr.hz_at(T1)
+    omega = 2 * math.pi * f
+    amp = s.amplitude if s.amplitude is not None else s.level
+    notes: list[str] = []
+    if u_per_r is not None and s.amplitude is None:
+        cap = s.rate_fraction * profile.servo_max_rate / (omega * max(u_per_r, 1e-6))
+        if cap < amp:
+            amp = cap
+            notes.append(f"guide-point amplitude {amp * 1e3:.3g} mm (servo rate)")
+    cycles, settle = _window(s, f, T1)
+    cfg = LoopConfig(
+        rate_hz=ctx.rate,
+        mode=Mode.AUTO,
+        source=GuideSource.EDGE1,
+        sensor_timeout=profile.sensors_timeout,
+    )
+    sine = _GuidePointSine(float(amp), float(omega))
+    span = settle + cycles / f
+    yield progress(index, ctx.total, fr.label, span)
+    rec: LoopRecord = yield run_loop(LoopRun(ctx.controller, cfg, span, sine))
+    fit = _LoopFit.of(rec, settle, sine, fr.label)
+    notes += [
+        f"loop event {e['name']} at {e['t']:.3f} s" for e in rec.events if e.get("name") != "mode"
+    ]
+    pred = ctx.predict([sine.omega], speed, tension)
+    return _loop_sweep_point(
+        index, fr, f, sine, fit, pred, cycles, settle, speed, tension, T1, st.t, notes
+    )
+
+
+def _loop_sweep_point(
+    index: int,
+    fr: Frequency,
+    f: float,
+    sine: _GuidePointSine,
+    fit: _LoopFit,
+    pred: LoopPrediction,
+    cycles: int,
+    settle: float,
+    speed: float,
+    tension: float,
+    T1: float,
+    t_start: float,
+    notes: list[str],
+) -> SweepPoint:
+    """The closed-loop point: ``L`` in the common columns, ``S, T, C, P`` beside it."""
+    q_L, q_S, q_T = fit.L, fit.S, fit.T
+    Lm, Sm, Tm, Cm, Pm = q_L.H, q_S.H, q_T.H, fit.C, fit.P
+    Lp, Sp, Tp = complex(pred.L[0]), complex(pred.S[0]), complex(pred.T[0])
+    Cp, Pp = complex(pred.C[0]), complex(pred.P[0])
+    return SweepPoint(
+        index=index,
+        wT1=sine.omega * T1,
+        wT1_requested=fr.wT1,
+        hz_requested=fr.hz,
+        freq_hz=f,
+        omega_rad_s=sine.omega,
+        mag=abs(Lm),
+        phase_deg=_deg(Lm),
+        theory_mag=abs(Lp),
+        theory_phase_deg=_deg(Lp),
+        err_db=_db(Lm, Lp),
+        err_deg=_err_deg(Lm, Lp),
+        mag_err_db=q_L.mag_err_db,
+        phase_err_deg=q_L.phase_err_deg,
+        coherence=q_L.coherence,
+        thd=max(fit.y.thd, fit.e.thd),
+        thd_in=fit.e.thd,
+        amplitude_m=sine.amplitude,
+        input_amp_m=fit.e.amplitude,
+        output_amp_m=fit.y.amplitude,
+        cycles=cycles,
+        samples=fit.samples,
+        settle_s=settle,
+        settled=True,
+        attempts=1,
+        speed_m_s=speed,
+        tension_N=tension,
+        T1_s=T1,
+        S_mag=abs(Sm),
+        S_phase_deg=_deg(Sm),
+        T_mag=abs(Tm),
+        T_phase_deg=_deg(Tm),
+        theory_S_mag=abs(Sp),
+        theory_S_phase_deg=_deg(Sp),
+        theory_T_mag=abs(Tp),
+        theory_T_phase_deg=_deg(Tp),
+        S_err_db=_db(Sm, Sp),
+        S_err_deg=_err_deg(Sm, Sp),
+        T_err_db=_db(Tm, Tp),
+        T_err_deg=_err_deg(Tm, Tp),
+        S_coherence=q_S.coherence,
+        T_coherence=q_T.coherence,
+        C_mag=abs(Cm),
+        C_phase_deg=_deg(Cm),
+        theory_C_mag=abs(Cp),
+        theory_C_phase_deg=_deg(Cp),
+        P_mag=abs(Pm),
+        P_phase_deg=_deg(Pm),
+        theory_P_mag=abs(Pp),
+        theory_P_phase_deg=_deg(Pp),
+        u_per_r=fit.u_per_r,
+        t_start_s=t_start,
+        notes=notes,
+    )

@@ -213,12 +213,13 @@ def test_a_point_relocks_when_the_web_speed_changes(rig: Any) -> None:
     (here: SimWeb just before it) re-locks the exciter and measures again."""
     from guidectl.protocol.messages import SimWeb
     from hil.plans import Frequency, PointContext, SweepSettings, measure_point
+    from hil.sweep_results import SweepPoint
 
     profile = load_profile(PROFILE)
     ctx = PointContext("fixed-roller", profile, SweepSettings(), 1)
     tension = profile.machine_tension
 
-    def plan() -> Generator[m.Msg, Any, dict[str, Any]]:
+    def plan() -> Generator[m.Msg, Any, SweepPoint]:
         yield m.hold(
             "ActuatorCommand", ActuatorCommand(0.0, enable=True, mode=ActuatorMode.POSITION)
         )
@@ -242,8 +243,8 @@ def test_a_point_relocks_when_the_web_speed_changes(rig: Any) -> None:
         return record
 
     rec = _runner(rig).run(plan())
-    assert any("re-locked" in n for n in rec["notes"]) and rec["attempts"] == 2
-    assert rec["speed_m_s"] == pytest.approx(6.0, abs=1e-3)
-    assert rec["T1_s"] == pytest.approx(profile.spans_entering / 6.0, rel=1e-3)
-    assert rec["wT1"] == pytest.approx(2.0, rel=2e-3)
-    assert abs(rec["err_db"]) < 0.05 and abs(rec["err_deg"]) < 1.0
+    assert any("re-locked" in n for n in rec.notes) and rec.attempts == 2
+    assert rec.speed_m_s == pytest.approx(6.0, abs=1e-3)
+    assert rec.T1_s == pytest.approx(profile.spans_entering / 6.0, rel=1e-3)
+    assert rec.wT1 == pytest.approx(2.0, rel=2e-3)
+    assert abs(rec.err_db) < 0.05 and abs(rec.err_deg) < 1.0
