@@ -26,26 +26,33 @@ from guidectl.link.base import RigLink
 from guidectl.protocol.codec import get_codec
 from guidectl.rig.profile import RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
-from hil.plans import THESIS_POINTS, Frequency, SweepSettings, closed_loop_plan, web_sweep_plan
+from hil.kinds import Experiment
+from hil.plans import (
+    THESIS_POINTS,
+    Frequency,
+    Plan,
+    SweepSettings,
+    closed_loop_plan,
+    web_sweep_plan,
+)
 from hil.runner import ProgressCallback, Runner
 from hil.sweep_results import ResultWriter, SweepResult
-from hil.theory import EXPERIMENTS
 
 __all__ = ["DEFAULT_PROFILES", "TITLES", "sweep", "virtual_rig_info"]
 
 log = logging.getLogger(__name__)
 
-DEFAULT_PROFILES: dict[str, str] = {
-    "fixed-roller": "shelton1968",
-    "steering-guide": "shelton1968-oversteer",
-    "closed-loop": "shelton1968",
+DEFAULT_PROFILES: dict[Experiment, str] = {
+    Experiment.FIXED_ROLLER: "shelton1968",
+    Experiment.STEERING_GUIDE: "shelton1968-oversteer",
+    Experiment.CLOSED_LOOP: "shelton1968",
 }
 """The rig each experiment runs on when none is given (the §4.7 set-ups)."""
 
-TITLES: dict[str, str] = {
-    "fixed-roller": "Fixed roller, Y_L/Y_0 (cf. Fig. 4.7.4)",
-    "steering-guide": "Steering guide, Y_L/Z (cf. Figs. 4.7.7, 4.7.8)",
-    "closed-loop": "Guide loop: loop gain L, sensitivity S, compl. sensitivity T",
+TITLES: dict[Experiment, str] = {
+    Experiment.FIXED_ROLLER: "Fixed roller, Y_L/Y_0 (cf. Fig. 4.7.4)",
+    Experiment.STEERING_GUIDE: "Steering guide, Y_L/Z (cf. Figs. 4.7.7, 4.7.8)",
+    Experiment.CLOSED_LOOP: "Guide loop: loop gain L, sensitivity S, compl. sensitivity T",
 }
 
 RX_BUFFER = 16384
@@ -202,7 +209,7 @@ def virtual_rig_info(rig: VirtualRig, *, noise: bool, fidelity: str) -> dict[str
 
 
 def sweep(
-    experiment: str,
+    experiment: Experiment | str,
     out: str | Path,
     *,
     rig: str | Path | None = None,
@@ -226,16 +233,15 @@ def sweep(
 
     Parameters
     ----------
-    experiment : {"fixed-roller", "steering-guide", "closed-loop"}
-        The test (see :mod:`hil.plans`).
+    experiment : Experiment
+        The test (see :mod:`hil.plans`); its string (``"fixed-roller"``, ...) will do.
     out : str or Path
         Result directory (``sweep.json``, ``points.csv``, ``bode.png``).
     rig : str or Path, optional
         Rig profile (name or TOML); default :data:`DEFAULT_PROFILES` of the experiment.
-    points : sequence of float, optional
-        ``omega T1`` points (default the thesis' 0.25 ... 8, a factor of two apart).
-    freqs : sequence of float, optional
-        Frequencies in Hz instead.
+    points, freqs : sequence of float, optional
+        ``omega T1`` points (default the thesis' 0.25 ... 8, a factor of two apart), or
+        frequencies in Hz instead.
     settings : SweepSettings, optional
         How each point is measured.
     link : mapping or RigLink, optional
@@ -246,26 +252,18 @@ def sweep(
         With ``link``: the rig's values for the header (e.g. :func:`virtual_rig_info`);
         default the profile's nominal values.
     clock : {"lockstep", "realtime"}
-        The virtual rig's (or the caller's link's) clock; a configured real rig is
-        always real time.
-    fidelity : {"first", "second", "numeric"}
-        The virtual rig's web model.
-    noise, disturbance : bool
-        The virtual rig's sensor noise (default on) and disturbance program (default off).
-    seed : int
-        The virtual rig's noise seed.
-    virtual_link : {"socketcand", "slcan", "serial"}
-        Link to the virtual rig.
+        The virtual rig's (or the caller's link's) clock; a configured real rig: real time.
+    fidelity, noise, disturbance, seed, virtual_link
+        The virtual rig's web model (``first``, ``second``, ``numeric``), sensor noise
+        (default on), disturbance program (default off), noise seed and link
+        (``socketcand``, ``slcan``, ``serial``).
     resume : bool
         Continue the sweep stored in ``out`` (its frequency list and settings), measuring
         only the points it lacks.
-    progress : ProgressCallback, optional
-        Progress bar.
-    plot : bool
-        Draw ``bode.png``.
+    progress, plot
+        A progress bar (:class:`~hil.runner.ProgressCallback`); draw ``bode.png``.
     opener : callable
-        Opens the temporary files behind every atomic result write (default
-        :func:`open`; tests pass one that fails like a full disk).
+        Opens the temporary file of every atomic write (tests: one that fails like a full disk).
 
     Returns
     -------
@@ -278,92 +276,147 @@ def sweep(
     ExperimentError
         If the rig does not respond or a point cannot be measured.
     """
-    if experiment not in EXPERIMENTS:
-        raise ConfigError(
-            f"experiment must be one of {', '.join(EXPERIMENTS)} (got {experiment!r})"
-        )
+    exp = _check_arguments(experiment, clock, seed)
+    fl, settings, rig_arg, done = _plan_inputs(out, resume, exp, points, freqs, settings, rig)
+    profile = load_profile(rig_arg)
+    plan_spec = _plan_spec(exp, rig_arg, fl, settings, fidelity if link is None else None, noise)
+    writer = ResultWriter(out, resume=resume, opener=opener)
+    with _connect(
+        profile, rig_arg, link, rig_info, clock, fidelity, noise, disturbance, seed, virtual_link
+    ) as (lk, run_clock, info):
+        header = _header(exp, profile, plan_spec, info, lk, run_clock)
+        runner = Runner(lk, profile, clock=run_clock, subscribers=[writer], progress=progress)
+        runner.run(_plan(exp, profile, fl, settings, header, done))
+    return _result(writer, plot, opener)
+
+
+def _result(writer: ResultWriter, plot: bool, opener: Opener) -> SweepResult:
+    """What the writer kept, as a result (``bode.png`` drawn)."""
+    result = SweepResult(writer.header, writer.records, writer.status, writer.out)
+    if plot and result.points:
+        result.plot(opener=opener)
+    worst_db = max((abs(p.get("err_db") or 0.0) for p in result.points), default=math.nan)
+    log.info("%s: %d points, worst |error| %.3f dB", result.experiment, len(result), worst_db)
+    return result
+
+
+def _check_arguments(experiment: Experiment | str, clock: str, seed: int) -> Experiment:
+    """The experiment; refuses a bad clock or seed."""
+    exp = Experiment.parse(experiment)
     if clock not in ("lockstep", "realtime"):
         raise ConfigError(f"clock must be lockstep or realtime (got {clock!r})")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise ConfigError(f"seed must be an integer in 0 .. 2**32-1 (got {seed!r})")
-    out = Path(out)
+    return exp
+
+
+def _plan_inputs(
+    out: str | Path,
+    resume: bool,
+    experiment: Experiment,
+    points: Sequence[float] | None,
+    freqs: Sequence[float] | None,
+    settings: SweepSettings | None,
+    rig: str | Path | None,
+) -> tuple[list[Frequency], SweepSettings, str, list[dict[str, Any]]]:
+    """Frequencies, settings, rig and the points already measured (from ``out`` on resume).
+
+    A resumed sweep takes what the caller leaves out from the stored plan; the rig
+    defaults to :data:`DEFAULT_PROFILES` of the experiment.
+    """
     stored = ResultWriter.load(out)
     if stored is not None and not resume and stored.get("points"):
         raise ConfigError(
             f"{out} already holds a sweep; resume it (--resume; resume=True in Python) "
             "or use another output directory"
         )
-    done: list[dict[str, Any]] = []
-    if resume and stored is not None:
-        plan_stored = stored["header"].get("plan", {})
-        if points is None and freqs is None:
-            fl = [Frequency(**f) for f in plan_stored.get("frequencies", [])]
-        else:
-            fl = _frequencies(points, freqs)
-        if settings is None and "settings" in plan_stored:
-            settings = SweepSettings(**plan_stored["settings"])
-        if rig is None:
-            rig = plan_stored.get("rig_arg")
-        done = list(stored.get("points", []))
+    default_rig = DEFAULT_PROFILES[experiment]
+    if not (resume and stored is not None):
+        return _frequencies(points, freqs), settings or SweepSettings(), str(rig or default_rig), []
+    plan_stored = stored["header"].get("plan", {})
+    if points is None and freqs is None:
+        fl = [Frequency(**f) for f in plan_stored.get("frequencies", [])]
     else:
         fl = _frequencies(points, freqs)
-    settings = settings or SweepSettings()
-    rig_arg = str(rig) if rig is not None else DEFAULT_PROFILES[experiment]
-    profile = load_profile(rig_arg)
-    plan_spec = {
+    if settings is None and "settings" in plan_stored:
+        settings = SweepSettings(**plan_stored["settings"])
+    rig_arg = str(rig or plan_stored.get("rig_arg") or default_rig)
+    return fl, settings or SweepSettings(), rig_arg, list(stored.get("points", []))
+
+
+def _plan_spec(
+    experiment: Experiment,
+    rig_arg: str,
+    fl: Sequence[Frequency],
+    settings: SweepSettings,
+    fidelity: str | None,
+    noise: bool,
+) -> dict[str, Any]:
+    """What a resumed sweep must repeat (``fidelity`` is ``None`` for a real rig)."""
+    virtual = fidelity is not None
+    return {
         "experiment": experiment,
         "rig_arg": rig_arg,
         "frequencies": [f.to_dict() for f in fl],
         "settings": settings.to_dict(),
-        "virtual": link is None,
-        "fidelity": fidelity if link is None else None,
-        "noise": noise if link is None else None,
+        "virtual": virtual,
+        "fidelity": fidelity,
+        "noise": noise if virtual else None,
     }
-    writer = ResultWriter(out, resume=resume, opener=opener)
-    with _connect(
-        profile, rig_arg, link, rig_info, clock, fidelity, noise, disturbance, seed, virtual_link
-    ) as (lk, run_clock, info):
-        header: dict[str, Any] = {
-            "experiment": experiment,
-            "title": TITLES[experiment],
-            "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-            "software": {"guidectl": _version()},
-            "plan": plan_spec,
-            "rig": info,
-            "link": lk.describe(),
-            "clock": run_clock,
-            "profile": profile.header(),
-            "web": {
-                "material_modulus_Pa": profile.web_modulus,
-                "thickness_m": profile.web_thickness,
-                "width_m": profile.web_width,
-                "span_m": profile.spans_entering,
-                "I_m4": profile.web_thickness * profile.web_width**3 / 12.0,
-            },
-        }
-        runner = Runner(lk, profile, clock=run_clock, subscribers=[writer], progress=progress)
-        if experiment == "closed-loop":
-            design = design_for_profile(profile, loop_rate=profile.loop_rate)
-            # the rig latches a command at its next cycle, in lockstep as in real time
-            delay = design.plant.delay_cycles
-            header["design"] = design.design.to_dict()
-            header["design"]["prediction_delay_cycles"] = delay
-            plan = closed_loop_plan(
-                profile,
-                design.schedule,
-                design.controller("design"),
-                fl,
-                settings,
-                header,
-                done,
-                delay_cycles=delay,
-            )
-        else:
-            plan = web_sweep_plan(experiment, profile, fl, settings, header, done)
-        runner.run(plan)
-    result = SweepResult(writer.header, writer.records, writer.status, out)
-    if plot and result.points:
-        result.plot(opener=opener)
-    worst_db = max((abs(p.get("err_db") or 0.0) for p in result.points), default=math.nan)
-    log.info("%s: %d points, worst |error| %.3f dB", experiment, len(result), worst_db)
-    return result
+
+
+def _header(
+    experiment: Experiment,
+    profile: RigProfile,
+    plan_spec: Mapping[str, Any],
+    info: Mapping[str, Any],
+    lk: RigLink,
+    run_clock: str,
+) -> dict[str, Any]:
+    """The self-describing header of the result files."""
+    return {
+        "experiment": experiment,
+        "title": TITLES[experiment],
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "software": {"guidectl": _version()},
+        "plan": dict(plan_spec),
+        "rig": dict(info),
+        "link": lk.describe(),
+        "clock": run_clock,
+        "profile": profile.header(),
+        "web": {
+            "material_modulus_Pa": profile.web_modulus,
+            "thickness_m": profile.web_thickness,
+            "width_m": profile.web_width,
+            "span_m": profile.spans_entering,
+            "I_m4": profile.entering_span().inertia,
+        },
+    }
+
+
+def _plan(
+    experiment: Experiment,
+    profile: RigProfile,
+    fl: Sequence[Frequency],
+    settings: SweepSettings,
+    header: dict[str, Any],
+    done: Sequence[Mapping[str, Any]],
+) -> Plan:
+    """The experiment's plan; the closed loop adds its design to ``header``."""
+    if experiment.is_web:
+        return web_sweep_plan(experiment, profile, fl, settings, header, done)
+    design = design_for_profile(profile, loop_rate=profile.loop_rate)
+    # the rig latches a command at its next cycle, in lockstep as in real time
+    delay = design.plant.delay_cycles
+    header["design"] = design.design.to_dict()
+    header["design"]["prediction_delay_cycles"] = delay
+    return closed_loop_plan(
+        profile,
+        design.schedule,
+        design.controller("design"),
+        fl,
+        settings,
+        header,
+        done,
+        delay_cycles=delay,
+    )
