@@ -29,7 +29,7 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -42,9 +42,10 @@ from guidectl.errors import ConfigError
 from guidectl.rig.profile import load_profile
 from hil.experiments import sweep
 from hil.fit import fit_sweep
+from hil.kinds import Experiment
 from hil.plans import SweepSettings
 from hil.runner import ProgressCallback
-from hil.sweep_results import SweepResult, json_safe
+from hil.sweep_results import PLOT_NAME, SweepResult, json_safe
 from hil.theory import WebParameters, web_response
 
 __all__ = ["ITEMS", "Item", "kl2_profile", "reproduce"]
@@ -57,19 +58,19 @@ class Item:
     """One sweep of the reproduction."""
 
     key: str
-    experiment: str
+    experiment: Experiment
     rig: str
     fidelity: str = "second"
     figure: str = ""
 
 
 ITEMS: tuple[Item, ...] = (
-    Item("fixed-kl10", "fixed-roller", "shelton1968", figure="4.7.4"),
-    Item("fixed-kl2", "fixed-roller", "@kl2", figure="4.7.4"),
-    Item("oversteer", "steering-guide", "shelton1968-oversteer", figure="4.7.7"),
-    Item("understeer", "steering-guide", "shelton1968-understeer", figure="4.7.8"),
-    Item("numeric", "steering-guide", "shelton1968-oversteer", fidelity="numeric"),
-    Item("closed-loop", "closed-loop", "shelton1968"),
+    Item("fixed-kl10", Experiment.FIXED_ROLLER, "shelton1968", figure="4.7.4"),
+    Item("fixed-kl2", Experiment.FIXED_ROLLER, "@kl2", figure="4.7.4"),
+    Item("oversteer", Experiment.STEERING_GUIDE, "shelton1968-oversteer", figure="4.7.7"),
+    Item("understeer", Experiment.STEERING_GUIDE, "shelton1968-understeer", figure="4.7.8"),
+    Item("numeric", Experiment.STEERING_GUIDE, "shelton1968-oversteer", fidelity="numeric"),
+    Item("closed-loop", Experiment.CLOSED_LOOP, "shelton1968"),
 )
 
 _KL2_EDITS = (
@@ -132,7 +133,7 @@ def _fig_4_7_4(a: SweepResult, b: SweepResult, path: Path) -> Path:
         curves.append(
             BodeCurve(
                 x,
-                web_response("fixed-roller", x / p.T1, p, 2),
+                web_response(Experiment.FIXED_ROLLER, x / p.T1, p, 2),
                 f"Eq. 4.2.7, KL = {p.KL:.2g}",
                 style,
             )
@@ -140,7 +141,7 @@ def _fig_4_7_4(a: SweepResult, b: SweepResult, path: Path) -> Path:
         pts.append(BodePoints(res.wT1, res.response, f"measured, KL = {p.KL:.2g}", marker=marker))
     p1 = WebParameters(KL=1.0, T1=1.0)
     curves.append(
-        BodeCurve(x, web_response("fixed-roller", x, p1, 1), "Eq. 3.2.3 (1st order)", ":")
+        BodeCurve(x, web_response(Experiment.FIXED_ROLLER, x, p1, 1), "Eq. 3.2.3 (1st order)", ":")
     )
     return bode_figure(
         curves,
@@ -214,47 +215,65 @@ def reproduce(
             noise=noise,
             progress=progress,
         )
-        wall = time.perf_counter() - t0
         results[item.key] = res
-        db, deg = _worst(res)
-        entry: dict[str, Any] = {
-            "experiment": item.experiment,
-            "rig": res.header["rig"],
-            "fidelity": item.fidelity,
-            "figure": item.figure,
-            "points": len(res),
-            "worst_err_db": db,
-            "worst_err_deg": deg,
-            "within_tolerance": db <= tol[0] and deg <= tol[1],
-            "max_cycles": max(int(p["cycles"]) for p in res.points),
-            "wall_s": wall,
-            "dir": str(out / item.key),
-        }
-        if item.experiment == "closed-loop":
-            for k in ("S_", "T_"):
-                entry[f"worst_{k}err_db"], entry[f"worst_{k}err_deg"] = _worst(res, k)
-        else:
-            fit = fit_sweep(res)
-            entry["fit"] = {
-                name: {"value": p.value, "truth": p.truth, "rel_error": p.rel_error, "ci": p.ci}
-                for name, p in fit.parameters.items()
-            }
-            entry["fit_implied"] = fit.implied
-            entry["fit_rms_db"], entry["fit_rms_deg"] = fit.rms_db, fit.rms_deg
-            entry["fit_within_2pct"] = all(
-                abs(p.rel_error) <= 0.02 for p in fit.parameters.values() if p.rel_error is not None
-            )
-        summary["items"][item.key] = entry
-        log.info("%s: worst %.3f dB, %.2f deg, %.1f s", item.key, db, deg, wall)
-    if "fixed-kl10" in results and "fixed-kl2" in results:
-        _fig_4_7_4(results["fixed-kl10"], results["fixed-kl2"], out / "fig_4_7_4.png")
-    for key, fig in (("oversteer", "fig_4_7_7.png"), ("understeer", "fig_4_7_8.png")):
-        if key in results and results[key].out is not None:
-            shutil.copyfile(results[key].out / "bode.png", out / fig)
+        summary["items"][item.key] = _entry(item, res, time.perf_counter() - t0, tol)
+    _figures(results, out)
     summary = json_safe(summary)
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1))
     atomic_write_text(out / "summary.md", _markdown(summary))
     return summary
+
+
+def _entry(item: Item, res: SweepResult, wall: float, tol: tuple[float, float]) -> dict[str, Any]:
+    """One item's summary: worst deviation from theory, and the fit against the truth."""
+    db, deg = _worst(res)
+    entry: dict[str, Any] = {
+        "experiment": item.experiment,
+        "rig": res.header["rig"],
+        "fidelity": item.fidelity,
+        "figure": item.figure,
+        "points": len(res),
+        "worst_err_db": db,
+        "worst_err_deg": deg,
+        "within_tolerance": db <= tol[0] and deg <= tol[1],
+        "max_cycles": max(int(p["cycles"]) for p in res.points),
+        "wall_s": wall,
+        "dir": str(res.out),
+    }
+    if item.experiment.is_web:
+        entry.update(_fit_entry(res))
+    else:
+        for k in ("S_", "T_"):
+            entry[f"worst_{k}err_db"], entry[f"worst_{k}err_deg"] = _worst(res, k)
+    log.info("%s: worst %.3f dB, %.2f deg, %.1f s", item.key, db, deg, wall)
+    return entry
+
+
+def _fit_entry(res: SweepResult) -> dict[str, Any]:
+    """KL, T1 (L/L1) fitted to a web sweep, beside the rig's true values."""
+    fit = fit_sweep(res)
+    return {
+        "fit": {
+            name: {"value": p.value, "truth": p.truth, "rel_error": p.rel_error, "ci": p.ci}
+            for name, p in fit.parameters.items()
+        },
+        "fit_implied": fit.implied,
+        "fit_rms_db": fit.rms_db,
+        "fit_rms_deg": fit.rms_deg,
+        "fit_within_2pct": all(
+            abs(p.rel_error) <= 0.02 for p in fit.parameters.values() if p.rel_error is not None
+        ),
+    }
+
+
+def _figures(results: Mapping[str, SweepResult], out: Path) -> None:
+    """Fig. 4.7.4 (both webs on one figure), and the Figs. 4.7.7 / 4.7.8 sweeps' plots."""
+    if "fixed-kl10" in results and "fixed-kl2" in results:
+        _fig_4_7_4(results["fixed-kl10"], results["fixed-kl2"], out / "fig_4_7_4.png")
+    for key, fig in (("oversteer", "fig_4_7_7.png"), ("understeer", "fig_4_7_8.png")):
+        res = results.get(key)
+        if res is not None and res.out is not None:
+            shutil.copyfile(res.out / PLOT_NAME, out / fig)
 
 
 def _pct(v: Any) -> str:
