@@ -32,11 +32,11 @@ from hil import autotune
 from hil.campaign import add_campaign_parser
 from hil.experiments import DEFAULT_PROFILES, sweep
 from hil.fit import fit_sweep
+from hil.kinds import Experiment, Lock
 from hil.plans import SweepSettings
 from hil.progress import ProgressBar
 from hil.reproduce import ITEMS, reproduce
 from hil.sweep_results import ResultWriter, SweepResult
-from hil.theory import EXPERIMENTS
 
 __all__ = ["build_parser", "main"]
 
@@ -68,7 +68,7 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         + f". Shipped profiles: {', '.join(list_profiles())}.",
     )
     add_common_options(p)
-    p.add_argument("--experiment", required=True, choices=EXPERIMENTS)
+    p.add_argument("--experiment", required=True, choices=[e.value for e in Experiment])
     p.add_argument("--rig", help="rig profile: shipped name or TOML path")
     fq = p.add_mutually_exclusive_group()
     fq.add_argument(
@@ -93,6 +93,15 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--virtual-link", choices=["socketcand", "slcan", "serial"], default="socketcand"
     )
+    _add_measurement_options(p)
+    _add_real_rig_options(p)
+    p.add_argument("--no-plot", action="store_true", help="do not draw bode.png")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=sweep_command)
+
+
+def _add_measurement_options(p: argparse.ArgumentParser) -> None:
+    """``hil sweep``'s measurement options (:class:`~hil.plans.SweepSettings`)."""
     d = SweepSettings()
     m = p.add_argument_group("measurement")
     m.add_argument("--cycles", type=int, help=f"integration cycles per point (default {d.cycles})")
@@ -118,10 +127,14 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     )
     m.add_argument(
         "--lock",
-        choices=["host", "rig"],
+        choices=[k.value for k in Lock],
         help="who locks omega T1 to the measured speed (default host)",
     )
     m.add_argument("--retries", type=int, help=f"re-measurements per point (default {d.retries})")
+
+
+def _add_real_rig_options(p: argparse.ArgumentParser) -> None:
+    """``hil sweep --link ...``: a real rig instead of the virtual one."""
     r = p.add_argument_group("a real rig (instead of the virtual one)")
     r.add_argument("--link", choices=["can", "serial"], help="python-can or serial link")
     r.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
@@ -134,9 +147,6 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--host", help="socketcand host")
     r.add_argument("--port", type=port_number, help="socketcand port")
     r.add_argument("--url", help="pyserial URL for --link serial")
-    p.add_argument("--no-plot", action="store_true", help="do not draw bode.png")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
-    p.set_defaults(func=sweep_command)
 
 
 def _settings(args: argparse.Namespace) -> SweepSettings | None:
@@ -229,10 +239,11 @@ def _fmt(v: Any, spec: str) -> str:
 
 
 def _print_sweep(result: SweepResult) -> None:
-    cl = result.experiment == "closed-loop"
-    what = (
-        "loop gain L" if cl else ("Y_L/Z" if result.experiment == "steering-guide" else "Y_L/Y_0")
-    )
+    what = {
+        Experiment.CLOSED_LOOP: "loop gain L",
+        Experiment.STEERING_GUIDE: "Y_L/Z",
+        Experiment.FIXED_ROLLER: "Y_L/Y_0",
+    }.get(Experiment.parse(result.experiment))
     print(f"{result.experiment}: {what}, {len(result)} points, {result.status}; {result.out}")
     print(
         f"{'wT1':>7} {'f Hz':>8} {'|H| dB':>8} {'deg':>8} {'theory dB':>9} {'deg':>8} "
@@ -455,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser(
         "bench",
         help="run bench-test scenarios on the virtual rig (pass/fail, report, traces)",
-        description="Run scenario files (TOML; see hil/bench.py for the format) or directories "
+        description="Run scenario files (TOML; see hil/scenario.py for the format) or directories "
         "of them against a fresh virtual rig each, through the real link; print a pass/fail "
         "table, write report.json and a PNG trace per scenario. With no SCENARIO the shipped "
         "library runs. Exit code 0 only when every scenario passes.",
