@@ -187,17 +187,17 @@ def _bench(text: str | bytes, label: str, tag: str = "") -> Case:
 
 
 def scenario_cases() -> list[Case]:
-    from hil.bench import _CHECK_KEYS, _EVENT_KEYS, _RIG_KEYS
+    from hil.scenario import _RIG_KEYS, CHECK_TYPES, EVENT_TYPES
 
     s = SCENARIO
     cases = []
     # a misspelt key in every table of every action / check kind (the schema's keys)
-    for action, keys in _EVENT_KEYS.items():
-        for key in keys:
+    for action, event_type in EVENT_TYPES.items():
+        for key in event_type.KEYS:
             ev = f'\n[[events]]\nat = "1 s"\naction = "{action}"\n{key}x = "1 s"\n'
             cases.append(_bench(s + ev, f"scenario events.{action}: unknown key {key}x", "gen"))
-    for check, keys in _CHECK_KEYS.items():
-        for key in keys or ("bogus",):
+    for check, check_type in CHECK_TYPES.items():
+        for key in check_type.KEYS or ("bogus",):
             ex = f'\n[[expect]]\ncheck = "{check}"\n{key}_typo = 1\n'
             cases.append(_bench(s + ex, f"scenario expect.{check}: unknown key {key}_typo", "gen"))
     for key in _RIG_KEYS:

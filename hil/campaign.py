@@ -698,7 +698,6 @@ def _run_scenario(
         sc = load_scenario(path)
     p = task.parameters()
     cfg = LoopConfig(sensor_timeout=known.sensors_timeout, **sc.loop)
-    holder: dict[str, Any] = {"speed": truth.machine_speed, "tension": truth.machine_tension}
     with open_inproc_rig(
         truth,
         seed=task.seed,
@@ -726,11 +725,12 @@ def _run_scenario(
                 result = yield msg
 
         runner = Runner(rig.link, known, clock="lockstep")
-        rec = runner.run(with_truth(scenario_plan(sc, cfg, controller, holder)))
+        plan = scenario_plan(
+            sc, cfg, controller, speed=truth.machine_speed, tension=truth.machine_tension
+        )
+        rec = runner.run(with_truth(plan))
         rejected = sum(rig.link.stats.rx_rejected.values())
-    loop = holder.get("loop")
-    limits = loop.limits if loop is not None else (-math.inf, math.inf)
-    checks = evaluate(sc, rec, cfg.rate_hz, limits, rejected)
+    checks = evaluate(sc, rec, cfg.rate_hz, rejected)
     true = np.array(truth_of[0].errors if truth_of else [])
     out = _error_metrics(rec.t, rec.y, rec.error, true, 1 / cfg.rate_hz, task.metrics_from)
     faults = [e["name"] for e in rec.events if e["name"] != "mode"]

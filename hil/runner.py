@@ -215,6 +215,8 @@ class LoopRecord:
         The loop's fault flags per cycle.
     events : list of dict
         Named loop events (faults, recoveries).
+    limits : tuple of float
+        The loop's command limits at the end of the run (m; travel and critical angle).
     """
 
     t: NDArray[np.float64]
@@ -226,6 +228,7 @@ class LoopRecord:
     true_error: NDArray[np.float64]
     flags: list[str]
     events: list[dict[str, Any]] = field(default_factory=list)
+    limits: tuple[float, float] = (-math.inf, math.inf)
 
 
 class _LoopRecorder:
@@ -242,7 +245,9 @@ class _LoopRecorder:
     def close(self) -> None:
         pass
 
-    def record(self, events: list[dict[str, Any]]) -> LoopRecord:
+    def record(
+        self, events: list[dict[str, Any]], limits: tuple[float, float] = (-math.inf, math.inf)
+    ) -> LoopRecord:
         def col(name: str) -> NDArray[np.float64]:
             i = self._IDX[name]
             return np.array([float(r[i]) for r in self.rows], dtype=float)
@@ -258,6 +263,7 @@ class _LoopRecorder:
             true_error=col("true_error_m"),
             flags=[str(r[i_flags]) for r in self.rows],
             events=events,
+            limits=limits,
         )
 
 
@@ -590,7 +596,7 @@ class Runner:
         # the loop sent ActuatorCommand off at its end; held commands resume now
         for held in self._held.values():
             held.last_sent = -math.inf
-        return rec.record([e.to_dict() for e in loop.events])
+        return rec.record([e.to_dict() for e in loop.events], loop.limits)
 
     def _do_inject_fault(self, fault: Any, channel: int = 0, duration_ms: int = 0) -> None:
         self._send("SimControl", SimControl.inject(fault, 0, channel, duration_ms))

@@ -16,10 +16,11 @@ import pytest
 from guidectl.cli.common import finite_float, port_number, run_main, seed_value
 from guidectl.errors import ConfigError, RigProfileError
 from guidectl.rig import load_profile
-from hil.bench import LOOP_EVENTS, evaluate, load_scenario, output_path
+from hil.bench import evaluate, load_scenario, output_path
 from hil.experiments import _frequencies
 from hil.plans import SweepSettings
 from hil.runner import LoopRecord
+from hil.scenario import LOOP_EVENTS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -201,12 +202,16 @@ def test_output_path_confined(tmp_path: Path) -> None:
 
 
 def _record(
-    n: int = 2000, rate: float = 1000.0, err: float = 0.0, events: list | None = None
+    n: int = 2000,
+    rate: float = 1000.0,
+    err: float = 0.0,
+    events: list | None = None,
+    limits: tuple[float, float] = (-1.0, 1.0),
 ) -> LoopRecord:
     t = np.arange(n) / rate
     e = np.full(n, err)
     z = np.zeros(n)
-    return LoopRecord(t, z, e, z, z, np.ones(n), z, [""] * n, list(events or []))
+    return LoopRecord(t, z, e, z, z, np.ones(n), z, [""] * n, list(events or []), limits)
 
 
 def _checks(tmp_path: Path, expect: str, duration: str = "2 s") -> object:
@@ -241,12 +246,12 @@ def test_each_check_kind_fails_where_it_should(
     limits: tuple[float, float],
 ) -> None:
     sc = _checks(tmp_path, expect)
-    rec = _record(**record_kw, events=events)
-    (res,) = evaluate(sc, rec, 1000.0, limits, rejected)  # type: ignore[arg-type]
+    rec = _record(**record_kw, events=events, limits=limits)
+    (res,) = evaluate(sc, rec, 1000.0, rejected)  # type: ignore[arg-type]
     assert res.passed is False, res.detail
     # and the same check passes on a clean trace (the awaited event on time)
     clean = [{"t": 0.51, "name": "web_lost"}] if "event_within" in expect else []
-    (ok,) = evaluate(sc, _record(events=clean), 1000.0, (-1.0, 1.0), 10)  # type: ignore[arg-type]
+    (ok,) = evaluate(sc, _record(events=clean), 1000.0, 10)  # type: ignore[arg-type]
     assert ok.passed is True, ok.detail
 
 
