@@ -28,6 +28,7 @@ from guidectl.canopen.config import DEFAULT_EDS
 from guidectl.cli.common import finite_float, int_range, port_number, seed_value
 from guidectl.errors import ConfigError, GuidectlError
 from guidectl.rig import DEFAULT_PROFILE, list_profiles, load_profile
+from guidectl.rig.profile import RigProfile
 
 __all__ = ["build_parser", "main", "open_server_bus"]
 
@@ -131,6 +132,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="MS",
         help="CtrlHeartbeat silence that disables the drive, ms of rig time (default 300)",
     )
+    _add_socketcand_options(parser)
+    _add_plant_and_drive_options(parser)
+    parser.add_argument("--debug", action="store_true", help="debug logging, tracebacks")
+    return parser
+
+
+def _add_socketcand_options(parser: argparse.ArgumentParser) -> None:
+    """Where the socketcand server listens, and whom it serves."""
     parser.add_argument("--host", default="127.0.0.1", help="socketcand bind address")
     parser.add_argument("--port", type=port_number, default=0, help="socketcand port (0: any free)")
     parser.add_argument(
@@ -152,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="allow a non-loopback --host (off by default; the rig is for this machine)",
     )
+
+
+def _add_plant_and_drive_options(parser: argparse.ArgumentParser) -> None:
+    """The plant's randomness, disturbances and step; the process; a CANopen drive."""
     parser.add_argument(
         "--seed",
         type=seed_value,
@@ -185,8 +198,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--node-id", type=parse_node_id, default=5, help="CANopen node ID of --drive (1-127)"
     )
-    parser.add_argument("--debug", action="store_true", help="debug logging, tracebacks")
-    return parser
 
 
 def open_server_bus(args: argparse.Namespace) -> tuple[can.BusABC, dict[str, Any]]:
@@ -221,31 +232,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
     )
     try:
-        if not (args.bitrate > 0 and args.heartbeat_timeout > 0):
-            raise ConfigError("--bitrate and --heartbeat-timeout must be > 0")
-        profile = load_profile(args.rig)
-        plant = Plant(
-            profile,
-            fidelity=args.fidelity,
-            dt=args.dt,
-            seed=args.seed,
-            disturbances=(
-                False
-                if args.no_disturbance
-                else (args.disturbances.split(",") if args.disturbances else True)
-            ),
-            noise=not args.no_noise,
-            nominal=True if args.nominal else None,
-        )
-        bus, info = open_server_bus(args)
-        drive = None
-        if args.drive == "cia402":
-            if args.link == "serial":
-                bus.shutdown()
-                raise ConfigError("--drive needs a CAN link (socketcand, slcan, virtual)")
-            drive = Cia402Drive(plant, args.node_id)
-            bus = drive.attach(bus)
-            info["drive"] = {"profile": "cia402", "node_id": args.node_id, "eds": DEFAULT_EDS}
+        profile, plant, bus, info, drive = _open(args)
     except GuidectlError as exc:
         if args.debug:
             raise
@@ -263,34 +250,78 @@ def main(argv: Sequence[str] | None = None) -> int:
         seed=args.seed,
         guard=lambda: DriveGuard(round(args.heartbeat_timeout * 1000), STUCK_TIMEOUT_US),
     )
-    stop = threading.Event()
 
     def _on_signal(signum: int, _frame: object) -> None:
         node.stop()
-        stop.set()
 
     signal.signal(signal.SIGINT, _on_signal)
     signal.signal(signal.SIGTERM, _on_signal)
     if args.exit_with_stdin:
+        threading.Thread(target=_watch_stdin, args=(node,), name="stdin-watch", daemon=True).start()
+    print(json.dumps(_ready_line(args, info, profile, plant)), flush=True)
+    try:
+        node.run()
+    finally:
+        bus.shutdown()
+        print(json.dumps(_final_stats(node, bus, drive)), file=sys.stderr, flush=True)
+    return 0
 
-        def _watch_stdin() -> None:
-            # os.read, not sys.stdin.buffer: a daemon thread blocked inside the buffered
-            # reader holds its lock, and the interpreter aborts at exit on SIGTERM
-            # ("Fatal Python error: _enter_buffered_busy")
-            fd = sys.stdin.fileno()
-            while True:
-                try:
-                    if not os.read(fd, 4096):
-                        break
-                except InterruptedError:
-                    continue
-                except OSError:
-                    break
-            log.info("stdin closed: the parent is gone, stopping")
-            node.stop()
 
-        threading.Thread(target=_watch_stdin, name="stdin-watch", daemon=True).start()
-    ready = {
+def _open(
+    args: argparse.Namespace,
+) -> tuple[RigProfile, Plant, can.BusABC, dict[str, Any], Cia402Drive | None]:
+    """The profile, the plant, the rig's bus (with the drive on it) and the ready fields."""
+    if not (args.bitrate > 0 and args.heartbeat_timeout > 0):
+        raise ConfigError("--bitrate and --heartbeat-timeout must be > 0")
+    profile = load_profile(args.rig)
+    plant = Plant(
+        profile,
+        fidelity=args.fidelity,
+        dt=args.dt,
+        seed=args.seed,
+        disturbances=(
+            False
+            if args.no_disturbance
+            else (args.disturbances.split(",") if args.disturbances else True)
+        ),
+        noise=not args.no_noise,
+        nominal=True if args.nominal else None,
+    )
+    bus, info = open_server_bus(args)
+    drive = None
+    if args.drive == "cia402":
+        if args.link == "serial":
+            bus.shutdown()
+            raise ConfigError("--drive needs a CAN link (socketcand, slcan, virtual)")
+        drive = Cia402Drive(plant, args.node_id)
+        bus = drive.attach(bus)
+        info["drive"] = {"profile": "cia402", "node_id": args.node_id, "eds": DEFAULT_EDS}
+    return profile, plant, bus, info, drive
+
+
+def _watch_stdin(node: RigNode) -> None:
+    """Stop the rig when stdin reaches end of file (the parent that started it died)."""
+    # os.read, not sys.stdin.buffer: a daemon thread blocked inside the buffered
+    # reader holds its lock, and the interpreter aborts at exit on SIGTERM
+    # ("Fatal Python error: _enter_buffered_busy")
+    fd = sys.stdin.fileno()
+    while True:
+        try:
+            if not os.read(fd, 4096):
+                break
+        except InterruptedError:
+            continue
+        except OSError:
+            break
+    log.info("stdin closed: the parent is gone, stopping")
+    node.stop()
+
+
+def _ready_line(
+    args: argparse.Namespace, info: dict[str, Any], profile: RigProfile, plant: Plant
+) -> dict[str, Any]:
+    """The JSON line on stdout once the rig listens."""
+    return {
         "link": args.link,
         **info,
         "rig": profile.rig_name,
@@ -301,26 +332,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         "heartbeat_timeout_ms": args.heartbeat_timeout,
         "truth": plant.truth(),
     }
-    print(json.dumps(ready), flush=True)
-    try:
-        node.run()
-    finally:
-        bus.shutdown()
-        print(
-            json.dumps(
-                {
-                    "stopped": True,
-                    "stats": node.stats.to_dict(),
-                    "transport_rejected": dict(getattr(bus, "rejected", {})),
-                    "dropped_clients": dict(getattr(bus, "dropped_clients", {})),
-                    **({"drive": drive.stats.to_dict()} if drive is not None else {}),
-                    "bus": bus.capacity.stats() if hasattr(bus, "capacity") else None,
-                }
-            ),
-            file=sys.stderr,
-            flush=True,
-        )
-    return 0
+
+
+def _final_stats(node: RigNode, bus: can.BusABC, drive: Cia402Drive | None) -> dict[str, Any]:
+    """The JSON line on stderr when the rig stops."""
+    capacity = getattr(bus, "capacity", None)
+    return {
+        "stopped": True,
+        "stats": node.stats.to_dict(),
+        "transport_rejected": dict(getattr(bus, "rejected", {})),
+        "dropped_clients": dict(getattr(bus, "dropped_clients", {})),
+        **({"drive": drive.stats.to_dict()} if drive is not None else {}),
+        "bus": capacity.stats() if capacity is not None else None,
+    }
 
 
 if __name__ == "__main__":
