@@ -50,6 +50,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "socketcand link, real time) is started as a subprocess with the profile's default "
         "disturbance; with --link the loop drives a real rig.",
     )
+    _add_rig_options(p)
+    _add_controller_options(p)
+    _add_loop_options(p)
+    p.set_defaults(func=run_command)
+
+
+def _add_rig_options(p: argparse.ArgumentParser) -> None:
+    """Which rig: a real one (its link) or the virtual one (its link, clock and plant)."""
     p.add_argument("--rig", default=DEFAULT_PROFILE, help="rig profile (name or TOML path)")
     p.add_argument(
         "--link",
@@ -84,6 +92,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "real drive, lagging heads, a truth drawn from the profile's tolerances with --seed) "
         "or the thesis' ideal models",
     )
+
+
+def _add_controller_options(p: argparse.ArgumentParser) -> None:
+    """The controller, the virtual rig's seed and the slider's actuator."""
     p.add_argument(
         "--controller",
         choices=list(CONTROLLERS),
@@ -120,6 +132,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--canopen", metavar="TOML", help="[cia402] settings of the drive (scaling, mode, ...)"
     )
+
+
+def _add_loop_options(p: argparse.ArgumentParser) -> None:
+    """The loop: trigger, duration, mode and set points, rate, logs, scheduling."""
     p.add_argument(
         "--trigger",
         choices=["clock", "sensor"],
@@ -156,7 +172,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sched-fifo", type=int_range(1, 99), help="try SCHED_FIFO at this priority")
     p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
     p.add_argument("--json", action="store_true", help="end with one JSON summary line")
-    p.set_defaults(func=run_command)
 
 
 def _real_link_config(args: argparse.Namespace) -> dict[str, Any]:
