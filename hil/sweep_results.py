@@ -193,9 +193,13 @@ class SweepPoint:
     notes: list[str] = field(default_factory=list)
 
     def to_record(self) -> dict[str, Any]:
-        """The point's ``sweep.json`` record: every field that applies (not ``None``)."""
+        """The point's ``sweep.json`` record: every field that applies (not ``None``).
+
+        Non-finite values are stored as ``null`` (:func:`json_safe`).
+        """
         rec: dict[str, Any] = json_safe({f.name: getattr(self, f.name) for f in fields(self)})
-        return {k: v for k, v in rec.items() if v is not None}
+        # a field that does not apply is left out; a measured non-finite value stays (null)
+        return {k: v for k, v in rec.items() if getattr(self, k) is not None}
 
     @classmethod
     def from_record(cls, record: Mapping[str, Any]) -> SweepPoint:

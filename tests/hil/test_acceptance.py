@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import csv
 import math
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ import numpy as np
 import pytest
 
 from hil import SweepResult, fit_sweep, sweep
+from hil.sweep_results import POINT_COLUMNS, SweepPoint
 
 POINTS = (0.5, 1.0, 2.0, 4.0, 8.0)
 SHORT = (0.5, 2.0, 8.0)
@@ -148,7 +150,15 @@ def test_closed_loop_matches_the_design(rig_factory: Any, tmp_path: Path) -> Non
     res = _sweep(rig_factory("shelton1968"), "closed-loop", (4.0, 8.0), tmp_path)
     # the rig latches a command at its next cycle: the delay the design assumes
     assert res.header["design"]["prediction_delay_cycles"] == 1
+    rows = list(
+        csv.DictReader(
+            ln for ln in (tmp_path / "points.csv").read_text().splitlines() if ln[:1] != "#"
+        )
+    )
+    assert [r["S_mag"] != "" and r["u_per_r"] != "" for r in rows] == [True, True]
     for p in res.points:
+        assert set(p) <= set(POINT_COLUMNS), set(p) - set(POINT_COLUMNS)  # none left out
+        assert SweepPoint.from_record(p).to_record() == p
         for key in ("", "S_", "T_"):
             assert abs(p[f"{key}err_db"]) < 0.1, (key, p)
             assert abs(p[f"{key}err_deg"]) < 1.0, (key, p)

@@ -10,6 +10,7 @@ import pytest
 
 from hil import SweepResult, sweep
 from hil.cli import main
+from hil.sweep_results import POINT_COLUMNS
 
 
 class Interrupt:
@@ -58,6 +59,9 @@ def test_killed_sweep_keeps_its_points_and_resumes(
         "coherence",
     }
     assert all(keys <= set(p) for p in doc["points"])
+    stored = SweepResult.load(out).points
+    assert all(set(p) <= set(POINT_COLUMNS) for p in stored)  # points.csv leaves none out
+    assert all("rel_mag" in p and "KL" in p for p in stored)  # the steering guide's own
     rig = doc["rig"]
     assert rig["virtual"] and rig["name"] == "shelton1968-oversteer"  # the §4.7 default
     assert rig["KL"] == pytest.approx(9.6, abs=0.01)
