@@ -20,7 +20,7 @@ from hil.bench import evaluate, load_scenario, output_path
 from hil.experiments import _frequencies
 from hil.plans import SweepSettings
 from hil.runner import LoopRecord
-from hil.scenario import LOOP_EVENTS
+from hil.scenario import LOOP_EVENTS, FaultEvent
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -131,7 +131,8 @@ def test_profile_not_utf8(tmp_path: Path) -> None:
 
 def test_good_scenario_loads(tmp_path: Path) -> None:
     sc = load_scenario(_write(tmp_path, GOOD))
-    assert sc.noise is False and sc.events[0]["channel"] == 1
+    fault = sc.events[0]
+    assert sc.noise is False and isinstance(fault, FaultEvent) and fault.channel == 1
 
 
 def test_scenario_not_utf8(tmp_path: Path) -> None:
