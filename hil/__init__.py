@@ -7,33 +7,41 @@
 * :mod:`hil.plans` -- the §4.7 experiments (fixed roller, steering guide) and the
   closed-loop measurement as plans;
 * :mod:`hil.frequency_response` -- the frequency-response analyser's arithmetic;
-* :mod:`hil.sweep_results` -- :class:`~hil.sweep_results.SweepResult` and the point-by-point writer;
+* :mod:`hil.kinds` -- :class:`~hil.kinds.Experiment` and :class:`~hil.kinds.Lock`;
+* :mod:`hil.sweep_results` -- :class:`~hil.sweep_results.SweepResult`, the point schema
+  :class:`~hil.sweep_results.SweepPoint` and the point-by-point writer;
 * :mod:`hil.experiments` -- :func:`~hil.experiments.sweep`, one experiment from start to result;
-* :mod:`hil.fit` -- :func:`~hil.fit.fit_sweep`, KL / T1 / L/L1 from a sweep.
+* :mod:`hil.fit` -- :func:`~hil.fit.fit_sweep`, KL / T1 / L/L1 from a sweep;
+* :mod:`hil.scenario` / :mod:`hil.bench` -- bench scenarios (typed events and checks)
+  and running them.
 
 See docs/hil.md.
 """
 
 from hil.experiments import sweep, virtual_rig_info
 from hil.fit import FitParameter, FitResult, fit_sweep
+from hil.kinds import Experiment, Lock
 from hil.plans import THESIS_POINTS, Frequency, SweepSettings
 from hil.runner import Block, LoopRecord, LoopRun, RigState, Runner
 from hil.steps import COMMANDS, Msg
-from hil.sweep_results import ResultWriter, SweepResult
+from hil.sweep_results import ResultWriter, SweepPoint, SweepResult
 
 __all__ = [
     "COMMANDS",
     "THESIS_POINTS",
     "Block",
+    "Experiment",
     "FitParameter",
     "FitResult",
     "Frequency",
+    "Lock",
     "LoopRecord",
     "LoopRun",
     "Msg",
     "ResultWriter",
     "RigState",
     "Runner",
+    "SweepPoint",
     "SweepResult",
     "SweepSettings",
     "fit_sweep",

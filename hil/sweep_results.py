@@ -496,6 +496,16 @@ class SweepResult:
             raise ExperimentError(f"{out}: no {JSON_NAME} here")
         return cls(doc["header"], list(doc.get("points", [])), doc.get("status", "?"), Path(out))
 
+    def sweep_points(self) -> list[SweepPoint]:
+        """The points as typed :class:`SweepPoint` objects.
+
+        Raises
+        ------
+        ExperimentError
+            If a stored point lacks a field every point has.
+        """
+        return [SweepPoint.from_record(p) for p in self.points]
+
     # -- arrays -----------------------------------------------------------------------------
     @property
     def experiment(self) -> str:

@@ -77,8 +77,8 @@ def test_record_round_trip_and_missing_fields() -> None:
 def test_points_csv_has_every_column_and_resume_reads_old_records(tmp_path: Path) -> None:
     """A record written before SweepPoint (fewer keys) still resumes; the CSV is rewritten
     with every column."""
-    old = {k: v for k, v in _point().to_record().items() if k in POINT_COLUMNS[:30]}
-    old.pop("wT1_requested", None)
+    old = _point().to_record()  # the keys every record has always had, no optional ones
+    assert not {"wT1_requested", "hz_requested", "KL", "exciter", "u_per_r"} & set(old)
     w = ResultWriter(tmp_path)
     w.start({"experiment": "fixed-roller", "plan": {"a": 1}})
     w.point(old)
@@ -93,6 +93,8 @@ def test_points_csv_has_every_column_and_resume_reads_old_records(tmp_path: Path
     assert [r["index"] for r in rows] == ["0", "1"] and rows[1]["KL"] == "9.6"
     res = SweepResult.load(tmp_path)
     assert [p["index"] for p in res.points] == [0, 1]
+    typed = res.sweep_points()
+    assert typed[1].KL == 9.6 and typed[0].KL is None and typed[0].wT1_requested is None
 
 
 SCENARIO = """
