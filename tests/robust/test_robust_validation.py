@@ -288,6 +288,15 @@ def test_a_failed_run_leaves_no_virtual_rig_log_behind() -> None:
 
 
 @pytest.mark.timeout(120)
+def _logged_rows(log_dir: Path) -> int:
+    """Data rows (not comments, not the column line) in the run's cycle log so far."""
+    logs = list(log_dir.glob("run-*/cycles.csv"))
+    if not logs:
+        return 0
+    lines = logs[0].read_text().splitlines()
+    return max(0, sum(1 for line in lines if line and not line.startswith("#")) - 1)
+
+
 def test_lockstep_without_duration_runs_until_interrupted(tmp_path: Path) -> None:
     """``guidectl run --lockstep`` with no ``--duration`` runs until Ctrl-C, as the README
     says (it used to die at once with an OverflowError), then stops cleanly."""
@@ -305,10 +314,12 @@ def test_lockstep_without_duration_runs_until_interrupted(tmp_path: Path) -> Non
         text=True,
     )  # fmt: skip
     try:
+        # Ctrl-C only once the loop is guiding: rows in the cycle log (the file itself is
+        # created before the loop starts, and a Ctrl-C during start-up is "interrupted", 130)
         deadline = time.monotonic() + 90
-        while time.monotonic() < deadline and not list(tmp_path.glob("run-*/cycles.csv")):
+        while time.monotonic() < deadline and _logged_rows(tmp_path) < 50:
             time.sleep(0.2)
-        time.sleep(2.0)
+        time.sleep(0.5)
         assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
