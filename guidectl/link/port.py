@@ -5,8 +5,9 @@
 * **every received frame is checked** on the link's receive side (a
   :meth:`~guidectl.link.base.RigLink.add_listener` hook), not the latest frame per
   cycle: a repeated rolling counter (the same frame again) and a value that jumps
-  further than physics allows since the last accepted frame are refused and counted
-  (:attr:`LinkPort.rejected`); after 5 refusals in a row the sender is believed (a
+  further than physics allows since the last accepted measurement are refused and counted
+  (:attr:`LinkPort.rejected`; a fault or no-web frame and the reading after it are never a
+  jump: they carry, or follow, no position); after 5 refusals in a row the sender is believed (a
   genuine jump, e.g. a rig restart). A loop that is itself late therefore never refuses a
   valid newer sample -- it just finds the newest accepted one;
 * the ``CtrlHeartbeat`` is produced here, at its DBC cycle time, with the link stamping
@@ -46,6 +47,8 @@ UM = 1e-6
 MM = 1e-3
 RESYNC_AFTER = 5
 """Refusals in a row after which a sender's new value is believed."""
+_NOT_MEASURING = frozenset({str(EdgeStatus.NO_WEB), str(EdgeStatus.FAULT), str(SliderStatus.FAULT)})
+"""Statuses whose frame carries no measured value (never compared for a jump)."""
 
 
 class Plausibility:
@@ -218,7 +221,13 @@ class LinkPort:
             since = (counter - tr.counter_at_accept) % 16 or 16
             if step == 0:
                 reason = "counter"  # the same frame again: stale or duplicated
-            elif abs(value - tr.value) > tr.jump * since:
+            elif (
+                status not in _NOT_MEASURING
+                and tr.status not in _NOT_MEASURING
+                and abs(value - tr.value) > tr.jump * since
+            ):
+                # a jump only between two measurements: a fault or no-web frame carries
+                # no position, and the first reading after one has nothing to jump from
                 reason = "jump"
         if reason is not None and tr.refusals < RESYNC_AFTER:
             tr.refusals += 1

@@ -81,6 +81,24 @@ def test_a_repeated_counter_and_an_impossible_jump_are_refused_then_believed(bus
     assert port.read().heads[2].position == pytest.approx(5e-3)
 
 
+def test_a_head_fault_and_the_reading_after_it_are_not_refused_as_jumps(bus_pair):
+    link, peer = bus_pair
+    port = LinkPort(link, LIMITS)
+    send(peer, "EdgeSensor3", Position=5000, Status="valid", Counter=0)
+    send(peer, "EdgeSensor3", Position=0, Status="fault", Counter=1)  # no position
+    settle(link, 2)
+    assert port.read().heads[2].status == EdgeStatus.FAULT  # at once, not 5 frames late
+    send(peer, "EdgeSensor3", Position=7000, Status="valid", Counter=2)  # back, elsewhere
+    settle(link, 3)
+    head = port.read().heads[2]
+    assert head.status == EdgeStatus.VALID and head.position == pytest.approx(7e-3)
+    assert port.rejected == {}
+    send(peer, "EdgeSensor3", Position=12000, Status="valid", Counter=3)  # a real jump
+    settle(link, 4)
+    assert port.read().heads[2].position == pytest.approx(7e-3)
+    assert port.rejected == {"EdgeSensor3:jump": 1}
+
+
 def test_speed_zero_is_a_web_standing_still_not_implausible(bus_pair):
     link, peer = bus_pair
     port = LinkPort(link, LIMITS)
