@@ -427,10 +427,12 @@ class Plant:
             ``width_m``, ``servo_corner_hz``, ``servo_tau_s``,
             ``servo_max_acceleration_m_s2``, ``servo_friction_N``, ``servo_backlash_m``,
             ``head_offsets_m``, ``head_lags_s``, ``factors`` (1 + delta per tolerance
-            key), ``nominal``, ``seed``, ``fidelity``.
+            key), ``nominal``, ``seed``, ``fidelity``, ``plant_step_s`` (the integration step:
+            the web leads the slider feedback by half of it).
         """
         out = self.true.describe(self.speed, self.tension)
         out["fidelity"] = self.fidelity
+        out["plant_step_s"] = self.dt  # the web sees each input for the step ending with it
         if not self.machine:  # the ideal models: the profile's own web, ideal drive and heads
             if self.speed > 0:
                 span = self.true.profile.entering_span(speed=self.speed, tension=self.tension)

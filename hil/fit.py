@@ -37,7 +37,7 @@ What the fit implies (:attr:`FitResult.implied`):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -47,11 +47,13 @@ from scipy import stats
 from scipy.optimize import least_squares
 
 from guidectl.errors import ConfigError, ExperimentError, PhysicsInputError
+from guidectl.physics import dynamics
+from guidectl.physics.mass import moment_ratios
 from guidectl.physics.static import curvature_factor
 from hil.sweep_results import SweepResult, json_safe
 from hil.theory import WebParameters, web_response
 
-__all__ = ["FIT_PARAMETERS", "FitParameter", "FitResult", "fit_sweep"]
+__all__ = ["FIT_PARAMETERS", "FitParameter", "FitResult", "WebModel", "fit_sweep"]
 
 FIT_PARAMETERS: dict[str, tuple[str, ...]] = {
     "fixed-roller": ("KL", "T1"),
@@ -63,6 +65,8 @@ _TRUTH_KEYS = {"KL": "KL", "T1": "T1_s", "L_over_L1": "L_over_L1"}
 _UNITS = {"KL": "", "T1": "s", "L_over_L1": "", "shear": "", "skew": "s"}
 _LOG = {"KL", "T1", "L_over_L1"}
 N_SHEAR = 1.2
+IDEAL_FIDELITIES = ("first", "second", "numeric")
+"""The virtual rig's idealised webs (what :func:`hil.theory.web_response` describes)."""
 
 
 @dataclass(frozen=True)
@@ -178,14 +182,281 @@ def _exp(v: float) -> float:
     return math.inf if v > 700.0 else (math.nan if math.isnan(v) else math.exp(v))
 
 
-def _params(names: tuple[str, ...], x: NDArray[np.float64], fixed_ratio: float) -> WebParameters:
-    v = {n: (math.exp(x[i]) if n in _LOG else float(x[i])) for i, n in enumerate(names)}
-    return WebParameters(
-        KL=v["KL"],
-        T1=v["T1"],
-        L_over_L1=v.get("L_over_L1", fixed_ratio),
-        shear=v.get("shear", 0.0),
+def _num_den(
+    experiment: str, omega: NDArray[np.float64], p: WebParameters, order: int
+) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
+    """Numerator and denominator (constant term 1) of Eq. 4.2.7 / 4.4.4 at ``omega``."""
+    if experiment == "fixed-roller":
+        tf = dynamics.fixed_roller(p.KL, p.T1, shear=p.shear, order=order)
+    else:
+        tf = dynamics.steering_guide(p.KL, p.T1, p.L_over_L1, shear=p.shear, order=order)
+    s = 1j * omega
+    num = np.polyval(np.asarray(tf.num[0][0], dtype=float), s)
+    den = np.polyval(np.asarray(tf.den[0][0], dtype=float), s)
+    return np.asarray(num, dtype=np.complex128), np.asarray(den, dtype=np.complex128)
+
+
+@dataclass(frozen=True)
+class WebModel:
+    """The web the fit's model describes, besides the fitted parameters.
+
+    ``ideal`` (the thesis' idealised rigs, ``--fidelity first|second|numeric``, and
+    synthetic sweeps): Eq. 4.2.7 / 4.4.4 with ``KL`` meaning ``K_e L``. Otherwise the
+    web of a real machine (and of the virtual rig's ``machine`` plant), with ``KL``
+    meaning ``K L = L sqrt(T/EI)`` (Eq. 2.1.9) and, from the profile's web and the
+    measured tension, what follows from it (module notes): the shear ``nT/AG``, the
+    velocity-corrected tension (Eq. 2.5.4) and the web mass (Ch. V).
+
+    Attributes
+    ----------
+    experiment : str
+        ``fixed-roller`` or ``steering-guide``.
+    order : int
+        Theory order.
+    ideal : bool
+        The idealised web (no mass, no velocity effect, shear only if fitted).
+    span, tension, area, inertia : float
+        ``L`` (m), measured ``T`` (N), ``A = t W`` (m^2), ``I = t W^3/12`` (m^4).
+    width, density : float
+        ``W`` (m) and the web's density (kg/m^3; 0: massless).
+    shear_modulus, poisson_ratio : float or None
+        The web's ``G`` (Pa), or ``nu`` for ``G = E / (2 (1 + nu))`` (neither: no shear).
+    fit_shear : bool
+        ``nT/AG`` is a fitted parameter instead.
+    web_lead : float
+        The virtual rig's web leads its slider feedback by half its plant step (s; 0 on
+        a real rig): the steering guide's ``Y_L - Z`` is modelled with that lead.
+    """
+
+    experiment: str
+    order: int
+    ideal: bool = True
+    span: float = math.nan
+    tension: float = math.nan
+    area: float = math.nan
+    inertia: float = math.nan
+    width: float = math.nan
+    density: float = 0.0
+    shear_modulus: float | None = None
+    poisson_ratio: float | None = None
+    fit_shear: bool = False
+    web_lead: float = 0.0
+
+    @classmethod
+    def from_header(cls, header: dict[str, Any], order: int, fit_shear: bool) -> WebModel:
+        """The model for a sweep's header: ideal for an idealised or unknown web."""
+        exp = str(header.get("experiment"))
+        prof = header.get("profile") or {}
+        web = header.get("web") or {}
+        fidelity = (header.get("rig") or {}).get("fidelity")
+        if fidelity in IDEAL_FIDELITIES or not prof or order != 2:
+            return cls(exp, order, fit_shear=fit_shear)
+        t, w = float(web["thickness_m"]), float(web["width_m"])
+        return cls(
+            exp,
+            order,
+            ideal=False,
+            span=float(web["span_m"]),
+            tension=float(header["start"]["tension_N"]),
+            area=t * w,
+            inertia=t * w**3 / 12.0,
+            width=w,
+            density=float(prof.get("web_density") or 0.0),
+            shear_modulus=prof.get("web_shear_modulus"),
+            poisson_ratio=prof.get("web_poisson_ratio"),
+            fit_shear=fit_shear,
+            web_lead=0.5 * float((header.get("rig") or {}).get("plant_step_s") or 0.0),
+        )
+
+    def response(self, omega: NDArray[np.float64], p: WebParameters) -> NDArray[np.complex128]:
+        """``Y_L/Y_0`` or ``Y_L/Z`` of the web with parameters ``p`` at ``omega``."""
+        if self.ideal:
+            return web_response(self.experiment, omega, p, self.order)
+        ei = self.tension * (self.span / p.KL) ** 2
+        phi = p.shear if self.fit_shear else self.shear_of(ei)
+        net = 1.0 - self.density * self.area * (self.span / p.T1) ** 2 / self.tension
+        if net <= 0.0:
+            raise PhysicsInputError("the web speed reaches the lateral wave speed")
+        ke = p.KL * math.sqrt(net / (1.0 + phi))
+        num, den = _num_den(self.experiment, omega, replace(p, KL=ke, shear=phi), self.order)
+        if self.density > 0.0:  # Ch. V: the translation moment ratio (Eq. 5.2.2's form)
+            stress = self.tension / self.area
+            w4 = self.density * self.width**2 * (ei / self.inertia) / (12 * (p.T1 * stress) ** 2)
+            m = np.asarray(moment_ratios(p.KL, omega * p.T1, w4)[0]) - 1.0
+            den = den + m
+            if self.experiment == "fixed-roller":
+                num = num + m
+        return np.asarray(num / den, dtype=complex)
+
+    def shear_of(self, ei: float) -> float:
+        """``nT/AG`` of the web with bending stiffness ``ei`` (0 without a shear modulus)."""
+        g = self.shear_modulus
+        if g is None and self.poisson_ratio is not None:
+            g = ei / self.inertia / (2.0 * (1.0 + self.poisson_ratio))
+        return 0.0 if g is None else N_SHEAR * self.tension / (self.area * g)
+
+    def effective_kl(self, p: WebParameters) -> tuple[float, float]:
+        """``(K L, K_e L)`` of fitted parameters (``K L`` with shear for the ideal web)."""
+        if self.ideal:
+            return p.KL * math.sqrt(1.0 + p.shear), p.KL
+        phi = p.shear if self.fit_shear else self.shear_of(self.tension * (self.span / p.KL) ** 2)
+        return p.KL, p.KL / math.sqrt(1.0 + phi)
+
+
+@dataclass
+class _Problem:
+    """The least-squares problem: points, their noise, the parameters and the model."""
+
+    experiment: str
+    model: WebModel
+    names: tuple[str, ...]
+    omega: NDArray[np.float64]
+    H: NDArray[np.complex128]
+    sigma: NDArray[np.float64]
+    fixed: WebParameters
+    skew: bool
+
+    @property
+    def n(self) -> int:
+        return int(self.H.size)
+
+    def params(self, x: NDArray[np.float64]) -> WebParameters:
+        v = {n: (math.exp(x[i]) if n in _LOG else float(x[i])) for i, n in enumerate(self.names)}
+        f = self.fixed
+        return WebParameters(
+            v.get("KL", f.KL), v["T1"], v.get("L_over_L1", f.L_over_L1), v.get("shear", f.shear)
+        )
+
+    def measured(self, x: NDArray[np.float64]) -> NDArray[np.complex128]:
+        """What the rig's channels show of the model: output head lag, channel skew."""
+        w = self.omega
+        Hm = self.model.response(w, self.params(x))
+        relative = self.experiment == "steering-guide"
+        if relative and self.model.web_lead:
+            Hm = 1.0 + (Hm - 1.0) * np.exp(1j * w * self.model.web_lead)
+        if self.skew:
+            lead = np.exp(1j * w * x[-1])
+            Hm = 1.0 + (Hm - 1.0) * lead if relative and self.model.ideal else Hm * lead
+        return Hm
+
+    def residual(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        try:
+            Hm = self.measured(x)
+        except PhysicsInputError:
+            return np.full(2 * self.n, 1e6)
+        d = np.log(Hm) - np.log(self.H)
+        im = (d.imag + math.pi) % (2 * math.pi) - math.pi
+        return np.concatenate([d.real / self.sigma, im / self.sigma])
+
+
+def _check_options(experiment: str, order: int, confidence: float, shear: bool) -> None:
+    """One clear error for a sweep or option the fit cannot take."""
+    if experiment not in FIT_PARAMETERS:
+        raise ConfigError(
+            f"hil fit fits web sweeps (fixed-roller, steering-guide), not {experiment!r}"
+        )
+    if order not in (1, 2):
+        raise ConfigError(f"order must be 1 or 2 (got {order!r})")
+    if not (0 < confidence < 1):
+        raise ConfigError(f"confidence must lie in (0, 1) (got {confidence!r})")
+    if shear and order == 1:
+        raise ConfigError("shear needs the second-order model")
+
+
+def _problem(
+    res: SweepResult, shear: bool, skew: bool, order: int, floor: float
+) -> tuple[_Problem, list[str]]:
+    """The points, their 1-sigma noise and the parameters to fit."""
+    exp = res.experiment
+    names = FIT_PARAMETERS[exp]
+    if order == 1:
+        names = tuple(n for n in names if n != "KL")
+    if shear:
+        names = (*names, "shear")
+    H, w = res.response, res.omega
+    ok = np.isfinite(H) & np.isfinite(w) & (np.abs(H) > 0)
+    notes = []
+    if skew and 2 * int(np.sum(ok)) > len(names) + 1:
+        names = (*names, "skew")
+    elif skew:
+        notes.append("skew not fitted (too few points)")
+        skew = False
+    if 2 * int(np.sum(ok)) <= len(names):
+        raise ExperimentError(f"{int(np.sum(ok))} points cannot determine {len(names)} parameters")
+    rel_noise = res.column("mag_err_db")[ok] / (20.0 / math.log(10.0))
+    rel_noise = np.where(np.isfinite(rel_noise), rel_noise, 0.0)
+    theory = res.header.get("theory", {})
+    fixed = WebParameters(
+        float(theory.get("KL") or 1.0), 1.0, float(theory.get("L_over_L1") or 1.0), 0.0
     )
+    model = WebModel.from_header(res.header, order, shear)
+    sigma = np.sqrt(rel_noise**2 + floor**2)
+    return _Problem(exp, model, names, w[ok], H[ok], sigma, fixed, skew), notes
+
+
+def _start(pb: _Problem) -> NDArray[np.float64]:
+    """The best point of a coarse grid (no prior value needed), within the bounds."""
+    w = pb.omega
+    T1_grid = np.geomspace(0.3 / float(np.max(w)), 3.0 / float(np.min(w)), 24)
+    KL_grid = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0) if "KL" in pb.names else (pb.fixed.KL,)
+    low = int(np.argmin(w))
+    best: tuple[float, NDArray[np.float64]] | None = None
+    for kl in KL_grid:
+        kc = float(curvature_factor(kl)) if pb.model.order == 2 else 1.0
+        r0 = max(abs(pb.H[low]) / kc, 1e-3)
+        for t1 in T1_grid:
+            vals = {"KL": math.log(kl), "T1": math.log(t1), "L_over_L1": math.log(r0)}
+            x0 = np.array([vals.get(nm, 0.05 if nm == "shear" else 0.0) for nm in pb.names])
+            c = float(np.sum(pb.residual(x0) ** 2))
+            if best is None or c < best[0]:
+                best = (c, x0)
+    assert best is not None
+    lo, hi = _bounds(pb.names)
+    return np.clip(best[1], lo + 1e-9, hi - 1e-9)
+
+
+def _bounds(names: tuple[str, ...]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    lower = {"KL": math.log(0.05), "shear": 0.0, "skew": -0.01}
+    upper = {"KL": math.log(500.0), "shear": 2.0, "skew": 0.01}
+    lo = np.array([lower.get(nm, -np.inf) for nm in names])
+    hi = np.array([upper.get(nm, np.inf) for nm in names])
+    return lo, hi
+
+
+def _solve(pb: _Problem) -> tuple[Any, NDArray[np.float64], int]:
+    """Least squares from :func:`_start`; the covariance ``s^2 (J^T J)^-1`` and dof."""
+    sol = least_squares(
+        pb.residual, _start(pb), bounds=_bounds(pb.names), method="trf", x_scale="jac"
+    )
+    dof = 2 * pb.n - len(pb.names)
+    s2 = 2.0 * sol.cost / dof if dof > 0 else math.nan
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * s2
+    except np.linalg.LinAlgError:
+        cov = np.full((len(pb.names), len(pb.names)), math.nan)
+    return sol, cov, dof
+
+
+def _parameters(
+    pb: _Problem, x: NDArray[np.float64], cov: NDArray[np.float64], tq: float, truth: dict
+) -> dict[str, FitParameter]:
+    """Estimates, standard errors and intervals (log-fitted ones transformed back)."""
+    params: dict[str, FitParameter] = {}
+    for i, nm in enumerate(pb.names):
+        sd = math.sqrt(cov[i, i]) if np.isfinite(cov[i, i]) and cov[i, i] >= 0 else math.nan
+        if nm in _LOG:
+            val = math.exp(x[i])
+            ci = (_exp(x[i] - tq * sd), _exp(x[i] + tq * sd))
+            std = val * sd
+        else:
+            val = float(x[i])
+            ci = (val - tq * sd, val + tq * sd)
+            std = sd
+        t = truth.get(_TRUTH_KEYS.get(nm, ""))
+        params[nm] = FitParameter(nm, val, std, ci, None if t is None else float(t), _UNITS[nm])
+    if "KL" not in params:
+        params["KL"] = FitParameter("KL", pb.fixed.KL, math.nan, (math.nan, math.nan), None, "")
+    return params
 
 
 def fit_sweep(
@@ -204,15 +475,13 @@ def fit_sweep(
     source : SweepResult or path
         The sweep, or its result directory.
     shear : bool
-        Also fit ``nT/AG`` (second order only).
+        Also fit ``nT/AG`` (second order only) instead of taking it from the profile.
     skew : bool
         Also fit (default) a timing skew ``tau`` between the two recorded channels, a
         nuisance parameter in s: the measured output channel leads by ``tau``, so the
-        model is
-        ``H exp(j omega tau)`` for the fixed roller and ``1 + (H - 1) exp(j omega tau)``
-        for the steering guide (whose output channel is the web relative to the roller,
-        ``(Y_L - Z)/Z = H - 1``). The virtual rig's plant step shows as ``tau`` of half
-        its 0.5 ms step (the web sees each input sample for the step that ends with it).
+        model is ``H exp(j omega tau)`` for the fixed roller and
+        ``1 + (H - 1) exp(j omega tau)`` for the steering guide (whose web is computed
+        relative to the roller, ``(Y_L - Z)/Z = H - 1``).
     order : {1, 2}
         Theory order of the model (1 cannot identify ``KL``; it is then left out).
     confidence : float
@@ -232,118 +501,24 @@ def fit_sweep(
         For too few points.
     """
     res = source if isinstance(source, SweepResult) else SweepResult.load(source)
-    exp = res.experiment
-    if exp not in FIT_PARAMETERS:
-        raise ConfigError(f"hil fit fits web sweeps (fixed-roller, steering-guide), not {exp!r}")
-    if order not in (1, 2):
-        raise ConfigError(f"order must be 1 or 2 (got {order!r})")
-    if not (0 < confidence < 1):
-        raise ConfigError(f"confidence must lie in (0, 1) (got {confidence!r})")
-    if shear and order == 1:
-        raise ConfigError("shear needs the second-order model")
-    names = FIT_PARAMETERS[exp]
-    if order == 1:
-        names = tuple(n for n in names if n != "KL")
-    if shear:
-        names = (*names, "shear")
-    H = res.response
-    w = res.omega
-    ok = np.isfinite(H) & np.isfinite(w) & (np.abs(H) > 0)
-    H, w = H[ok], w[ok]
-    notes = []
-    if skew and 2 * H.size > len(names) + 1:
-        names = (*names, "skew")
-    elif skew:
-        notes.append("skew not fitted (too few points)")
-    rel_noise = res.column("mag_err_db")[ok] / (20.0 / math.log(10.0))
-    rel_noise = np.where(np.isfinite(rel_noise), rel_noise, 0.0)
-    sigma = np.sqrt(rel_noise**2 + floor**2)
-    n = int(H.size)
-    if 2 * n <= len(names):
-        raise ExperimentError(f"{n} points cannot determine {len(names)} parameters")
-    theory = res.header.get("theory", {})
-    fixed_ratio = float(theory.get("L_over_L1") or 1.0)
-    fixed_kl = float(theory.get("KL") or 1.0)
-    logH = np.log(H)
-
-    def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        p = _params(names, x, fixed_ratio)
-        if "KL" not in names:
-            p = WebParameters(fixed_kl, p.T1, p.L_over_L1, p.shear)
-        try:
-            Hm = web_response(exp, w, p, order)
-        except PhysicsInputError:
-            return np.full(2 * n, 1e6)
-        if skew:
-            lead = np.exp(1j * w * x[-1])
-            Hm = Hm * lead if exp == "fixed-roller" else 1.0 + (Hm - 1.0) * lead
-        d = np.log(Hm) - logH
-        im = (d.imag + math.pi) % (2 * math.pi) - math.pi
-        return np.concatenate([d.real / sigma, im / sigma])
-
-    # -- start: the best point of a coarse grid (no prior value needed)
-    T1_grid = np.geomspace(0.3 / float(np.max(w)), 3.0 / float(np.min(w)), 24)
-    KL_grid = (0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0) if "KL" in names else (fixed_kl,)
-    low = int(np.argmin(w))
-    best: tuple[float, NDArray[np.float64]] | None = None
-    for kl in KL_grid:
-        kc = float(curvature_factor(kl)) if order == 2 else 1.0
-        r0 = max(abs(H[low]) / kc, 1e-3)
-        for t1 in T1_grid:
-            vals = {
-                "KL": math.log(kl),
-                "T1": math.log(t1),
-                "L_over_L1": math.log(r0),
-                "shear": 0.05,
-                "skew": 0.0,
-            }
-            x0 = np.array([vals[nm] for nm in names])
-            c = float(np.sum(residual(x0) ** 2))
-            if best is None or c < best[0]:
-                best = (c, x0)
-    assert best is not None
-    lower = {"KL": math.log(0.05), "shear": 0.0, "skew": -0.01}
-    upper = {"KL": math.log(500.0), "shear": 2.0, "skew": 0.01}
-    lo = np.array([lower.get(nm, -np.inf) for nm in names])
-    hi = np.array([upper.get(nm, np.inf) for nm in names])
-    x0 = np.clip(best[1], lo + 1e-9, hi - 1e-9)
-    sol = least_squares(residual, x0, bounds=(lo, hi), method="trf", x_scale="jac")
-    dof = 2 * n - len(names)
-    J = sol.jac
-    s2 = 2.0 * sol.cost / dof if dof > 0 else math.nan
-    try:
-        cov = np.linalg.inv(J.T @ J) * s2
-    except np.linalg.LinAlgError:
-        cov = np.full((len(names), len(names)), math.nan)
+    _check_options(res.experiment, order, confidence, shear)
+    pb, notes = _problem(res, shear, skew, order, floor)
+    sol, cov, dof = _solve(pb)
     tq = float(stats.t.ppf(0.5 * (1.0 + confidence), dof)) if dof > 0 else math.nan
-    truth = res.header.get("rig", {})
-    params: dict[str, FitParameter] = {}
-    for i, nm in enumerate(names):
-        sd = math.sqrt(cov[i, i]) if np.isfinite(cov[i, i]) and cov[i, i] >= 0 else math.nan
-        if nm in _LOG:
-            val = math.exp(sol.x[i])
-            ci = (_exp(sol.x[i] - tq * sd), _exp(sol.x[i] + tq * sd))
-            std = val * sd
-        else:
-            val = float(sol.x[i])
-            ci = (val - tq * sd, val + tq * sd)
-            std = sd
-        t = truth.get(_TRUTH_KEYS.get(nm, ""))
-        params[nm] = FitParameter(nm, val, std, ci, None if t is None else float(t), _UNITS[nm])
-    if "KL" not in params:
-        params["KL"] = FitParameter("KL", fixed_kl, math.nan, (math.nan, math.nan), None, "")
-    r = residual(sol.x) * np.concatenate([sigma, sigma])
-    res_db = (20.0 / math.log(10.0)) * r[:n]
-    res_deg = np.degrees(r[n:])
-    implied = _implied(res, params, cov, names)
+    params = _parameters(pb, sol.x, cov, tq, res.header.get("rig", {}))
+    r = pb.residual(sol.x) * np.concatenate([pb.sigma, pb.sigma])
+    res_db = (20.0 / math.log(10.0)) * r[: pb.n]
+    res_deg = np.degrees(r[pb.n :])
+    if not pb.model.ideal:
+        notes.append("model: the real web (shear, velocity-corrected tension, web mass)")
     return FitResult(
-        experiment=exp,
+        experiment=res.experiment,
         order=order,
         parameters=params,
-        implied=implied,
+        implied=_implied(res, params, cov, pb),
         rms_db=float(np.sqrt(np.mean(res_db**2))),
         rms_deg=float(np.sqrt(np.mean(res_deg**2))),
-        points=n,
+        points=pb.n,
         dof=dof,
         confidence=confidence,
         success=bool(sol.success),
@@ -359,7 +534,7 @@ def _implied(
     res: SweepResult,
     params: dict[str, FitParameter],
     cov: NDArray[np.float64],
-    names: tuple[str, ...],
+    pb: _Problem,
 ) -> dict[str, dict[str, Any]]:
     """EI, E, V (and L1, G) from the fit, with delta-method standard errors."""
     h = res.header
@@ -370,6 +545,7 @@ def _implied(
     speed = float(start.get("speed_m_s") or math.nan)
     inertia = float(web.get("I_m4") or math.nan)
     area = float(web.get("thickness_m") or math.nan) * float(web.get("width_m") or math.nan)
+    names = pb.names
     idx = {nm: i for i, nm in enumerate(names)}
 
     def var(*terms: tuple[str, float]) -> float:
@@ -382,9 +558,10 @@ def _implied(
         return v if v >= 0 else math.nan
 
     out: dict[str, dict[str, Any]] = {}
-    kel = params["KL"].value
     phi = params["shear"].value if "shear" in params else 0.0
-    kl = kel * math.sqrt(1.0 + phi)
+    kl, kel = pb.model.effective_kl(WebParameters(params["KL"].value, 1.0, 1.0, phi))
+    if not pb.model.ideal and "shear" not in params:
+        phi = pb.model.shear_of(tension * (span / kl) ** 2)
     if "KL" in names:
         ei = tension * (span / kl) ** 2
         rel = math.sqrt(var(("KL", -2.0)))
