@@ -10,11 +10,13 @@ socketcand ... --duration N --json`` drives the rig. Afterwards the script print
 * the loop's cycles, and the valid samples it refused (``rejected_samples``: a repeated
   counter or an impossible jump; the target is 0 -- the port checks every frame as it
   arrives, so a loop that was itself late takes the newest valid sample instead);
-* every ``web_lost`` event with the rig-side evidence: the largest gap between the rig's
-  own timestamps of consecutive guiding-head (``EdgeSensor3``) frames around the event,
-  and whether the head's rolling counter continued across it. A gap longer than the
-  sensor timeout in the *rig's* stamps is a real rig stall: the rig put no head frame on
-  its bus for that long (the controller's scheduling cannot make the rig's clock skip).
+* every ``web_lost`` event (placed in wall time by the loop's first command in its own
+  CAN log) with the rig-side evidence: the largest gap between the rig's own timestamps
+  of consecutive guiding-head (``EdgeSensor3``) frames around the event, and how many
+  frames the logger missed across it (its rolling counter; a missed frame counts as
+  sent). A gap longer than the sensor timeout in the *rig's* stamps is a real rig stall:
+  the rig put no head frame on its bus for that long (the controller's scheduling cannot
+  make the rig's clock skip).
   A ``web_lost`` without one would be the controller's own fault;
 * the rig stalls longer than the timeout that did *not* end in a ``web_lost`` (a stall
   shorter than the timeout in loop cycles, or the loop late through the same stall).
@@ -46,6 +48,8 @@ from guidectl.protocol import get_codec
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 
+FRAME_MS = 1.0
+"""The rig's head frame period, ms."""
 WINDOW = (0.1, 0.05)
 """Search window for an event's gap: this long before and after the event, s."""
 
@@ -82,24 +86,29 @@ def log_frames(host: str, port: int, channel: str, out: str) -> None:
         bus.shutdown()
 
 
-def _read_log(path: Path) -> tuple[list[tuple[float, float, int]], float]:
-    """(rig stamp, logger receive time, counter) of every ``EdgeSensor3`` frame, and the
-    rig stamp of the controller's first ``ActuatorCommand`` (the loop's time 0)."""
+def _read_log(path: Path) -> list[tuple[float, float, int]]:
+    """(rig stamp, logger receive time, counter) of every ``EdgeSensor3`` frame."""
     codec = get_codec()
-    head_id, cmd_id = codec.frame_id("EdgeSensor3"), codec.frame_id("ActuatorCommand")
+    head_id = codec.frame_id("EdgeSensor3")
     frames: list[tuple[float, float, int]] = []
-    t0 = None
     for line in path.read_text().splitlines():
         ts, rx, ident, data = line.split()
-        fid = int(ident, 16)
-        if fid == cmd_id and t0 is None:
-            t0 = float(ts)
-        elif fid == head_id:
-            _, sig = codec.decode(fid, bytes.fromhex(data))
+        if int(ident, 16) == head_id:
+            _, sig = codec.decode(head_id, bytes.fromhex(data))
             frames.append((float(ts), float(rx), int(sig["Counter"])))
-    if t0 is None or not frames:
-        sys.exit("the independent logger saw no ActuatorCommand or no EdgeSensor3 frame")
-    return frames, t0
+    if not frames:
+        sys.exit("the independent logger saw no EdgeSensor3 frame")
+    return frames
+
+
+def _loop_start(blf: Path) -> float:
+    """Wall time of the loop's time 0: its first ``ActuatorCommand`` in its own CAN log
+    (cycle 0; the log stamps frames with ``time.time()`` as they are sent)."""
+    cmd_id = get_codec().frame_id("ActuatorCommand")
+    for msg in can.BLFReader(str(blf)):
+        if msg.arbitration_id == cmd_id and not msg.is_rx:
+            return float(msg.timestamp)
+    sys.exit("guidectl's CAN log has no ActuatorCommand")
 
 
 def _gap_at(frames: list[tuple[float, float, int]], t: float) -> dict[str, Any]:
@@ -145,7 +154,7 @@ def _run(seconds: float, busy: bool, tmp: Path) -> tuple[dict[str, Any], Path, i
                 [sys.executable, "-m", "guidectl.cli.main", "run", "--link", "can",
                  "--interface", "socketcand", "--host", cfg["host"], "--port", str(cfg["port"]),
                  "--channel", cfg["channel"], "--duration", str(seconds), "--json",
-                 "--can-log", "none", "--log-dir", str(tmp)],
+                 "--can-log", "blf", "--log-dir", str(tmp)],
                 capture_output=True, text=True, timeout=seconds + 300,
             )  # fmt: skip
         finally:
@@ -162,7 +171,8 @@ def _run(seconds: float, busy: bool, tmp: Path) -> tuple[dict[str, Any], Path, i
 
 
 def _report(summary: dict[str, Any], log_path: Path, seconds: float, busy_pid: int | None) -> None:
-    frames, t0 = _read_log(log_path)
+    frames = _read_log(log_path)
+    t0 = _loop_start(Path(summary["can_log"]))
     timeout = load_profile().sensors_timeout
     lost = [f for f in summary["faults"] if f["name"] == "web_lost"]
     rejected = summary["rejected_samples"]
@@ -182,13 +192,15 @@ def _report(summary: dict[str, Any], log_path: Path, seconds: float, busy_pid: i
     explained, matched = 0, set()
     for ev in lost:
         g = _gap_at(frames, t0 + ev["t"])
-        real = g["rig_gap_ms"] > timeout * 1e3
+        # frames the logger lost could fill the gap: count them as sent (1 ms apart)
+        real = g["rig_gap_ms"] - g["counter_gap"] * FRAME_MS > timeout * 1e3
         explained += real
         matched.add(round(g["at"], 6))
         print(
             f"  t = {ev['t']:7.3f} s: rig stamped no EdgeSensor3 frame for "
             f"{g['rig_gap_ms']:6.1f} ms (logger's receive gap {g['logger_gap_ms']:6.1f} ms, "
-            f"{g['counter_gap']} frames missing) -> {'rig stall' if real else 'NOT a rig stall'}"
+            f"{g['counter_gap']} frames missing in the logger) -> "
+            f"{'rig stall' if real else 'NOT a rig stall'}"
         )
     print(
         f"web_lost coinciding with a rig stall (> {timeout * 1e3:g} ms): {explained} of {len(lost)}"

@@ -14,12 +14,30 @@ transients). The parameters are fitted as logarithms (they are positive and span
 decades), starting from the best point of a coarse grid, so no prior value is needed.
 
 By default a *timing skew* between the input and output channels is fitted as well, a
-nuisance parameter (``skew=False`` leaves it out). The virtual rig needs it: its plant
-steps at 0.5 ms and the web sees each new input for the step that ends with it, a
+nuisance parameter (``skew=False`` leaves it out). The idealised virtual rig needs it: its
+plant steps at 0.5 ms and the web sees each new input for the step that ends with it, a
 0.25 ms lead of the output channel that shifts the phase by ``omega * 0.25 ms``
 (0.55 deg at ``omega T1 = 8``). Without the skew term the fit absorbs that lead in
 ``KL`` (about +1.5 % on the §4.7 web); with it the fit returns the skew (0.25 ms) and
 the web's parameters to about 0.02 %. A real rig's heads have their own skew.
+
+The real web (:class:`WebModel`): on a real rig, and on the virtual rig's default
+``machine`` plant, the web is not the thesis' idealised one. ``KL`` is then ``K L =
+L sqrt(T/EI)`` (Eq. 2.1.9, what ``rig.truth`` states) and the model adds what follows
+from it with the profile's web (thickness, width, density, shear modulus or Poisson
+ratio) and the measured tension: the shear ``nT/AG = n T / (A G)`` (Eq. 4.3.8 / 4.5.5,
+``G = E / (2 (1 + nu))`` when only ``nu`` is given), the velocity-corrected tension
+``K_v = K sqrt(1 - rho A V^2 / T)`` (Eq. 2.5.4, ``V = L / T1``) and the web mass of
+Ch. V with ``W4`` (Eq. 5.1.30): the translation moment ratio ``MR_tr`` scales the span's
+lateral stiffness, so the massless ``N/D`` (``D(0) = 1``) becomes ``N/(D + MR_tr - 1)``
+for the steering guide (the form of Eq. 5.2.2) and ``(N + MR_tr - 1)/(D + MR_tr - 1)``
+for the fixed roller (the stiffness acts on ``y_L - y_0``). The channels: the ``y_L``
+head is fixed in space and lags (``skew`` on the whole output, ``H exp(j omega tau)``,
+for both experiments); the virtual rig's web also leads its slider feedback by half its
+plant step (``rig.plant_step_s``), which the steering guide's model includes. Measured
+on the machine rig (lockstep, default noise, seeds 1-5): the idealised model misses
+``KL`` by 9-12 % (fixed roller) and 80-125 % (steering guide); this one by < 2 %
+(``tests/hil/test_fit_mismatched_rig.py``).
 
 Confidence intervals come from the Jacobian at the solution: ``cov = s^2 (J^T J)^-1``
 with ``s^2`` the residual variance per degree of freedom, and Student's ``t``.
