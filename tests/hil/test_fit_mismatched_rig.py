@@ -20,7 +20,7 @@ from hil import SweepResult, fit_sweep, sweep
 from hil.experiments import DEFAULT_PROFILES
 from hil.plans import SweepSettings
 
-pytestmark = pytest.mark.timeout(600)
+pytestmark = pytest.mark.timeout(1800)  # a sweep takes 30-160 s on a loaded 2-core machine
 
 SEEDS = (1, 2, 3)
 FIXED_ROLLER = SweepSettings(level=5e-3, max_amplitude=20e-3, rate_fraction=1.0)
@@ -64,9 +64,8 @@ def test_fit_recovers_the_drawn_kl_and_t1_of_a_mismatched_rig(
     res = _sweep(experiment, seed, tmp_path, settings)
     truth = res.header["rig"]
     assert truth["fidelity"] == "machine" and truth["nominal"] is False
-    nominal = res.header["theory"]
-    # the drawn web is not the nominal one the design (and the theory curve) assume
-    assert abs(truth["KL"] / nominal["KL"] - 1) > 0.02
+    # the drawn web is not the profile's nominal one, which the design assumes
+    assert abs(truth["KL"] / res.header["profile"]["KL"] - 1) > 0.02
     fit = fit_sweep(res)
     assert fit.success
     names = ("KL", "T1", "L_over_L1") if experiment == "steering-guide" else ("KL", "T1")
