@@ -84,7 +84,8 @@ _UNITS = {"KL": "", "T1": "s", "L_over_L1": "", "shear": "", "skew": "s"}
 _LOG = {"KL", "T1", "L_over_L1"}
 N_SHEAR = 1.2
 IDEAL_FIDELITIES = ("first", "second", "numeric")
-"""The virtual rig's idealised webs (what :func:`hil.theory.web_response` describes)."""
+"""The virtual rig's idealised webs (what :func:`hil.theory.web_response` describes; the
+same as :data:`firmware_sim.plant.IDEAL_FIDELITIES`, which a test checks)."""
 
 
 @dataclass(frozen=True)

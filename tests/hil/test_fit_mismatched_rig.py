@@ -15,9 +15,11 @@ from typing import Any
 import pytest
 
 from firmware_sim.inproc import open_inproc_rig
+from firmware_sim.plant import IDEAL_FIDELITIES
 from guidectl.rig import load_profile
 from hil import SweepResult, fit_sweep, sweep
 from hil.experiments import DEFAULT_PROFILES
+from hil.fit import IDEAL_FIDELITIES as FIT_IDEAL
 from hil.plans import SweepSettings
 
 pytestmark = pytest.mark.timeout(1800)  # a sweep takes 30-160 s on a loaded 2-core machine
@@ -77,3 +79,8 @@ def test_fit_recovers_the_drawn_kl_and_t1_of_a_mismatched_rig(
     ideal = fit_sweep(_as_ideal(res))
     worst = max(abs(ideal.parameters[n].rel_error or 0.0) for n in ("KL", "T1"))
     assert worst > 0.02, ideal.parameters
+
+
+def test_the_fit_knows_the_rigs_idealised_fidelities() -> None:
+    # the fit takes a sweep of these for the thesis' idealised web, any other for the real one
+    assert FIT_IDEAL == IDEAL_FIDELITIES
