@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from guidectl.cli.common import emit_json
-from guidectl.cli.run import _rig_links
+from guidectl.cli.run import _rig_links, log_header
 from guidectl.cli.run import add_parser as add_run_parser
 from guidectl.console.bridge import (
     ConsoleBridge,
@@ -27,13 +27,15 @@ from guidectl.console.bridge import (
     LoopSettings,
     build_loop,
     log_columns,
+    loop_config,
 )
+from guidectl.console.experiments import ExperimentManager
 from guidectl.console.server import ConsoleServer, check_bind
 from guidectl.design import design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.loop.recorder import CycleLog, FrameRecorder
 from guidectl.loop.timing import MAX_LOOP_RATE
-from guidectl.rig import load_profile
+from guidectl.rig import RigProfile, load_profile
 
 __all__ = ["add_parser", "console_command"]
 
@@ -56,7 +58,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         conflict_handler="resolve",
         help="run the guide loop with a live web page and an HTTP API to control it",
         description="The guide loop of `guidectl run` plus a local web page: live traces, "
-        "mode keys, jog, guide point, dead band, controller choice, cycle-log start/stop; "
+        "mode keys, jog, guide point, dead band, controller choice, cycle-log start/stop, "
+        "hil sweeps and bench scenarios (on a virtual rig of their own); "
         "the same HTTP API for scripts. Binds loopback only unless --allow-remote. "
         "Prints one JSON line {ready, url, token, port} when the page is up.",
     )
@@ -72,13 +75,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--window", type=float, default=30.0, help="initial trace window, 10-60 s (default 30)"
     )
+    p.add_argument(
+        "--experiments-dir",
+        type=Path,
+        help="where sweeps and bench runs started from the page put their results "
+        "(default LOG_DIR/experiments)",
+    )
     p.add_argument("--json", action="store_true", help="end with one JSON summary line")
     p.set_defaults(func=console_command)
 
 
-def console_command(args: argparse.Namespace) -> int:
-    """Run the guide loop with the console's web server."""
-    profile = load_profile(args.rig)
+def _check(args: argparse.Namespace, profile: RigProfile) -> tuple[float, str]:
+    """Refuse bad options (before anything starts); the loop rate and first controller."""
     if args.duration is not None and not args.duration > 0:
         raise ConfigError(f"--duration must be > 0 s (got {args.duration!r})")
     rate = args.rate if args.rate is not None else profile.loop_rate
@@ -95,14 +103,11 @@ def console_command(args: argparse.Namespace) -> int:
     first = "pi-lead" if args.controller in ("design", "pi-lead") else args.controller
     if first not in CONTROLLERS:
         raise ConfigError(f"--controller must be one of {', '.join(CONTROLLERS)} (got {first!r})")
-    design = design_for_profile(profile, loop_rate=rate)
-    controllers = {name: design.controller(which) for name, which in CONTROLLERS.items()}
-    margins = {
-        "pi-lead": design.design.to_dict(),
-        "simc-pi": design.simc.to_dict(),
-        "zn-pid": design.zn.to_dict(),
-    }
-    settings = LoopSettings(
+    return float(rate), first
+
+
+def _settings(args: argparse.Namespace, rate: float, first: str) -> LoopSettings:
+    return LoopSettings(
         rate_hz=rate,
         mode=args.mode,
         source=args.source,
@@ -115,42 +120,77 @@ def console_command(args: argparse.Namespace) -> int:
         sched_fifo=args.sched_fifo,
         cpu=args.cpu,
     )
+
+
+def _serve(bridge: ConsoleBridge, server: ConsoleServer, out: Path, duration: float) -> None:
+    """Serve the page while the loop runs in this thread; stop both on a signal."""
+
+    def _stop(_signum: int, _frame: object) -> None:
+        bridge.stop()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    # the web server's thread hands the interpreter back within 0.5 ms (default 5 ms)
+    # when the loop's thread wakes for its next cycle
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, SWITCH_INTERVAL))
+    try:
+        server.start()
+        emit_json(
+            {
+                "ready": True,
+                "url": server.url,
+                "token": server.token,
+                "port": server.port,
+                "log_dir": str(out),
+                "experiments_dir": None
+                if server.experiments is None
+                else str(server.experiments.root),
+            }
+        )
+        bridge.run(duration)
+    finally:
+        server.stop()
+        if server.experiments is not None:
+            server.experiments.shutdown()
+        for s, h in old.items():
+            signal.signal(s, h)
+        sys.setswitchinterval(switch)
+        bridge.loop.link.shutdown()
+
+
+def console_command(args: argparse.Namespace) -> int:
+    """Run the guide loop with the console's web server."""
+    profile = load_profile(args.rig)
+    rate, first = _check(args, profile)
+    design = design_for_profile(profile, loop_rate=rate)
+    controllers = {name: design.controller(which) for name, which in CONTROLLERS.items()}
+    margins = {
+        "pi-lead": design.design.to_dict(),
+        "simc-pi": design.simc.to_dict(),
+        "zn-pid": design.zn.to_dict(),
+    }
+    settings = _settings(args, rate, first)
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     out = Path(args.log_dir) / f"console-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
-    duration = args.duration if args.duration is not None else float("inf")
+    experiments = ExperimentManager(args.experiments_dir or Path(args.log_dir) / "experiments")
     link_args = copy.copy(args)
     link_args.port = args.can_port  # the socketcand port of guidectl run's --link can
     if link_args.virtual_link is None:  # as guidectl run: in-process in lockstep
         link_args.virtual_link = "inproc" if args.lockstep else "socketcand"
     with _rig_links(link_args, profile) as (factory, rig_info, rig_clock):
-        span = profile.entering_span()
-        header: dict[str, Any] = {
-            "kind": "guidectl console",
-            "rig": profile.rig_name,
-            "rig_source": profile.source,
-            "link": rig_info,
-            "controller": controllers[first].name,
-            "speed_m_s": profile.machine_speed,
-            "tension_N": profile.machine_tension,
-            "web": {
-                "modulus_Pa": profile.web_modulus,
-                "thickness_m": profile.web_thickness,
-                "width_m": profile.web_width,
-            },
-            "KL": span.KL,
-            "T1_s": span.T1,
-            "loop_rate_hz": rate,
-            "mode": args.mode,
-            "source": args.source,
-            "guide_point_m": settings.guide_point,
-            "design": design.design.to_dict(),
-        }
-        link = factory()
+        header = log_header(
+            profile,
+            rig_info,
+            controllers[first],
+            design,
+            loop_config(settings, profile),
+            kind="guidectl console",
+        )
         cycle_log = GatedCycleLog(CycleLog(out / "cycles.csv", log_columns(), header))
         frame_log = None if args.can_log == "none" else FrameRecorder(out / f"can.{args.can_log}")
         loop = build_loop(
-            link, profile, controllers, settings, cycle_log, frame_log, factory, rig_clock
+            factory(), profile, controllers, settings, cycle_log, frame_log, factory, rig_clock
         )
         bridge = ConsoleBridge(
             loop,
@@ -162,47 +202,31 @@ def console_command(args: argparse.Namespace) -> int:
             info={"rig": profile.rig_name, **rig_info},
         )
         server = ConsoleServer(
-            bridge, args.bind, args.port, allow_remote=args.allow_remote, window_s=args.window
+            bridge,
+            args.bind,
+            args.port,
+            allow_remote=args.allow_remote,
+            window_s=args.window,
+            experiments=experiments,
         )
-
-        def _stop(_signum: int, _frame: object) -> None:
-            bridge.stop()
-
-        old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-        # the web server's thread hands the interpreter back within 0.5 ms (default 5 ms)
-        # when the loop's thread wakes for its next cycle
-        switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(switch, SWITCH_INTERVAL))
-        try:
-            server.start()
-            emit_json(
-                {
-                    "ready": True,
-                    "url": server.url,
-                    "token": server.token,
-                    "port": server.port,
-                    "log_dir": str(out),
-                }
-            )
-            bridge.run(duration)
-        finally:
-            server.stop()
-            for s, h in old.items():
-                signal.signal(s, h)
-            sys.setswitchinterval(switch)
-            loop.link.shutdown()
+        duration = args.duration if args.duration is not None else float("inf")
+        _serve(bridge, server, out, duration)
         summary = bridge.summary(out / "cycles.csv")
         summary["can_log"] = None if frame_log is None else str(frame_log.path)
         summary["rig"] = rig_info
         summary["cycle_log_rows_dropped"] = cycle_log.rows_dropped
-    if args.json:
-        emit_json(summary)
-    else:
-        e = summary["error_mm"]
-        print(
-            f"{summary['controller']}: {summary['duration_s']:.1f} s, error rms "
-            f"{e['rms']:.4f} mm, p99 {e['p99']:.4f} mm; loop p99 lateness "
-            f"{summary['loop']['p99_us']:.0f} us, overruns {summary['loop']['overruns']}; "
-            f"faults {len(summary['faults'])}; log {out}"
-        )
+    _report(summary, args.json, out)
     return 0
+
+
+def _report(summary: dict[str, Any], as_json: bool, out: Path) -> None:
+    if as_json:
+        emit_json(summary)
+        return
+    e = summary["error_mm"]
+    print(
+        f"{summary['controller']}: {summary['duration_s']:.1f} s, error rms "
+        f"{e['rms']:.4f} mm, p99 {e['p99']:.4f} mm; loop p99 lateness "
+        f"{summary['loop']['p99_us']:.0f} us, overruns {summary['loop']['overruns']}; "
+        f"faults {len(summary['faults'])}; log {out}"
+    )

@@ -38,7 +38,7 @@ from guidectl.protocol.messages import EDGE_SENSOR_MESSAGES
 from guidectl.rig import DEFAULT_PROFILE, RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
 
-__all__ = ["add_parser"]
+__all__ = ["add_parser", "log_header"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -252,12 +252,18 @@ def _loop_config(args: argparse.Namespace, profile: RigProfile, rate: float) -> 
     )
 
 
-def _header(
-    profile: RigProfile, rig_info: dict[str, Any], controller: Any, design: Any, cfg: LoopConfig
+def log_header(
+    profile: RigProfile,
+    rig_info: dict[str, Any],
+    controller: Any,
+    design: Any,
+    cfg: LoopConfig,
+    kind: str = "guidectl run",
 ) -> dict[str, Any]:
+    """The cycle log's header of a run (``guidectl run``, ``guidectl console``)."""
     span = profile.entering_span()
     return {
-        "kind": "guidectl run",
+        "kind": kind,
         "rig": profile.rig_name,
         "rig_source": profile.source,
         "link": rig_info,
@@ -336,7 +342,7 @@ def run_command(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with _rig_links(args, profile) as (factory, rig_info, rig_clock):
         link = factory()
-        header = _header(profile, rig_info, controller, design, config)
+        header = log_header(profile, rig_info, controller, design, config)
         cycle_log = CycleLog(out / "cycles.csv", LOG_COLUMNS, header)
         frame_log = None if args.can_log == "none" else FrameRecorder(out / f"can.{args.can_log}")
         port = _port(args, profile, link, None if args.lockstep else factory, rig_info, rate)

@@ -67,6 +67,7 @@ __all__ = [
     "GatedCycleLog",
     "LoopSettings",
     "build_loop",
+    "loop_config",
 ]
 
 log = logging.getLogger(__name__)
@@ -148,6 +149,20 @@ class LoopSettings:
     cpu: int | None = None
 
 
+def loop_config(settings: LoopSettings, profile: RigProfile) -> LoopConfig:
+    """The loop's configuration for these settings on this rig."""
+    return LoopConfig(
+        rate_hz=settings.rate_hz,
+        mode=Mode(settings.mode),
+        source=GuideSource(settings.source),
+        guide_point=settings.guide_point,
+        deadband=settings.deadband,
+        jog_speed=settings.jog_speed,
+        stale_action=StaleAction(settings.stale_action),
+        sensor_timeout=profile.sensors_timeout,
+    )
+
+
 def build_loop(
     link: RigLink,
     profile: RigProfile,
@@ -160,16 +175,7 @@ def build_loop(
 ) -> GuideLoop:
     """Make the guide loop the way ``guidectl run`` does (the one place that does it
     for the console)."""
-    config = LoopConfig(
-        rate_hz=settings.rate_hz,
-        mode=Mode(settings.mode),
-        source=GuideSource(settings.source),
-        guide_point=settings.guide_point,
-        deadband=settings.deadband,
-        jog_speed=settings.jog_speed,
-        stale_action=StaleAction(settings.stale_action),
-        sensor_timeout=profile.sensors_timeout,
-    )
+    config = loop_config(settings, profile)
     clock: Clock = rig_clock or (
         LockstepClock(link, cycle_us=round(1e6 / settings.rate_hz))
         if settings.lockstep

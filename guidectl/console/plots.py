@@ -18,7 +18,7 @@ from bokeh.models import ColumnDataSource, DataRange1d, LinearAxis
 from bokeh.models.annotations import Span
 from bokeh.plotting import figure
 
-__all__ = ["COLUMNS", "bokeh_version", "bokehjs_dir", "live_plots"]
+__all__ = ["BODE_COLUMNS", "COLUMNS", "bode_plots", "bokeh_version", "bokehjs_dir", "live_plots"]
 
 COLUMNS = (
     "t",
@@ -37,6 +37,10 @@ COLUMNS = (
     "tension",
 )
 """Columns of the ``live`` source, in mm, m/s, N and s (filled by the page's glue)."""
+
+
+BODE_COLUMNS = ("wT1", "mag_db", "phase_deg", "theory_mag_db", "theory_phase_deg")
+"""Columns of the ``bode`` source: a sweep's points as they arrive (dB, degrees)."""
 
 
 def bokehjs_dir() -> Path:
@@ -108,4 +112,35 @@ def live_plots(window_s: float = 30.0, guide_point_mm: float = 0.0) -> dict[str,
         p.legend.label_text_font_size = "8pt"
         p.toolbar.logo = None
     layout = column(err, pos, stroke, web, sizing_mode="stretch_width", name="live_layout")
+    return dict(json_item(layout))
+
+
+def bode_plots() -> dict[str, Any]:
+    """The experiment's Bode plot (magnitude and phase over omega T1) as a Bokeh JSON item.
+
+    The page replaces the data of the source named ``"bode"`` with the sweep's points
+    so far (:data:`BODE_COLUMNS`); measured points are drawn over the theory at the
+    same frequencies.
+    """
+    source = ColumnDataSource({c: [] for c in BODE_COLUMNS}, name="bode")
+    x = DataRange1d(name="bode_x")
+    common: dict[str, Any] = {
+        "x_range": x,
+        "x_axis_type": "log",
+        "height": 200,
+        "sizing_mode": "stretch_width",
+        "tools": "pan,wheel_zoom,box_zoom,reset,save",
+        "output_backend": "canvas",
+    }
+    mag = figure(title="Sweep: magnitude", y_axis_label="dB", **common)
+    phase = figure(title="Sweep: phase", y_axis_label="deg", x_axis_label="omega T1", **common)
+    for p, col in ((mag, "mag_db"), (phase, "phase_deg")):
+        p.line("wT1", f"theory_{col}", source=source, color="#888", line_dash="dashed",
+               legend_label="theory")  # fmt: skip
+        p.line("wT1", col, source=source, color="#1f77b4")
+        p.scatter("wT1", col, source=source, size=7, color="#1f77b4", legend_label="measured")
+        p.legend.location = "bottom_left"
+        p.legend.label_text_font_size = "8pt"
+        p.toolbar.logo = None
+    layout = column(mag, phase, sizing_mode="stretch_width", name="bode_layout")
     return dict(json_item(layout))

@@ -14,7 +14,15 @@ Starlette app served by uvicorn in its own thread (never the loop's). Routes:
 ``POST /api/deadband``    token  ``{"mm": 0.05}``
 ``POST /api/controller``  token  ``{"controller": "pi-lead"|"simc-pi"|"zn-pid"}``
 ``POST /api/log``         token  ``{"record": true|false}`` (cycle log start/stop)
+``GET /api/experiments``  read   what can be started; every experiment of this console
+``POST .../sweep``        token  start ``hil sweep``: ``{"experiment": ..., "points": [...]}``
+``POST .../bench``        token  start ``hil bench``: ``{"scenarios": ["splice", ...]}``
+``GET .../{id}``          read   status, the points (sweep) or verdicts (bench) so far
+``POST .../{id}/cancel``  token  stop it (its partial result is removed)
 ========================  =====  ==========================================================
+
+(``...`` is ``/api/experiments``; see :mod:`guidectl.console.experiments`: one at a
+time, 409 when busy.)
 
 Without ``allow_remote`` only requests naming a loopback host (``Host:`` header) are
 served (no DNS rebinding). A state-changing request needs the session token
@@ -46,6 +54,7 @@ from typing import Any
 
 import uvicorn
 from starlette.applications import Starlette
+from starlette.concurrency import run_in_threadpool
 from starlette.middleware import Middleware
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.requests import Request
@@ -54,7 +63,8 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from guidectl.console.bridge import BadValueError, Command, ConsoleBridge
-from guidectl.console.plots import bokeh_version, bokehjs_dir, live_plots
+from guidectl.console.experiments import BusyError, ExperimentKind, ExperimentManager
+from guidectl.console.plots import bode_plots, bokeh_version, bokehjs_dir, live_plots
 from guidectl.errors import ConfigError, GuidectlError
 
 __all__ = ["ConsoleServer", "check_bind", "new_token"]
@@ -104,6 +114,24 @@ def _json(obj: Any, status_code: int = 200, **headers: str) -> JSONResponse:
     return JSONResponse(_clean(obj), status_code=status_code, headers=headers or None)
 
 
+async def _body(request: Request) -> Any:
+    """The request's JSON body, or the 422 answer to one that is not JSON."""
+    try:
+        return json.loads(await request.body() or b"null")
+    except (ValueError, UnicodeDecodeError) as exc:
+        return _json({"error": f"body is not JSON: {exc}"}, 422)
+
+
+# URL path per command
+_PATHS = {
+    "mode": Command.MODE,
+    "guide-point": Command.GUIDE_POINT,
+    "jog": Command.JOG,
+    "deadband": Command.DEADBAND,
+    "controller": Command.CONTROLLER,
+    "log": Command.RECORD,
+}
+
 # request body field per command
 _FIELDS = {
     Command.MODE: "mode",
@@ -132,6 +160,9 @@ class ConsoleServer:
         Allow a non-loopback ``host``.
     window_s : float
         Initial trace window of the page, s.
+    experiments : ExperimentManager, optional
+        Runs the sweeps and bench scenarios started through the API (none: those
+        requests get 404).
     """
 
     def __init__(
@@ -142,6 +173,7 @@ class ConsoleServer:
         token: str | None = None,
         allow_remote: bool = False,
         window_s: float = 30.0,
+        experiments: ExperimentManager | None = None,
     ) -> None:
         check_bind(host, allow_remote)
         if not 0 <= port <= 65535:
@@ -156,7 +188,12 @@ class ConsoleServer:
         self.allow_remote = allow_remote
         # the figures are made once, here, before the loop runs (not in a request)
         gp = bridge.guide_point_mm()
-        self._plot = {"item": live_plots(window_s, gp), "window_s": window_s}
+        self._plot_item = {
+            "item": live_plots(window_s, gp),
+            "bode": bode_plots(),
+            "window_s": window_s,
+        }
+        self.experiments = experiments
         self.app = self._make_app()
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
@@ -233,100 +270,173 @@ class ConsoleServer:
             given = request.query_params.get("token")
         return given is not None and hmac.compare_digest(given.encode(), self.token.encode())
 
-    def _make_app(self) -> Starlette:
+    def _refused(self, request: Request) -> Response | None:
+        """The 401 answer to a request without the token (``None``: authorized)."""
+        if self._authorized(request):
+            return None
+        return _json(
+            {"error": "a session token is needed (Authorization: Bearer TOKEN)"},
+            401,
+            **{"WWW-Authenticate": 'Bearer realm="guidectl console"'},
+        )
+
+    async def _page(self, request: Request) -> Response:
+        html = resources.files("guidectl.console").joinpath("page.html").read_text("utf-8")
+        html = html.replace("{{BOKEH_VERSION}}", bokeh_version())
+        return HTMLResponse(html, headers={"Cache-Control": "no-store"})
+
+    async def _state(self, request: Request) -> Response:
+        return _json(self.bridge.state())
+
+    async def _history(self, request: Request) -> Response:
+        try:
+            since = int(request.query_params.get("since", "0"))
+        except ValueError:
+            return _json({"error": "since must be an integer"}, 422)
+        return _json(self.bridge.history(since))
+
+    async def _plot(self, request: Request) -> Response:
+        return _json(self._plot_item)
+
+    async def _stream(self, request: Request) -> Response:
+        try:
+            since = int(request.query_params.get("since", "0"))
+        except ValueError:
+            return _json({"error": "since must be an integer"}, 422)
+        bridge = self.bridge
+        period = 1.0 / bridge.sample_hz
+
+        async def events() -> AsyncIterator[str]:
+            nonlocal since
+            yield "retry: 1000\n\n"
+            while not (self._server is not None and self._server.should_exit):
+                new = bridge.history(since)
+                if new:
+                    since = new[-1]["seq"]
+                    yield f"id: {since}\ndata: {json.dumps(_clean(new))}\n\n"
+                elif bridge.finished:
+                    yield "event: end\ndata: {}\n\n"
+                    return
+                await asyncio.sleep(period)
+
+        return StreamingResponse(
+            events(),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
+        )
+
+    def _change(self, command: Command) -> Any:
+        """The handler of one state-changing request (``POST /api/<command>``)."""
+        field = _FIELDS[command]
         bridge = self.bridge
 
-        async def page(request: Request) -> Response:
-            html = resources.files("guidectl.console").joinpath("page.html").read_text("utf-8")
-            html = html.replace("{{BOKEH_VERSION}}", bokeh_version())
-            return HTMLResponse(html, headers={"Cache-Control": "no-store"})
-
-        async def state(request: Request) -> Response:
+        async def handler(request: Request) -> Response:
+            if (refused := self._refused(request)) is not None:
+                return refused
+            body = await _body(request)
+            if isinstance(body, Response):
+                return body
+            if not isinstance(body, dict) or field not in body:
+                return _json({"error": f'body must be a JSON object with "{field}"'}, 422)
+            extra = sorted(set(body) - {field})
+            if extra:
+                return _json({"error": f"unknown field(s): {', '.join(extra)}"}, 422)
+            try:
+                fut = bridge.submit(command, body[field])
+            except BadValueError as exc:
+                return _json({"error": str(exc)}, 422)
+            try:
+                await asyncio.wait_for(asyncio.wrap_future(fut), APPLY_TIMEOUT)
+            except TimeoutError:
+                return _json({"error": "the loop did not take the change in time"}, 503)
+            except BadValueError as exc:
+                return _json({"error": str(exc)}, 422)
+            except GuidectlError as exc:
+                return _json({"error": str(exc)}, 503)
             return _json(bridge.state())
 
-        async def history(request: Request) -> Response:
+        return handler
+
+    # -- experiments -------------------------------------------------------------------
+    def _experiments_or_404(self) -> ExperimentManager | Response:
+        if self.experiments is None:
+            return _json({"error": "this console runs no experiments"}, 404)
+        return self.experiments
+
+    async def _list_experiments(self, request: Request) -> Response:
+        mgr = self._experiments_or_404()
+        if isinstance(mgr, Response):
+            return mgr
+        return _json(await run_in_threadpool(mgr.listing))
+
+    def _start_experiment(self, kind: ExperimentKind) -> Any:
+        async def handler(request: Request) -> Response:
+            if (refused := self._refused(request)) is not None:
+                return refused
+            mgr = self._experiments_or_404()
+            if isinstance(mgr, Response):
+                return mgr
+            body = await _body(request)
+            if isinstance(body, Response):
+                return body
             try:
-                since = int(request.query_params.get("since", "0"))
-            except ValueError:
-                return _json({"error": "since must be an integer"}, 422)
-            return _json(bridge.history(since))
+                exp = await run_in_threadpool(mgr.start, kind, body)
+            except BadValueError as exc:
+                return _json({"error": str(exc)}, 422)
+            except BusyError as exc:
+                return _json({"error": str(exc)}, 409)
+            return _json(exp.snapshot(detail=False), 202, Location=f"/api/experiments/{exp.id}")
 
-        async def plot(request: Request) -> Response:
-            return _json(self._plot)
+        return handler
 
-        async def stream(request: Request) -> Response:
-            try:
-                since = int(request.query_params.get("since", "0"))
-            except ValueError:
-                return _json({"error": "since must be an integer"}, 422)
-            period = 1.0 / bridge.sample_hz
+    async def _experiment(self, request: Request) -> Response:
+        mgr = self._experiments_or_404()
+        if isinstance(mgr, Response):
+            return mgr
+        exp = mgr.get(request.path_params["exp_id"])
+        if exp is None:
+            return _json({"error": f"no experiment {request.path_params['exp_id']!r}"}, 404)
+        return _json(await run_in_threadpool(exp.snapshot))
 
-            async def events() -> AsyncIterator[str]:
-                nonlocal since
-                yield "retry: 1000\n\n"
-                while not (self._server is not None and self._server.should_exit):
-                    new = bridge.history(since)
-                    if new:
-                        since = new[-1]["seq"]
-                        yield f"id: {since}\ndata: {json.dumps(_clean(new))}\n\n"
-                    elif bridge.finished:
-                        yield "event: end\ndata: {}\n\n"
-                        return
-                    await asyncio.sleep(period)
+    async def _cancel_experiment(self, request: Request) -> Response:
+        if (refused := self._refused(request)) is not None:
+            return refused
+        mgr = self._experiments_or_404()
+        if isinstance(mgr, Response):
+            return mgr
+        exp_id = request.path_params["exp_id"]
+        if mgr.get(exp_id) is None:
+            return _json({"error": f"no experiment {exp_id!r}"}, 404)
+        try:
+            exp = mgr.cancel(exp_id)
+        except BusyError as exc:
+            return _json({"error": str(exc)}, 409)
+        return _json(exp.snapshot(detail=False))
 
-            return StreamingResponse(
-                events(),
-                media_type="text/event-stream",
-                headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},
-            )
-
-        def change(command: Command) -> Any:
-            field = _FIELDS[command]
-
-            async def handler(request: Request) -> Response:
-                if not self._authorized(request):
-                    return _json(
-                        {"error": "a session token is needed (Authorization: Bearer TOKEN)"},
-                        401,
-                        **{"WWW-Authenticate": 'Bearer realm="guidectl console"'},
-                    )
-                try:
-                    body = json.loads(await request.body() or b"null")
-                except (ValueError, UnicodeDecodeError) as exc:
-                    return _json({"error": f"body is not JSON: {exc}"}, 422)
-                if not isinstance(body, dict) or field not in body:
-                    return _json({"error": f'body must be a JSON object with "{field}"'}, 422)
-                extra = sorted(set(body) - {field})
-                if extra:
-                    return _json({"error": f"unknown field(s): {', '.join(extra)}"}, 422)
-                try:
-                    fut = bridge.submit(command, body[field])
-                except BadValueError as exc:
-                    return _json({"error": str(exc)}, 422)
-                try:
-                    await asyncio.wait_for(asyncio.wrap_future(fut), APPLY_TIMEOUT)
-                except TimeoutError:
-                    return _json({"error": "the loop did not take the change in time"}, 503)
-                except BadValueError as exc:
-                    return _json({"error": str(exc)}, 422)
-                except GuidectlError as exc:
-                    return _json({"error": str(exc)}, 503)
-                return _json(bridge.state())
-
-            return handler
-
+    def _make_app(self) -> Starlette:
         routes = [
-            Route("/", page),
-            Route("/api/state", state),
-            Route("/api/history", history),
-            Route("/api/plot", plot),
-            Route("/api/stream", stream),
-            Route("/api/mode", change(Command.MODE), methods=["POST"]),
-            Route("/api/guide-point", change(Command.GUIDE_POINT), methods=["POST"]),
-            Route("/api/jog", change(Command.JOG), methods=["POST"]),
-            Route("/api/deadband", change(Command.DEADBAND), methods=["POST"]),
-            Route("/api/controller", change(Command.CONTROLLER), methods=["POST"]),
-            Route("/api/log", change(Command.RECORD), methods=["POST"]),
+            Route("/", self._page),
+            Route("/api/state", self._state),
+            Route("/api/history", self._history),
+            Route("/api/plot", self._plot),
+            Route("/api/stream", self._stream),
+            *(
+                Route(f"/api/{path}", self._change(command), methods=["POST"])
+                for path, command in _PATHS.items()
+            ),
+            Route("/api/experiments", self._list_experiments),
+            Route(
+                "/api/experiments/sweep",
+                self._start_experiment(ExperimentKind.SWEEP),
+                methods=["POST"],
+            ),
+            Route(
+                "/api/experiments/bench",
+                self._start_experiment(ExperimentKind.BENCH),
+                methods=["POST"],
+            ),
+            Route("/api/experiments/{exp_id}", self._experiment),
+            Route("/api/experiments/{exp_id}/cancel", self._cancel_experiment, methods=["POST"]),
             Mount("/static/bokeh", StaticFiles(directory=bokehjs_dir()), name="bokehjs"),
             Mount(
                 "/static/console",

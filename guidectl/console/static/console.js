@@ -5,6 +5,8 @@
 
 const token = new URLSearchParams(window.location.search).get("token");
 const live = { source: null, xrange: null, guidePoint: null, samples: 0, lastT: null, sampleHz: 20, state: null };
+const exp = { bode: null, id: null, last: null, timer: null }; // the experiment shown
+window.consoleExperiment = exp; // read by the browser tests
 window.consoleLive = live; // read by the browser tests
 
 const $ = (id) => document.getElementById(id);
@@ -17,7 +19,7 @@ function message(text, ok) {
   m.className = ok ? "ok" : "";
 }
 
-async function post(path, body) {
+async function post(path, body, show = true) {
   const headers = { "Content-Type": "application/json" };
   if (token) headers["Authorization"] = "Bearer " + token;
   let r;
@@ -33,7 +35,7 @@ async function post(path, body) {
     return null;
   }
   message(path + " ok", true);
-  showState(data);
+  if (show) showState(data);
   return data;
 }
 
@@ -161,6 +163,102 @@ function wire() {
   if (!token) message("read-only: open the link with ?token= to control the loop", false);
 }
 
+// -- experiments: hil sweep / hil bench in their own process, polled while they run --
+
+function showExperiment(e) {
+  exp.last = e;
+  $("exp-status").textContent = e.status;
+  $("exp-progress").textContent = (e.done ?? 0) + " / " + (e.total ?? "?") +
+    (e.kind === "sweep" ? " points" : " scenarios") + " · " + fmt(e.elapsed_s, 1) + " s";
+  $("exp-out").textContent = e.out ? "results: " + e.out : e.error ? "error: " + e.error : e.id;
+  $("exp-title").textContent = "Experiment " + e.id + (e.title ? " · " + e.title : "");
+  if (e.kind === "sweep" && exp.bode) {
+    const pts = e.points || [];
+    exp.bode.data = {
+      wT1: pts.map((p) => p.wT1), mag_db: pts.map((p) => num(p.mag_db)),
+      phase_deg: pts.map((p) => num(p.phase_deg)),
+      theory_mag_db: pts.map((p) => num(p.theory_mag_db)),
+      theory_phase_deg: pts.map((p) => num(p.theory_phase_deg)),
+    };
+  }
+  if (e.kind === "bench") {
+    const body = $("verdicts").tBodies[0];
+    body.innerHTML = "";
+    for (const v of e.verdicts || []) {
+      const tr = body.insertRow();
+      tr.insertCell().textContent = v.name;
+      const c = tr.insertCell();
+      c.textContent = v.passed ? "PASS" : "FAIL";
+      c.className = v.passed ? "pass" : "fail";
+      const ok = v.checks.filter((k) => k.passed).length;
+      tr.insertCell().textContent = ok + "/" + v.checks.length +
+        v.checks.filter((k) => !k.passed).map((k) => " · " + k.check + ": " + k.detail).join("") +
+        (v.error ? " · error: " + v.error : "");
+    }
+  }
+}
+
+async function pollExperiment() {
+  if (!exp.id) return;
+  try {
+    const r = await fetch("/api/experiments/" + encodeURIComponent(exp.id));
+    const e = await r.json();
+    if (r.ok) showExperiment(e);
+    if (!r.ok || !(e.status === "running" || e.status === "cancelling")) {
+      clearInterval(exp.timer);
+      exp.timer = null;
+    }
+  } catch (err) {
+    /* the next poll tries again */
+  }
+}
+
+function follow(id) {
+  exp.id = id;
+  if (exp.timer) clearInterval(exp.timer);
+  exp.timer = setInterval(pollExperiment, 500);
+  pollExperiment();
+}
+
+function sweepBody() {
+  const points = $("exp-points").value.split(",").map((v) => v.trim()).filter((v) => v !== "").map(Number);
+  return {
+    experiment: $("exp-experiment").value, points,
+    cycles: parseInt($("exp-cycles").value, 10), min_time: parseFloat($("exp-min-time").value),
+    settle_t1: parseFloat($("exp-settle-t1").value),
+  };
+}
+
+async function startExperiment() {
+  const kind = $("exp-kind").value;
+  const body = kind === "sweep" ? sweepBody()
+    : { scenarios: Array.from($("exp-scenarios").selectedOptions).map((o) => o.value) };
+  if (exp.bode) exp.bode.data = { wT1: [], mag_db: [], phase_deg: [], theory_mag_db: [], theory_phase_deg: [] };
+  $("verdicts").tBodies[0].innerHTML = "";
+  const e = await post("/api/experiments/" + kind, body, false);
+  if (e) follow(e.id);
+}
+
+async function setupExperiments() {
+  const kindChanged = () => {
+    $("exp-sweep").hidden = $("exp-kind").value !== "sweep";
+    $("exp-bench").hidden = $("exp-kind").value !== "bench";
+  };
+  $("exp-kind").onchange = kindChanged;
+  $("exp-start").onclick = startExperiment;
+  $("exp-cancel").onclick = () => {
+    if (exp.id) post("/api/experiments/" + encodeURIComponent(exp.id) + "/cancel", {}, false).then(pollExperiment);
+  };
+  const r = await fetch("/api/experiments");
+  if (!r.ok) { $("experiment-box").hidden = true; return; }
+  const info = await r.json();
+  for (const x of info.sweep_experiments) $("exp-experiment").add(new Option(x, x));
+  for (const x of info.scenarios) $("exp-scenarios").add(new Option(x, x));
+  kindChanged();
+  const shown = info.running || (info.experiments[0] && info.experiments[0].id);
+  if (shown) follow(shown);
+}
+
 async function main() {
   wire();
   const r = await fetch("/api/plot");
@@ -170,6 +268,9 @@ async function main() {
   live.source = doc.get_model_by_name("live");
   live.xrange = doc.get_model_by_name("xrange");
   live.guidePoint = doc.get_model_by_name("guide_point");
+  await Bokeh.embed.embed_item(plot.bode, "bode");
+  exp.bode = Bokeh.documents[Bokeh.documents.length - 1].get_model_by_name("bode");
+  await setupExperiments();
   $("window").value = String(plot.window_s);
   await refresh();
   if (live.state) live.sampleHz = live.state.sample_hz;
