@@ -327,10 +327,9 @@ class Experiment:
         where = self.final if self.status == ExperimentStatus.COMPLETE else self.work
         if self.kind == ExperimentKind.SWEEP:
             out.update(_sweep_progress(_read_json(where / "sweep.json")))
+            planned = out.pop("planned", None)
             if out["total"] is None:  # hil's default frequency list
-                out["total"] = out.pop("planned")
-            else:
-                out.pop("planned")
+                out["total"] = planned
         else:
             out.update(_bench_progress(_read_json(where / "report.json")))
         return out
