@@ -127,7 +127,7 @@ def bode_plots() -> dict[str, Any]:
     common: dict[str, Any] = {
         "x_range": x,
         "x_axis_type": "log",
-        "height": 200,
+        "height": 170,
         "sizing_mode": "stretch_width",
         "tools": "pan,wheel_zoom,box_zoom,reset,save",
         "output_backend": "canvas",
@@ -135,7 +135,7 @@ def bode_plots() -> dict[str, Any]:
     mag = figure(title="Sweep: magnitude", y_axis_label="dB", **common)
     phase = figure(title="Sweep: phase", y_axis_label="deg", x_axis_label="omega T1", **common)
     for p, col in ((mag, "mag_db"), (phase, "phase_deg")):
-        p.line("wT1", f"theory_{col}", source=source, color="#888", line_dash="dashed",
+        p.line("wT1", f"theory_{col}", source=source, color="#bbb", line_width=6,
                legend_label="theory")  # fmt: skip
         p.line("wT1", col, source=source, color="#1f77b4")
         p.scatter("wT1", col, source=source, size=7, color="#1f77b4", legend_label="measured")

@@ -1,6 +1,7 @@
 """The console page in a real browser: Debian's headless Chromium driven by selenium.
 
-The module's setup saves a screenshot of the page to docs/figures/console.png.
+The sweep test saves a screenshot of the page (live traces with a guide-point step, and the
+sweep's Bode plot) to docs/figures/console.png.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from selenium.webdriver.common.by import By  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 
-def chromium(width: int = 1400, height: int = 1150) -> tuple[Any, str]:
+def chromium(width: int = 1400, height: int = 1400) -> tuple[Any, str]:
     """A headless Chromium (selenium driver) and its temporary profile directory."""
     profile = tempfile.mkdtemp(prefix="guidectl-chromium-")
     opts = webdriver.ChromeOptions()
@@ -66,7 +67,7 @@ def chromium(width: int = 1400, height: int = 1150) -> tuple[Any, str]:
 
 @pytest.fixture(scope="module")
 def browser(console: Console) -> Iterator[Any]:
-    """Chromium with the console page open (token link); saves the screenshot."""
+    """Chromium with the console page open (token link), its traces moving."""
     driver, profile = chromium()
     try:
         driver.get(console.ready["url"])
@@ -75,14 +76,6 @@ def browser(console: Console) -> Iterator[Any]:
                 d.execute_script("return window.consoleLive && window.consoleLive.samples") > 0
             )
         )
-        # let the traces fill a few seconds for the picture, with a guide-point step in it
-        time.sleep(4.0)
-        console.post("/api/guide-point", {"mm": 1.0})
-        time.sleep(4.0)
-        console.post("/api/guide-point", {"mm": 0.0})
-        time.sleep(3.0)
-        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-        assert driver.save_screenshot(str(SCREENSHOT))
         yield driver
     finally:
         driver.quit()
@@ -112,11 +105,15 @@ def test_page_loads_with_bokeh_figures(browser: Any) -> None:
     )
     assert canvases >= 4, "no Bokeh canvas on the page"
     figures = browser.execute_script(
-        "return Bokeh.documents[Bokeh.documents.length - 1].roots()[0].children.length"
+        "for (const d of Bokeh.documents) { const r = d.get_model_by_name('live_layout');"
+        " if (r) return r.children.length; } return -1;"
     )
     assert figures == 4
+    bode = browser.execute_script(
+        "return window.consoleExperiment.bode && window.consoleExperiment.bode.name"
+    )
+    assert bode == "bode"
     assert browser.find_element(By.ID, "conn").text == "live"
-    assert SCREENSHOT.stat().st_size > 20_000
     logs = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     assert not logs, logs
 
@@ -206,3 +203,60 @@ def test_page_without_the_token_is_refused(console: Console) -> None:
     finally:
         driver.quit()
         shutil.rmtree(profile, ignore_errors=True)
+
+
+def _set(driver: Any, element_id: str, value: str) -> None:
+    el = driver.find_element(By.ID, element_id)
+    el.clear()
+    el.send_keys(value)
+
+
+def test_a_sweep_started_from_the_page_grows_its_bode_plot(browser: Any, console: Console) -> None:
+    from selenium.webdriver.support.ui import Select
+
+    Select(browser.find_element(By.ID, "exp-kind")).select_by_value("sweep")
+    Select(browser.find_element(By.ID, "exp-experiment")).select_by_value("fixed-roller")
+    _set(browser, "exp-points", "0.5,1,2")
+    _set(browser, "exp-cycles", "1")
+    _set(browser, "exp-min-time", "0.2")
+    _set(browser, "exp-settle-t1", "1")
+    t0 = console.state()["t"]
+    browser.find_element(By.ID, "exp-start").click()
+    WebDriverWait(browser, 10).until(
+        lambda d: d.find_element(By.ID, "exp-status").text in ("running", "complete")
+    )
+    exp_id = browser.execute_script("return window.consoleExperiment.id")
+    assert console.get(f"/api/experiments/{exp_id}").json()["request"]["points"] == [0.5, 1, 2]
+    # a guide-point step in the live traces meanwhile (for the picture)
+    time.sleep(2.0)
+    console.post("/api/guide-point", {"mm": 1.0})
+    time.sleep(3.0)
+    console.post("/api/guide-point", {"mm": 0.0})
+    seen: list[int] = []
+
+    def grown(d: Any) -> bool:
+        n = d.execute_script("return window.consoleExperiment.bode.data.wT1.length")
+        if not seen or seen[-1] != n:
+            seen.append(n)
+        return bool(d.find_element(By.ID, "exp-status").text == "complete")
+
+    WebDriverWait(browser, 240, poll_frequency=0.2).until(grown)
+    assert seen == sorted(seen) and seen[-1] == 3, seen
+    data = browser.execute_script(
+        "const d = window.consoleExperiment.bode.data;"
+        "return {w: Array.from(d.wT1), m: Array.from(d.mag_db), t: Array.from(d.theory_mag_db)};"
+    )
+    api = console.get(f"/api/experiments/{exp_id}").json()
+    assert data["w"] == pytest.approx([p["wT1"] for p in api["points"]])
+    # the fixed roller's |Y_L/Y_0| falls with frequency, as its theory does, within 0.5 dB
+    assert data["m"][0] > data["m"][-1]
+    assert all(abs(m - t) < 0.5 for m, t in zip(data["m"], data["t"], strict=True))
+    assert "3 / 3 points" in browser.find_element(By.ID, "exp-progress").text
+    assert api["out"] in browser.find_element(By.ID, "exp-out").text
+    # the live traces went on while it ran
+    assert console.state()["t"] > t0 + 5.0
+    assert _live(browser)["lastT"] > t0 + 5.0
+    time.sleep(2.0)  # the guide point settles back in the picture
+    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+    assert browser.save_screenshot(str(SCREENSHOT))
+    assert SCREENSHOT.stat().st_size > 20_000
