@@ -208,6 +208,7 @@ def console_command(args: argparse.Namespace) -> int:
             allow_remote=args.allow_remote,
             window_s=args.window,
             experiments=experiments,
+            sched_fifo=args.sched_fifo,
         )
         duration = args.duration if args.duration is not None else float("inf")
         _serve(bridge, server, out, duration)

@@ -45,6 +45,7 @@ import ipaddress
 import json
 import logging
 import math
+import os
 import secrets
 import socket
 import threading
@@ -163,6 +164,9 @@ class ConsoleServer:
     experiments : ExperimentManager, optional
         Runs the sweeps and bench scenarios started through the API (none: those
         requests get 404).
+    sched_fifo : int, optional
+        The loop thread's SCHED_FIFO priority, if it has one: the server's thread then
+        runs at SCHED_FIFO one below it.
     """
 
     def __init__(
@@ -174,6 +178,7 @@ class ConsoleServer:
         allow_remote: bool = False,
         window_s: float = 30.0,
         experiments: ExperimentManager | None = None,
+        sched_fifo: int | None = None,
     ) -> None:
         check_bind(host, allow_remote)
         if not 0 <= port <= 65535:
@@ -194,6 +199,7 @@ class ConsoleServer:
             "window_s": window_s,
         }
         self.experiments = experiments
+        self.sched_fifo = sched_fifo
         self.app = self._make_app()
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
@@ -229,7 +235,7 @@ class ConsoleServer:
         )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(
-            target=self._server.run, kwargs={"sockets": [sock]}, name="console-http", daemon=True
+            target=self._serve, args=(self._server, sock), name="console-http", daemon=True
         )
         self._thread.start()
         ready = threading.Event()
@@ -243,6 +249,18 @@ class ConsoleServer:
         if not ready.is_set():
             self.stop()
             raise GuidectlError("the console's web server did not start")
+
+    def _serve(self, server: uvicorn.Server, sock: socket.socket) -> None:
+        """The server thread: at SCHED_FIFO one below the loop when the loop has it."""
+        if self.sched_fifo is not None:
+            # a server thread the OS descheduled while it holds the interpreter's lock
+            # would keep a real-time loop thread waiting for it (priority inversion)
+            prio = max(1, self.sched_fifo - 1)
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except (OSError, AttributeError) as exc:
+                log.warning("console server: SCHED_FIFO %d refused (%s)", prio, exc)
+        server.run(sockets=[sock])
 
     def stop(self) -> None:
         """Stop serving (idempotent)."""
