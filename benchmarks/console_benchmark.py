@@ -1,7 +1,7 @@
 """Console benchmark: the guide loop's lateness with and without the console page open.
 
-Runs ``guidectl console`` (virtual rig, real time, 1 kHz) for ``--seconds`` several
-times, alternating three kinds of run:
+Runs ``guidectl console`` (virtual rig, real time, 1 kHz) several times and measures
+``--seconds`` of each run, alternating three kinds of run:
 
 * ``none``   -- nobody looks (the web server idles in its thread);
 * ``stream`` -- four clients read the live stream and one polls ``/api/state`` at 5 Hz
@@ -18,9 +18,11 @@ run``'s option; the web server's thread stays at normal priority), which takes t
 other jobs of the machine out of the loop's way -- the question left is the console's own
 cost.
 
-Each run's ``--json`` summary gives the loop's lateness (cycle start against the ideal
-schedule); printed per run, then the median p99 of each kind, the ratio of the medians
-to ``none`` and the median of the per-round ratios (target: within 1.2x), with the load
+Each run's cycle log gives the loop's lateness (cycle start against the ideal schedule)
+over a window of ``--seconds`` that starts after ``--warmup`` seconds of loop time (the
+rig's and the loop's start-up) and, for ``page``, after the page has drawn its first
+samples (Chromium's own start-up is not "the page open"); printed per run, then the median
+p99 of each kind, the ratio of the medians to ``none`` and the median of the per-round ratios (target: within 1.2x), with the load
 average.
 
 Usage::
@@ -101,18 +103,46 @@ def _clients(base: str, stop: threading.Event, counts: list[int]) -> list[thread
     return threads
 
 
+def _window(log: Path, start_s: float, end_s: float) -> dict[str, Any]:
+    """Lateness of the cycles at loop time in ``[start_s, end_s]`` (from the cycle log)."""
+    import numpy as np
+
+    from guidectl.loop.recorder import read_cycle_log
+
+    _, cols, rows = read_cycle_log(log)
+    it, il = cols.index("t_s"), cols.index("lateness_us")
+    late = np.array([float(r[il]) for r in rows if start_s <= float(r[it]) <= end_s])
+    if late.size == 0:
+        raise RuntimeError(f"no cycle after {start_s:g} s in {log}")
+    return {
+        "p50_us": float(np.percentile(late, 50)),
+        "p99_us": float(np.percentile(late, 99)),
+        "max_us": float(late.max()),
+        "cycles": int(late.size),
+    }
+
+
 def run_once(
-    seconds: float, kind: str, log_dir: Path, sched_fifo: int | None, idle_browser: bool
+    seconds: float,
+    kind: str,
+    log_dir: Path,
+    sched_fifo: int | None,
+    idle_browser: bool,
+    warmup: float,
 ) -> dict[str, Any]:
-    """One ``guidectl console`` run; its summary plus how many samples were shown."""
+    """One ``guidectl console`` run: the lateness over ``seconds`` of loop time that start
+    after the warm-up and, for ``page``, after the page draws; how many samples were shown."""
+    import httpx
+
     args = [
-        sys.executable, "-m", "guidectl.cli.main", "console", "--duration", str(seconds),
-        "--json", "--can-log", "none", "--log-dir", str(log_dir), "--port", "0",
+        sys.executable, "-m", "guidectl.cli.main", "console", "--json", "--can-log", "none",
+        "--log-dir", str(log_dir), "--port", "0",
     ]  # fmt: skip
     if sched_fifo is not None:
         args += ["--sched-fifo", str(sched_fifo)]
     load = os.getloadavg()[0]
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    errlog = (log_dir / f"stderr-{time.time_ns()}.txt").open("w")
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=errlog, text=True)
     driver = profile = None
     drawn = None
     try:
@@ -121,21 +151,35 @@ def run_once(
         if not line:
             raise RuntimeError(f"guidectl console ended before its ready line ({proc.wait(30)})")
         ready = json.loads(line)
+        base = f"http://127.0.0.1:{ready['port']}"
+
+        def loop_t() -> float:
+            return float(httpx.get(base + "/api/state", timeout=30).json()["t"])
+
         stop = threading.Event()
         counts = [0]
         if kind == "page":
             driver, profile = _browser(ready["url"], idle_browser)
+            for _ in range(1200):  # until the page draws (its start-up is not "open")
+                if driver.execute_script("return window.consoleLive && window.consoleLive.samples"):
+                    break
+                time.sleep(0.1)
         elif kind == "stream":
-            _clients(f"http://127.0.0.1:{ready['port']}", stop, counts)
-        out = proc.stdout.read()  # until the run ends
+            _clients(base, stop, counts)
+        while (t_start := loop_t()) < warmup:
+            time.sleep(0.2)
+        time.sleep(seconds)
+        t_end = loop_t()
         stop.set()
         if driver is not None:
             drawn = driver.execute_script("return window.consoleLive && window.consoleLive.samples")
         elif kind == "stream":
             drawn = counts[0]
-        proc.wait(30)
-        summary = json.loads(out.strip().splitlines()[-1])
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+        json.loads(out.strip().splitlines()[-1])  # it ended cleanly, with its summary
     finally:
+        errlog.close()
         if driver is not None:
             driver.quit()
         if profile is not None:
@@ -143,14 +187,12 @@ def run_once(
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
             proc.wait(30)
-    loop = summary["loop"]
+    w = _window(Path(ready["log_dir"]) / "cycles.csv", t_start, t_end)
     return {
         "kind": kind,
-        "p50_us": loop["p50_us"],
-        "p99_us": loop["p99_us"],
-        "max_us": loop["max_us"],
-        "overruns": loop["overruns"],
-        "cycles": loop["cycles"],
+        **w,
+        "window_s": [t_start, t_end],
+        "missed_cycles": max(0, round((t_end - t_start) * 1000.0) - w["cycles"]),
         "samples_drawn": drawn,
         "load": load,
     }
@@ -192,6 +234,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--rounds", type=int, default=4, help="rounds of the kinds (ABBA order)")
     ap.add_argument("--kinds", default=",".join(KINDS), help="of none, stream, page")
+    ap.add_argument(
+        "--warmup", type=float, default=5.0, help="seconds of each run not measured (start-up)"
+    )
     ap.add_argument("--sched-fifo", type=int, help="the loop thread at SCHED_FIFO (1-99)")
     ap.add_argument("--browser", choices=["normal", "idle"], default="normal")
     ap.add_argument("--out", type=Path, help="also write the results as JSON")
@@ -204,16 +249,18 @@ def main() -> None:
     runs = []
     with tempfile.TemporaryDirectory(prefix="guidectl-console-bench-") as tmp:
         for kind in _order(a.rounds, kinds):
+            run_args = (a.seconds, kind, Path(tmp), a.sched_fifo, a.browser == "idle", a.warmup)
             try:
-                r = run_once(a.seconds, kind, Path(tmp), a.sched_fifo, a.browser == "idle")
+                r = run_once(*run_args)
             except RuntimeError as exc:  # a start-up that failed on a loaded machine: again
                 print(f"{kind:<6}: {exc}; once more", flush=True)
-                r = run_once(a.seconds, kind, Path(tmp), a.sched_fifo, a.browser == "idle")
+                r = run_once(*run_args)
             runs.append(r)
             print(
                 f"{kind:<6}: lateness p50 {r['p50_us']:7.0f} "
-                f"us  p99 {r['p99_us']:7.0f} us  max {r['max_us']:8.0f} us  overruns "
-                f"{r['overruns']:5d}/{r['cycles']} cycles  load {r['load']:.1f}"
+                f"us  p99 {r['p99_us']:7.0f} us  max {r['max_us']:8.0f} us  "
+                f"{r['cycles']} cycles ({r['missed_cycles']} missed) in "
+                f"{r['window_s'][0]:.1f}..{r['window_s'][1]:.1f} s  load {r['load']:.1f}"
                 + ("" if r["samples_drawn"] is None else f"  drawn {r['samples_drawn']}"),
                 flush=True,
             )
