@@ -22,8 +22,8 @@ Each run's cycle log gives the loop's lateness (cycle start against the ideal sc
 over a window of ``--seconds`` that starts after ``--warmup`` seconds of loop time (the
 rig's and the loop's start-up) and, for ``page``, after the page has drawn its first
 samples (Chromium's own start-up is not "the page open"); printed per run, then the median
-p99 of each kind, the ratio of the medians to ``none`` and the median of the per-round ratios (target: within 1.2x), with the load
-average.
+p99 of each kind, the ratio of the medians to ``none`` and the median of the per-round
+ratios (target: within 1.2x), with the load average.
 
 Usage::
 
