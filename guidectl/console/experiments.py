@@ -361,7 +361,7 @@ class ExperimentManager:
         self.python = python
         self.nice = int(nice)
         self.library = shipped_scenarios()
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()  # start() asks for running under it
         self._experiments: dict[str, Experiment] = {}
         self._seq = itertools.count(1)
 
@@ -373,18 +373,21 @@ class ExperimentManager:
     @property
     def running(self) -> Experiment | None:
         """The active experiment, if any."""
-        return next((e for e in self._experiments.values() if e.active), None)
+        with self._lock:
+            return next((e for e in self._experiments.values() if e.active), None)
 
     def listing(self) -> dict[str, Any]:
         """What can be started, and every experiment of this console (newest first)."""
         running = self.running
+        with self._lock:
+            every = list(self._experiments.values())
         return {
             "root": str(self.root),
             "running": None if running is None else running.id,
             "sweep_experiments": list(SWEEP_EXPERIMENTS),
             "scenarios": list(self.library),
             "profiles": list_profiles(),
-            "experiments": [e.snapshot(detail=False) for e in reversed(self._experiments.values())],
+            "experiments": [e.snapshot(detail=False) for e in reversed(every)],
         }
 
     # -- control -----------------------------------------------------------------------
