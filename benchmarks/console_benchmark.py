@@ -186,7 +186,11 @@ def run_once(
             shutil.rmtree(profile, ignore_errors=True)
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
-            proc.wait(30)
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(10)
     w = _window(Path(ready["log_dir"]) / "cycles.csv", t_start, t_end)
     return {
         "kind": kind,
@@ -203,17 +207,21 @@ def _order(rounds: int, kinds: tuple[str, ...]) -> list[str]:
     return [k for i in range(rounds) for k in (kinds if i % 2 == 0 else kinds[::-1])]
 
 
-def _report(runs: list[dict[str, Any]], kinds: tuple[str, ...]) -> dict[str, Any]:
+def _report(every: list[dict[str, Any]], kinds: tuple[str, ...]) -> dict[str, Any]:
+    runs = [r for r in every if "failed" not in r]
+    if not all(any(r["kind"] == k for r in runs) for k in kinds):
+        print("not every kind has a run: no comparison")
+        return {"failed_runs": len(every) - len(runs)}
     p99 = {k: statistics.median(r["p99_us"] for r in runs if r["kind"] == k) for k in kinds}
     base = p99["none"]
     ratios = {k: (v / base if base > 0 else float("nan")) for k, v in p99.items()}
     # per round: each kind against the none run of the same round
     paired: dict[str, list[float]] = {k: [] for k in kinds if k != "none"}
     per_round = len(kinds)
-    for i in range(0, len(runs), per_round):
-        block = {r["kind"]: r["p99_us"] for r in runs[i : i + per_round]}
+    for i in range(0, len(every), per_round):
+        block = {r["kind"]: r["p99_us"] for r in every[i : i + per_round] if "failed" not in r}
         for k in paired:
-            if block.get("none"):
+            if block.get("none") and k in block:
                 paired[k].append(block[k] / block["none"])
     paired_median = {k: statistics.median(v) for k, v in paired.items() if v}
     print("median lateness p99: " + ", ".join(f"{k} {v:.0f} us" for k, v in p99.items()))
@@ -226,7 +234,12 @@ def _report(runs: list[dict[str, Any]], kinds: tuple[str, ...]) -> dict[str, Any
     )
     loads = [r["load"] for r in runs]
     print(f"load average (1 min) at the runs' starts: {min(loads):.1f} .. {max(loads):.1f}")
-    return {"p99_us": p99, "ratio": ratios, "paired_ratio_median": paired_median}
+    return {
+        "p99_us": p99,
+        "ratio": ratios,
+        "paired_ratio_median": paired_median,
+        "failed_runs": len(every) - len(runs),
+    }
 
 
 def main() -> None:
@@ -252,9 +265,14 @@ def main() -> None:
             run_args = (a.seconds, kind, Path(tmp), a.sched_fifo, a.browser == "idle", a.warmup)
             try:
                 r = run_once(*run_args)
-            except RuntimeError as exc:  # a start-up that failed on a loaded machine: again
-                print(f"{kind:<6}: {exc}; once more", flush=True)
-                r = run_once(*run_args)
+            except Exception as exc:  # noqa: BLE001 - a loaded machine: once more, then skip
+                print(f"{kind:<6}: {type(exc).__name__}: {exc}; once more", flush=True)
+                try:
+                    r = run_once(*run_args)
+                except Exception as exc2:  # noqa: BLE001
+                    print(f"{kind:<6}: failed again ({type(exc2).__name__}); skipped", flush=True)
+                    runs.append({"kind": kind, "failed": f"{type(exc2).__name__}: {exc2}"})
+                    continue
             runs.append(r)
             print(
                 f"{kind:<6}: lateness p50 {r['p50_us']:7.0f} "
