@@ -17,6 +17,14 @@ refused, counted in :attr:`LinkStats.tx_dropped` and ``send`` returns ``False``.
 :meth:`RigLink.wait_for` is the raising variant (:class:`~guidectl.errors.LinkTimeoutError`).
 Both raise :class:`~guidectl.errors.LinkError` once the link is shut down or its receive
 side has failed.
+
+A link that supports it (CAN links) can hand receiving to the loop's thread for a run
+(:meth:`RigLink.receive_in_caller`): it is then *caller-driven*, with no receive thread;
+the loop's thread receives in :meth:`RigLink.pump` while it would otherwise sleep --
+frames go through the same :meth:`RigLink._on_frame` (decoding, counters, listeners) --
+so decoding never competes with the cycle for the interpreter, and a sample-triggered
+cycle starts in the thread that read its frame. :meth:`recv` and :meth:`wait_for` still
+work: a waiter pumps (in slices of :data:`PUMP_SLICE` s) when no other thread is pumping.
 """
 
 from __future__ import annotations
@@ -62,6 +70,13 @@ def error_frame_classes(arbitration_id: int) -> list[str]:
     found = [name for bit, name in BUS_ERROR_CLASSES if arbitration_id & bit]
     return found or ["other"]
 
+
+PUMP_SLICE = 0.002
+"""Longest a waiter in :meth:`RigLink.recv` / :meth:`RigLink.wait_for` pumps a
+caller-driven link at a time (then it looks again at what it waits for)."""
+
+ANY_FRAME = -1
+"""``until_id`` of :meth:`RigLink._pump_internal`: stop after any frame."""
 
 FrameTap = Callable[[int, bytes, float, bool], None]
 """``tap(arbitration_id, data, timestamp, is_rx)``, see :meth:`RigLink.add_frame_tap`."""
@@ -230,6 +245,9 @@ class RigLink(abc.ABC):
 
         self._closed = False
         self._shutdown_lock = threading.Lock()
+        self._pump_lock = threading.Lock()
+        self.caller_driven = False
+        """``True``: no receive thread; frames arrive only through :meth:`pump`."""
         self._taps: tuple[FrameTap, ...] = ()
         self._listeners: tuple[FrameListener, ...] = ()
 
@@ -276,6 +294,18 @@ class RigLink(abc.ABC):
     def _extra_stats(self) -> dict[str, Any]:
         """Transport-specific fields of :class:`LinkStats`."""
         return {}
+
+    def _set_caller_driven(self, on: bool) -> bool:
+        """Stop (``on``) or restart the receive thread; whether now caller-driven."""
+        return False
+
+    def _pump_internal(self, deadline: float, until_id: int | None) -> bool:
+        """Caller-driven links: receive frames and hand each to :meth:`_on_frame` until
+        ``time.monotonic()`` reaches ``deadline``, blocking while nothing arrives; return
+        ``True`` at once after a frame with ID ``until_id`` (:data:`ANY_FRAME`: any) has
+        been handed up. Called with the pump lock held. Must not return early with
+        nothing received (a real-time caller would spin)."""
+        raise NotImplementedError(f"{type(self).__name__} has its own receive thread")
 
     def _on_frame(
         self,
@@ -384,12 +414,12 @@ class RigLink(abc.ABC):
                     return self._rxq.popleft()
                 self._raise_if_unusable()
                 if deadline is None:
-                    self._cond.wait()
+                    self._block(None)
                     continue
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return None
-                self._cond.wait(remaining)
+                self._block(remaining)
 
     def latest(self, name: str) -> Latest | None:
         """``(signals, t_rx)`` of the last ``name`` received, or ``None`` if none yet."""
@@ -437,7 +467,60 @@ class RigLink(abc.ABC):
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise LinkTimeoutError(f"{self}: no matching {name} within {timeout} s")
-                self._cond.wait(remaining)
+                self._block(remaining)
+
+    def _block(self, remaining: float | None) -> None:
+        """Wait for a frame (caller holds ``self._cond``): on the condition, or on a
+        caller-driven link by pumping it for a slice when no other thread pumps."""
+        if not self.caller_driven:
+            self._cond.wait(remaining)
+            return
+        step = PUMP_SLICE if remaining is None else min(remaining, PUMP_SLICE)
+        self._cond.release()
+        pumping = self._pump_lock.acquire(blocking=False)
+        try:
+            if pumping and not self._closed:
+                self._pump_internal(time.monotonic() + step, ANY_FRAME)
+        finally:
+            if pumping:
+                self._pump_lock.release()
+            self._cond.acquire()
+        if not pumping:
+            self._cond.wait(step)
+
+    def receive_in_caller(self, on: bool = True) -> bool:
+        """Hand receiving to the calling thread (``on``: the receive thread stops, and
+        from now on frames arrive only while some thread is in :meth:`pump`, or waits in
+        :meth:`recv` / :meth:`wait_for`) or give it back to a receive thread (``False``).
+        Returns whether the link is now caller-driven: ``False`` for a link kind that
+        always has its own receive thread. The caller must then pump continuously (the
+        peer's queue fills otherwise)."""
+        return self._set_caller_driven(bool(on))
+
+    def pump(self, timeout: float, until: str | None = None) -> Latest | None:
+        """Receive in the calling thread for up to ``timeout`` s (caller-driven links).
+
+        Every frame that arrives is handed up as by a receive thread (decoded, its
+        counter checked, listeners called, :meth:`latest` updated). With ``until``, return
+        as soon as a frame of that message has been accepted: its :class:`Latest`;
+        otherwise (and on timeout) ``None``. Blocks while nothing arrives; on a link that
+        has failed or is shut down it sleeps out the ``timeout``.
+
+        Raises
+        ------
+        LinkError
+            If the link has its own receive thread (not caller-driven).
+        """
+        if not self.caller_driven:
+            raise LinkError(f"{self} has a receive thread: call receive_in_caller() first")
+        until_id = None if until is None else self.codec.frame_id(until)
+        deadline = time.monotonic() + timeout
+        with self._pump_lock:
+            if self._closed or self._link_error is not None:
+                time.sleep(max(0.0, timeout))
+                return None
+            got = self._pump_internal(deadline, until_id)
+        return self._latest.get(until) if got and until is not None else None
 
     # -- sending -------------------------------------------------------------------
     def send(self, name: str, signals: Mapping[str, Any] | Any) -> bool:

@@ -43,7 +43,7 @@ from can.interfaces.slcan import slcanBus
 from can.interfaces.socketcand import SocketCanDaemonBus
 
 from guidectl.errors import ConfigError, LinkError
-from guidectl.link.base import RigLink, _check_timeout
+from guidectl.link.base import ANY_FRAME, RigLink, _check_timeout
 
 
 class _Listener(can.Listener):
@@ -185,7 +185,9 @@ class CanLink(RigLink):
 
     Link options: ``receive_poll`` (s, how often the Notifier thread checks for
     shutdown), ``tx_timeout`` (s, passed to ``bus.send``) and those of
-    :class:`~guidectl.link.base.RigLink`. ``bus=`` hands in an already open
+    :class:`~guidectl.link.base.RigLink`. A :class:`can.Notifier` thread receives, until
+    :meth:`~guidectl.link.base.RigLink.receive_in_caller` hands receiving to the loop's
+    thread (and back). ``bus=`` hands in an already open
     :class:`can.BusABC` instead (the link owns it and shuts it down), e.g. a test double.
     """
 
@@ -207,6 +209,7 @@ class CanLink(RigLink):
         if bus is not None and config:
             raise ConfigError(f"give bus= or a bus configuration, not both: {sorted(config)}")
         self._bus = bus if bus is not None else self._open_bus(config)
+        self._notifier: can.Notifier | None = None
         try:
             self._notifier = can.Notifier(self._bus, [_Listener(self)], timeout=self._receive_poll)
         except Exception:
@@ -257,7 +260,59 @@ class CanLink(RigLink):
         )
         self._bus.send(msg, timeout=self._tx_timeout)
 
+    def _set_caller_driven(self, on: bool) -> bool:
+        with self._pump_lock:
+            if on and self._notifier is not None:
+                # the Notifier's thread ends within receive_poll; then only pump() receives
+                self._notifier.stop(timeout=self._receive_poll + 1.0)
+                self._notifier = None
+            elif not on and self._notifier is None and not self._closed:
+                self._notifier = can.Notifier(
+                    self._bus, [_Listener(self)], timeout=self._receive_poll
+                )
+            self.caller_driven = self._notifier is None
+        return self.caller_driven
+
+    def _pump_internal(self, deadline: float, until_id: int | None) -> bool:
+        bus = self._bus
+        monotonic = time.monotonic
+        while True:
+            left = deadline - monotonic()
+            if left <= 0:
+                return False
+            if self._closed or self._link_error is not None:
+                time.sleep(left)  # nothing to receive: sleep it out, never spin
+                return False
+            try:
+                msg = bus.recv(timeout=left)
+            except (can.CanError, OSError) as exc:  # as the Notifier's on_error
+                self._on_rx_error(exc)
+                time.sleep(min(self._receive_poll, max(0.0, deadline - monotonic())))
+                continue
+            if msg is None:
+                continue  # timed out (the deadline is checked above)
+            accepted = self._rx_messages
+            self._on_frame(
+                msg.arbitration_id,
+                msg.data,
+                monotonic(),
+                is_extended_id=msg.is_extended_id,
+                is_remote_frame=msg.is_remote_frame,
+                is_error_frame=msg.is_error_frame,
+                is_fd=msg.is_fd,
+            )
+            if (
+                until_id is not None
+                and self._rx_messages != accepted
+                and until_id in (ANY_FRAME, msg.arbitration_id)
+            ):
+                return True
+
     def _shutdown_internal(self) -> None:
+        if self._notifier is None:  # caller-driven: let a pump in progress end first
+            with self._pump_lock:
+                self._bus.shutdown()
+            return
         try:
             self._notifier.stop(timeout=self._receive_poll + 1.0)
         finally:

@@ -47,6 +47,10 @@ MM = 1e-3
 RESYNC_AFTER = 5
 """Refusals in a row after which a sender's new value is believed."""
 
+_EDGE_STATUS = {str(m): m for m in EdgeStatus}
+_SLIDER_STATUS = {str(m): m for m in SliderStatus}
+"""Decoded choice name -> enum member (a dict lookup; calling the enum costs ~1 µs)."""
+
 
 class Plausibility:
     """Largest physically possible change of a sampled value per rig frame.
@@ -174,6 +178,10 @@ class LinkPort:
         self._truth: tuple[float, float, float] | None = None
         self._frames = 0
         self._frames_seen = 0
+        # the snapshot read() fills in place (fresh objects: nothing carries over)
+        self._inputs = RigInputs()
+        self._heads = [HeadInput() for _ in range(HEADS)]
+        self._slider = SliderInput()
         for tap in self._taps:
             link.add_frame_tap(tap)
         link.add_listener(self._on_message)
@@ -244,13 +252,19 @@ class LinkPort:
 
     # -- the port ---------------------------------------------------------------------
     def read(self) -> RigInputs:
-        """This cycle's snapshot (see :class:`~guidectl.loop.port.RigInputs`)."""
+        """This cycle's snapshot (see :class:`~guidectl.loop.port.RigInputs`).
+
+        The port fills one snapshot object in place every cycle (no allocation per
+        cycle): it is valid until the next :meth:`read`."""
         if self._new_link is not None:
             self._swap_link()
-        inputs = RigInputs()
+        inputs = self._inputs
+        heads = self._heads
+        inputs.heads = heads
         for i, name in enumerate(EDGE_SENSOR_MESSAGES[:HEADS]):
-            self._fill(inputs.heads[i], name, EdgeStatus)
-        self._fill(inputs.slider, "SliderFeedback", SliderStatus)
+            self._fill(heads[i], name, _EDGE_STATUS)
+        inputs.slider = self._slider
+        self._fill(self._slider, "SliderFeedback", _SLIDER_STATUS)
         web = self._web
         if web is not None:
             inputs.web.speed, inputs.web.tension = web[0], web[1]
@@ -264,7 +278,7 @@ class LinkPort:
         self._frames_seen = self._frames
         return inputs
 
-    def _fill(self, slot: HeadInput | SliderInput, name: str, status_type: Any) -> None:
+    def _fill(self, slot: HeadInput | SliderInput, name: str, statuses: Mapping[str, Any]) -> None:
         sample = self._tracks[name].sample
         if sample is None:
             return
@@ -273,7 +287,7 @@ class LinkPort:
             slot.position, slot.t_rx = value, t_rx
         else:
             slot.stroke = value
-        slot.status = status_type(status)
+        slot.status = statuses[status]
         slot.fresh = seq != self._seen[name]
         self._seen[name] = seq
         slot.age = 0 if slot.fresh else min(NEVER, self._ages[name] + 1)

@@ -20,8 +20,8 @@ from enum import StrEnum
 from typing import Any, Protocol, runtime_checkable
 
 from guidectl.errors import LinkTimeoutError
-from guidectl.link.base import Received, RigLink
-from guidectl.loop.timing import LatencyHistogram, RealtimeClock
+from guidectl.link.base import Latest, Received, RigLink
+from guidectl.loop.timing import LatencyHistogram, RealtimeClock, ThreadScheduling
 from guidectl.protocol.messages import SimControl
 
 __all__ = [
@@ -75,6 +75,11 @@ class Clock(Protocol):
     def summary(self) -> dict[str, Any]:
         """The ``loop`` object of the run summary."""
         ...
+
+
+# A clock may also have ``finish()``: called once when the run ends, after the last
+# command (the real-time clocks restore the loop thread's scheduling there). Optional,
+# so that clocks written before it still satisfy :class:`Clock`.
 
 
 class Stepper(Protocol):
@@ -254,6 +259,10 @@ class SampleTriggeredClock:
     CANopen loop runs on its SYNC): the command follows the sample by the cycle's
     compute time only, instead of up to a period on a free-running clock.
 
+    On a caller-driven link (``receive="caller"``) the loop's own thread receives
+    (:meth:`~guidectl.link.base.RigLink.pump`) until the head's frame is in, and the cycle
+    starts in that thread at once; otherwise it waits for the receive thread's hand-over.
+
     Parameters
     ----------
     link : RigLink
@@ -262,14 +271,26 @@ class SampleTriggeredClock:
         The guiding head's message (e.g. ``EdgeSensor3``).
     rate_hz : float
         The head's nominal rate; a frame missing for ``3 / rate_hz`` lets the cycle run
-        anyway (the loop's monitors then see the head stale).
+        anyway (the loop's monitors then see the head stale). Cycles never start closer
+        than half a nominal period apart (a flood of frames cannot make the loop race).
+    rt_priority : int or None
+        ``SCHED_FIFO`` for the loop's thread during the run (see
+        :class:`~guidectl.loop.timing.ThreadScheduling`); ``None``: normal scheduling.
     """
 
-    def __init__(self, link: RigLink, message: str, rate_hz: float = 1000.0) -> None:
+    def __init__(
+        self,
+        link: RigLink,
+        message: str,
+        rate_hz: float = 1000.0,
+        rt_priority: int | None = None,
+    ) -> None:
         self.link = link
         self.message = message
         self.rate_hz = float(rate_hz)
         self.timeout = 3.0 / self.rate_hz
+        self.min_interval = 0.5 / self.rate_hz
+        self.rt = None if rt_priority is None else ThreadScheduling(rt_priority)
         self.lateness = LatencyHistogram()
         self.compute = LatencyHistogram()
         self.missed = 0
@@ -279,10 +300,17 @@ class SampleTriggeredClock:
         self._k = 0
 
     def start(self) -> None:
+        if self.rt is not None:
+            self.rt.enter()
         self._t0 = time.monotonic()
         self._last_rx = self._t0
         self._cycle_start = time.perf_counter_ns()
         self._k = 0
+
+    def finish(self) -> None:
+        """The run is over: normal scheduling again."""
+        if self.rt is not None:
+            self.rt.leave()
 
     def now_s(self) -> float:
         return time.monotonic() - self._t0
@@ -292,9 +320,11 @@ class SampleTriggeredClock:
         arrival, ns (0 when it timed out: counted in :attr:`missed`)."""
         self.compute.add(time.perf_counter_ns() - self._cycle_start)
         self._k += 1
-        try:
-            got = self.link.wait_for(self.message, self.timeout, since=self._last_rx + 1e-9)
-        except LinkTimeoutError:
+        early = self.min_interval - (time.perf_counter_ns() - self._cycle_start) * 1e-9
+        if early > 0:
+            time.sleep(early)
+        got = self._next_frame()
+        if got is None:
             self.missed += 1
             self._last_rx = time.monotonic()
             self._cycle_start = time.perf_counter_ns()
@@ -304,6 +334,15 @@ class SampleTriggeredClock:
         self.lateness.add(late)
         self._cycle_start = time.perf_counter_ns()
         return late
+
+    def _next_frame(self) -> Latest | None:
+        link = self.link
+        if link.caller_driven:
+            return link.pump(self.timeout, until=self.message)
+        try:
+            return link.wait_for(self.message, self.timeout, since=self._last_rx + 1e-9)
+        except LinkTimeoutError:
+            return None
 
     def settle(self) -> None:
         """Real time passes by itself."""
@@ -320,4 +359,7 @@ class SampleTriggeredClock:
             "overruns": self.missed,
             "compute_p50_us": self.compute.percentile_us(50),
             "compute_p99_us": self.compute.percentile_us(99),
+            "compute_max_us": self.compute.max_ns / 1000.0,
+            "rt_priority": None if self.rt is None else self.rt.priority,
+            "receive": "loop thread" if self.link.caller_driven else "receive thread",
         }

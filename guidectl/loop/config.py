@@ -130,6 +130,17 @@ class LoopConfig:
     rig_retry : float
         While the rig reports ``fault``, the drive is commanded off this long, then
         asked for again with an Enable 0 -> 1 edge (alternating), s.
+    receive_in_loop : bool or None
+        Receive the rig's frames in the loop's own thread for the run (the link's
+        receive thread stops; :meth:`~guidectl.link.base.RigLink.receive_in_caller`), so
+        that decoding never competes with the cycle for the interpreter. ``None``
+        (default): only when the loop runs on the guiding head's frame
+        (:class:`~guidectl.loop.clock.SampleTriggeredClock`). Links without the
+        ability (serial) keep their thread.
+    rt_priority : int or None
+        ``SCHED_FIFO`` priority (1..99) of the loop's thread during the run, for the
+        clock the loop makes itself (``None``, default: normal scheduling); see
+        :class:`~guidectl.loop.timing.ThreadScheduling`.
     """
 
     rate_hz: float = 1000.0
@@ -154,6 +165,8 @@ class LoopConfig:
     stuck_time: float = 0.3
     stuck_command_change: float = 0.2e-3
     rig_retry: float = 0.2
+    receive_in_loop: bool | None = None
+    rt_priority: int | None = None
 
     def __post_init__(self) -> None:
         for name, kind in (("mode", Mode), ("source", GuideSource), ("stale_action", StaleAction)):
@@ -183,6 +196,11 @@ class LoopConfig:
             raise ConfigError(f"angle_margin must lie in (0, 1] (got {self.angle_margin!r})")
         if self.deadband < 0:
             raise ConfigError(f"deadband must be >= 0 (got {self.deadband!r})")
+        rt = self.rt_priority
+        if rt is not None and (
+            isinstance(rt, bool) or not isinstance(rt, int) or not 1 <= rt <= 99
+        ):
+            raise ConfigError(f"rt_priority must be an int in 1..99 or None (got {rt!r})")
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from guidectl.design.controller import Controller
 from guidectl.errors import ConfigError, GuidectlError, LinkError
 from guidectl.link.base import RigLink
 from guidectl.link.port import LinkPort, Plausibility
-from guidectl.loop.clock import RIG_CYCLE_US, Clock
+from guidectl.loop.clock import RIG_CYCLE_US, Clock, SampleTriggeredClock
 from guidectl.loop.config import (
     SOURCE_HEADS,
     ErrorStats,
@@ -140,14 +140,15 @@ class GuideLoop:
                 cfg.reconnect_backoff,
             )
         self.port: RigPort = port
-        self.clock: Clock = clock or RealtimeClock(cfg.rate_hz)
+        self._receiving = False  # the loop's thread receives the link's frames (run)
+        self.clock: Clock = clock or RealtimeClock(cfg.rate_hz, rt_priority=cfg.rt_priority)
         self.cycle_log = cycle_log
         self.frame_log = frame_log
         if isinstance(port, LinkPort):
             if frame_log is not None:
                 port.add_frame_tap(frame_log.record)
-            if hasattr(self.clock, "link"):  # a clock that talks to the rig follows the link
-                port.on_swap(lambda new: setattr(self.clock, "link", new))
+            self._follow_link(port.link)
+            port.on_swap(self._follow_link)
         self.dt = 1.0 / cfg.rate_hz
         self.mode = cfg.mode
         self.events: list[LoopEvent] = []
@@ -164,6 +165,30 @@ class GuideLoop:
         self._shutdown_done = False
         self._last: dict[str, Any] = {}
         self._build_parts()
+
+    def _follow_link(self, link: RigLink) -> None:
+        """A clock that talks to the rig follows the port's link (also after a
+        reconnect); while the loop receives in its own thread, a new link is taken
+        over too, and the real-time clock pumps it while it waits."""
+        if self._receiving:
+            link.receive_in_caller(True)
+        if hasattr(self.clock, "link"):
+            self.clock.link = link
+        if isinstance(self.clock, RealtimeClock):
+            self.clock.receiver = link.pump if link.caller_driven else None
+
+    def _receive_here(self, on: bool) -> None:
+        """Take the link's receiving into the loop's thread for the run (``on``), or
+        give it back (see ``LoopConfig.receive_in_loop``)."""
+        want = self.config.receive_in_loop
+        if want is None:
+            want = isinstance(self.clock, SampleTriggeredClock)
+        link = getattr(self.port, "link", None)
+        if not want or not isinstance(link, RigLink) or on == self._receiving:
+            return
+        self._receiving = on
+        link.receive_in_caller(on)
+        self._follow_link(link)
 
     def _build_parts(self) -> None:
         cfg, p, emit = self.config, self.profile, self.event
@@ -434,6 +459,7 @@ class GuideLoop:
         self._loop_thread = threading.get_ident()
         clock = self.clock
         try:
+            self._receive_here(True)
             clock.start()
             lateness_ns = 0
             while not self._stop.is_set():
@@ -452,7 +478,18 @@ class GuideLoop:
                 except LinkError as exc:
                     self._step_failed(exc)
         finally:
-            self.shutdown()
+            try:
+                self.shutdown()
+            finally:
+                self._finish_clock()
+                self._receive_here(False)
+
+    def _finish_clock(self) -> None:
+        """The clock's optional ``finish()`` (see :class:`~guidectl.loop.clock.Clock`):
+        the real-time clocks give the loop thread its normal scheduling back."""
+        finish = getattr(self.clock, "finish", None)
+        if finish is not None:
+            finish()
 
     def _step_failed(self, exc: BaseException) -> None:
         """Lockstep: the rig did not acknowledge a step -- the link is lost."""
@@ -477,6 +514,7 @@ class GuideLoop:
         except GuidectlError as exc:
             log.warning("could not let the rig take the stop command: %s", exc)
         finally:
+            self._finish_clock()
             try:
                 self.port.close(retry)
             finally:
@@ -514,6 +552,8 @@ def _finite(what: str, value: float) -> float:
 
 
 def _flags(f: Faults) -> str:
+    if not (f.web_lost or f.saturated or f.actuator or f.rig_off):
+        return ""
     names = (
         ("web_lost", f.web_lost),
         ("saturated", f.saturated),

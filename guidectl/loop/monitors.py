@@ -65,15 +65,23 @@ class GuideSample:
     t_rx: float = 0.0
 
 
+_USABLE = (EdgeStatus.VALID, EdgeStatus.SATURATED)
+
+
 def guide_sample(inputs: RigInputs, heads: tuple[int, ...], timeout_cycles: int) -> GuideSample:
     """Average the usable guiding heads (1-based indices) of ``inputs``."""
+    if len(heads) == 1:  # the common case, edge guiding: no lists, no generators
+        h = inputs.heads[heads[0] - 1]
+        if h.position is not None and h.age <= timeout_cycles and h.status in _USABLE:
+            status = "saturated" if h.status == EdgeStatus.SATURATED else "valid"
+            return GuideSample(h.position, status, h.age, h.fresh, h.t_rx)
     samples = [inputs.heads[i - 1] for i in heads]
     usable = [
         h
         for h in samples
         if h.position is not None
         and h.age <= timeout_cycles
-        and h.status in (EdgeStatus.VALID, EdgeStatus.SATURATED)
+        and h.status in _USABLE
     ]
     age = min(h.age for h in samples)
     if not usable:

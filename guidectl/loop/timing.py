@@ -8,6 +8,16 @@ are skipped (never bunched up).
 
 Timing statistics are kept in constant memory (1 µs histogram bins up to 100 ms,
 plus the exact maximum), so a long soak does not grow the process.
+
+Real-time scheduling (``rt_priority``, ``guidectl run --rt-priority N``) puts the loop's
+thread -- only that thread -- in ``SCHED_FIFO`` at priority ``N`` for the run, as a lab
+controller on a PREEMPT_RT kernel is run, and restores its policy afterwards; the OS
+refusing it is a :class:`SchedulingError`, never a silent fallback. A ``SCHED_FIFO``
+thread that never blocks starves every normal thread on its core, so in that mode every
+cycle sleeps at least ``min_sleep_us`` in the kernel, however late it is, and the spin
+before a deadline is bounded by ``spin_us``. New threads do not inherit the priority
+(``SCHED_RESET_ON_FORK``). ``mlockall`` (no page faults in the loop) has no binding in
+Python's standard library and is not attempted.
 """
 
 from __future__ import annotations
@@ -15,14 +25,24 @@ from __future__ import annotations
 import gc
 import logging
 import os
+import threading
 import time
+from array import array
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from guidectl.errors import ConfigError
+from guidectl.errors import ConfigError, GuidectlError
 
-__all__ = ["MAX_LOOP_RATE", "LatencyHistogram", "RealtimeClock", "TimingStats"]
+__all__ = [
+    "MAX_LOOP_RATE",
+    "LatencyHistogram",
+    "RealtimeClock",
+    "SchedulingError",
+    "ThreadScheduling",
+    "TimingStats",
+]
 
 log = logging.getLogger(__name__)
 
@@ -31,38 +51,105 @@ MAX_LOOP_RATE = 20_000.0
 
 
 class LatencyHistogram:
-    """Constant-memory histogram of durations in nanoseconds (1 µs bins)."""
+    """Constant-memory histogram of durations in nanoseconds (1 µs bins).
+
+    The bins are an :class:`array.array` (adding is a plain index increment, ~10x
+    cheaper per cycle than a numpy element); percentiles go through numpy.
+    """
 
     def __init__(self, max_us: int = 100_000) -> None:
-        self._bins = np.zeros(max_us + 1, dtype=np.int64)
+        self._bins = array("q", bytes(8 * (max_us + 1)))
         self._max_us = max_us
         self.count = 0
         self.max_ns = 0
 
     def add(self, ns: int) -> None:
         """Record one duration (negative values count as 0)."""
-        ns = max(0, int(ns))
-        us = ns // 1000
+        if ns < 0:
+            ns = 0
+        us = int(ns) // 1000
         self._bins[us if us < self._max_us else self._max_us] += 1
         self.count += 1
         if ns > self.max_ns:
-            self.max_ns = ns
+            self.max_ns = int(ns)
 
     def percentile_us(self, q: float) -> float:
         """The ``q``-th percentile in µs (bin upper edge; exact max for the top bin)."""
         if self.count == 0:
             return 0.0
         target = q / 100.0 * self.count
-        cum = np.cumsum(self._bins)
+        cum = np.cumsum(np.frombuffer(self._bins, dtype=np.int64))
         idx = int(np.searchsorted(cum, target, side="left"))
         if idx >= self._max_us:
             return self.max_ns / 1000.0
         return float(min(idx + 1, self.max_ns / 1000.0 if self.max_ns else idx + 1))
 
     def reset(self) -> None:
-        self._bins[:] = 0
+        self._bins = array("q", bytes(8 * (self._max_us + 1)))
         self.count = 0
         self.max_ns = 0
+
+
+class SchedulingError(GuidectlError, PermissionError):
+    """The OS refused the real-time scheduling asked for (names the policy, priority
+    and the OS's reason)."""
+
+
+class ThreadScheduling:
+    """``SCHED_FIFO`` for the calling thread, and back (Linux: pid 0 is the thread).
+
+    Parameters
+    ----------
+    priority : int
+        ``SCHED_FIFO`` priority, 1..99 (a lab gives the control loop e.g. 80, above the
+        kernel's IRQ threads at 50 and below the watchdog at 99).
+    """
+
+    def __init__(self, priority: int) -> None:
+        if isinstance(priority, bool) or not isinstance(priority, int):
+            raise ConfigError(f"real-time priority must be an int 1..99 (got {priority!r})")
+        lo = os.sched_get_priority_min(os.SCHED_FIFO) if hasattr(os, "SCHED_FIFO") else 1
+        hi = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "SCHED_FIFO") else 99
+        if not lo <= priority <= hi:
+            raise ConfigError(f"real-time priority must lie in {lo}..{hi} (got {priority})")
+        self.priority = priority
+        self._saved: tuple[int, int, int] | None = None  # (thread ident, policy, priority)
+
+    @property
+    def active(self) -> bool:
+        return self._saved is not None
+
+    def enter(self) -> None:
+        """Put the calling thread in ``SCHED_FIFO``; :class:`SchedulingError` if refused."""
+        if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
+            raise SchedulingError("SCHED_FIFO is not available on this OS")
+        policy = os.sched_getscheduler(0)
+        prio = os.sched_getparam(0).sched_priority
+        flags = getattr(os, "SCHED_RESET_ON_FORK", 0)  # threads it starts stay normal
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO | flags, os.sched_param(self.priority))
+        except OSError as exc:
+            raise SchedulingError(
+                f"the OS refused SCHED_FIFO priority {self.priority} for the loop thread "
+                f"({exc.strerror or exc}); it needs root, CAP_SYS_NICE or an rtprio limit "
+                "(ulimit -r), and a cgroup with real-time budget"
+            ) from exc
+        self._saved = (threading.get_ident(), policy & ~flags, prio)
+        log.info("loop thread in SCHED_FIFO at priority %d", self.priority)
+
+    def leave(self) -> None:
+        """Restore the policy :meth:`enter` replaced (only from the same thread)."""
+        saved = self._saved
+        if saved is None:
+            return
+        ident, policy, prio = saved
+        if ident != threading.get_ident():
+            return  # only the loop's own thread can give its priority back
+        self._saved = None
+        try:
+            os.sched_setscheduler(0, policy, os.sched_param(prio))
+        except OSError as exc:  # lowering one's own priority is always allowed
+            log.warning("could not restore the loop thread's scheduling: %s", exc)
 
 
 @dataclass(frozen=True)
@@ -103,36 +190,58 @@ class RealtimeClock:
         Cycle rate (default 1 kHz).
     spin_us : float
         Spin (busy-wait) this long before each deadline instead of sleeping.
-    sched_fifo : int or None
-        Try ``SCHED_FIFO`` at this priority (needs privileges; a failure is logged).
+    rt_priority : int or None
+        Run the loop's thread in ``SCHED_FIFO`` at this priority (1..99) from
+        :meth:`start` to :meth:`finish`; :class:`SchedulingError` if the OS refuses.
+        ``None`` (default): normal scheduling.
     cpu : int or None
-        Pin the process to this CPU if permitted.
+        Pin the loop's thread to this CPU if permitted.
     freeze_gc : bool
         ``gc.freeze()`` at :meth:`start`, so start-up objects are never scanned again.
+    min_sleep_us : float
+        In ``SCHED_FIFO``: the least time each cycle sleeps in the kernel, even when the
+        cycle is late (so the loop can never hold its core); default 100 µs.
+    sched_fifo : int or None
+        Former name of ``rt_priority`` (kept for callers that use it).
+    receiver : callable, optional
+        ``receiver(timeout_s)`` receives the rig's frames in the loop's own thread while
+        the clock waits (a caller-driven link's :meth:`~guidectl.link.base.RigLink.pump`),
+        instead of sleeping; it must block for up to ``timeout_s`` when nothing arrives.
     """
 
     def __init__(
         self,
         rate_hz: float = 1000.0,
         spin_us: float = 150.0,
-        sched_fifo: int | None = None,
+        rt_priority: int | None = None,
         cpu: int | None = None,
         freeze_gc: bool = True,
+        min_sleep_us: float = 100.0,
+        sched_fifo: int | None = None,
+        receiver: Callable[[float], object] | None = None,
     ) -> None:
         if not (rate_hz > 0 and rate_hz <= MAX_LOOP_RATE):
             raise ConfigError(f"loop rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate_hz!r})")
         self.rate_hz = float(rate_hz)
         self.period_ns = round(1e9 / rate_hz)
         self.spin_ns = int(spin_us * 1000)
-        self.sched_fifo = sched_fifo
+        priority = rt_priority if rt_priority is not None else sched_fifo
+        self.rt = None if priority is None else ThreadScheduling(priority)
+        self.min_sleep_ns = min(int(min_sleep_us * 1000), self.period_ns // 2)
         self.cpu = cpu
         self.freeze_gc = freeze_gc
+        self.receiver = receiver
         self.lateness = LatencyHistogram()
         self.compute = LatencyHistogram()
         self.overruns = 0
         self._t0 = 0
         self._k = 0
         self._cycle_start = 0
+
+    @property
+    def sched_fifo(self) -> int | None:
+        """The ``SCHED_FIFO`` priority asked for (``None``: normal scheduling)."""
+        return None if self.rt is None else self.rt.priority
 
     def start(self) -> None:
         """Apply the scheduling options and set cycle 0 to now."""
@@ -141,18 +250,19 @@ class RealtimeClock:
                 os.sched_setaffinity(0, {self.cpu})
             except (OSError, AttributeError) as exc:
                 log.warning("cannot pin to CPU %s: %s", self.cpu, exc)
-        if self.sched_fifo is not None:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.sched_fifo))
-                log.info("SCHED_FIFO priority %d", self.sched_fifo)
-            except (OSError, AttributeError) as exc:
-                log.warning("SCHED_FIFO not permitted (%s); running SCHED_OTHER", exc)
+        if self.rt is not None:
+            self.rt.enter()
         if self.freeze_gc:
             gc.collect()
             gc.freeze()
         self._t0 = time.perf_counter_ns()
         self._k = 0
         self._cycle_start = self._t0
+
+    def finish(self) -> None:
+        """The run is over: the loop's thread goes back to its normal scheduling."""
+        if self.rt is not None:
+            self.rt.leave()
 
     @property
     def cycle(self) -> int:
@@ -168,32 +278,51 @@ class RealtimeClock:
         end_of_work = time.perf_counter_ns()
         self.compute.add(end_of_work - self._cycle_start)
         self._k += 1
-        deadline = self._t0 + self._k * self.period_ns
+        period = self.period_ns
+        deadline = self._t0 + self._k * period
         if end_of_work > deadline:  # late already: skip the missed deadlines
-            missed = (end_of_work - deadline) // self.period_ns
+            missed = (end_of_work - deadline) // period
             if missed > 0:
                 self.overruns += 1
                 self._k += int(missed)
-                deadline = self._t0 + self._k * self.period_ns
-        sleep_ns = deadline - self.spin_ns - time.perf_counter_ns()
-        if sleep_ns > 0:
-            time.sleep(sleep_ns * 1e-9)
+                deadline = self._t0 + self._k * period
+        wake = deadline - self.spin_ns
+        if self.rt is not None:  # a SCHED_FIFO thread must block every cycle
+            wake = max(wake, time.perf_counter_ns() + self.min_sleep_ns)
+        self._sleep_until(wake)
         now = time.perf_counter_ns()
         while now < deadline:
             now = time.perf_counter_ns()
         late = now - deadline
-        if late > self.period_ns:
+        if late > period:
             self.overruns += 1
         self.lateness.add(late)
         self._cycle_start = now
         return late
+
+    def _sleep_until(self, wake_ns: int) -> None:
+        """Block until ``wake_ns`` (perf_counter_ns), receiving frames if a receiver is
+        set (it may return early: then it is called again for what is left)."""
+        receiver = self.receiver
+        left = wake_ns - time.perf_counter_ns()
+        while left > 0:
+            if receiver is None:
+                time.sleep(left * 1e-9)
+                return
+            receiver(left * 1e-9)
+            left = wake_ns - time.perf_counter_ns()
 
     def settle(self) -> None:
         """Real time passes by itself: nothing to do after the last command."""
 
     def summary(self) -> dict[str, object]:
         """The ``loop`` object of the run summary."""
-        return {"clock": "realtime", **self.stats().to_dict()}
+        return {
+            "clock": "realtime",
+            **self.stats().to_dict(),
+            "rt_priority": self.sched_fifo,
+            "receive": "loop thread" if self.receiver is not None else "receive thread",
+        }
 
     def stats(self) -> TimingStats:
         """Summary so far."""
