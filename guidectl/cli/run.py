@@ -153,7 +153,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--can-log", choices=["asc", "blf", "none"], default="asc", help="CAN traffic log format"
     )
-    p.add_argument("--sched-fifo", type=int_range(1, 99), help="try SCHED_FIFO at this priority")
+    p.add_argument(
+        "--rt-priority",
+        "--sched-fifo",
+        dest="sched_fifo",
+        metavar="N",
+        type=int_range(1, 99),
+        help="run the loop's thread in SCHED_FIFO at priority N (1-99) for the run; an "
+        "error if the OS refuses (needs root or CAP_SYS_NICE)",
+    )
+    p.add_argument(
+        "--receive-in-loop",
+        action="store_true",
+        help="the loop's thread receives the rig's frames while it waits, instead of the "
+        "link's receive thread (always so with --trigger sensor)",
+    )
     p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
     p.add_argument("--json", action="store_true", help="end with one JSON summary line")
     p.set_defaults(func=run_command)
@@ -249,6 +263,7 @@ def _loop_config(args: argparse.Namespace, profile: RigProfile, rate: float) -> 
         jog_speed=args.jog_speed * 1e-3,
         stale_action=args.stale_action,
         sensor_timeout=profile.sensors_timeout,
+        receive_in_loop=True if getattr(args, "receive_in_loop", False) else None,
     )
 
 
@@ -284,8 +299,10 @@ def _clock(args: argparse.Namespace, link: RigLink, cfg: LoopConfig) -> Clock:
         return LockstepClock(link, cycle_us=round(1e6 / cfg.rate_hz))
     if args.trigger == "sensor":
         head = SOURCE_HEADS[cfg.source][0]
-        return SampleTriggeredClock(link, EDGE_SENSOR_MESSAGES[head - 1], cfg.rate_hz)
-    return RealtimeClock(cfg.rate_hz, sched_fifo=args.sched_fifo, cpu=args.cpu)
+        return SampleTriggeredClock(
+            link, EDGE_SENSOR_MESSAGES[head - 1], cfg.rate_hz, rt_priority=args.sched_fifo
+        )
+    return RealtimeClock(cfg.rate_hz, rt_priority=args.sched_fifo, cpu=args.cpu)
 
 
 def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
@@ -313,6 +330,8 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
             raise ConfigError("--actuator cia402 needs a CAN bus, not --link serial")
         if not 1 <= args.node_id <= 127:
             raise ConfigError(f"--node-id must lie in 1..127 (got {args.node_id})")
+    if args.sched_fifo is not None and args.lockstep:
+        raise ConfigError("--rt-priority is for a loop in real time, not --lockstep")
     if args.trigger == "sensor" and args.lockstep:
         raise ConfigError(
             "--trigger sensor runs on the sensor's frames in real time, not --lockstep"

@@ -294,6 +294,8 @@ class SampleTriggeredClock:
         self.lateness = LatencyHistogram()
         self.compute = LatencyHistogram()
         self.missed = 0
+        self.loop_rx_cycles = 0
+        """Cycles whose frame the loop's own thread received (a caller-driven link)."""
         self._t0 = 0.0
         self._last_rx = 0.0
         self._cycle_start = 0
@@ -338,6 +340,7 @@ class SampleTriggeredClock:
     def _next_frame(self) -> Latest | None:
         link = self.link
         if link.caller_driven:
+            self.loop_rx_cycles += 1
             return link.pump(self.timeout, until=self.message)
         try:
             return link.wait_for(self.message, self.timeout, since=self._last_rx + 1e-9)
@@ -361,5 +364,5 @@ class SampleTriggeredClock:
             "compute_p99_us": self.compute.percentile_us(99),
             "compute_max_us": self.compute.max_ns / 1000.0,
             "rt_priority": None if self.rt is None else self.rt.priority,
-            "receive": "loop thread" if self.link.caller_driven else "receive thread",
+            "receive": "loop thread" if self.loop_rx_cycles else "receive thread",
         }

@@ -79,9 +79,7 @@ def guide_sample(inputs: RigInputs, heads: tuple[int, ...], timeout_cycles: int)
     usable = [
         h
         for h in samples
-        if h.position is not None
-        and h.age <= timeout_cycles
-        and h.status in _USABLE
+        if h.position is not None and h.age <= timeout_cycles and h.status in _USABLE
     ]
     age = min(h.age for h in samples)
     if not usable:

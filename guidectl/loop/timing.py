@@ -234,6 +234,8 @@ class RealtimeClock:
         self.lateness = LatencyHistogram()
         self.compute = LatencyHistogram()
         self.overruns = 0
+        self.loop_rx_waits = 0
+        """Waits spent receiving the link's frames in the loop's thread."""
         self._t0 = 0
         self._k = 0
         self._cycle_start = 0
@@ -309,6 +311,7 @@ class RealtimeClock:
             if receiver is None:
                 time.sleep(left * 1e-9)
                 return
+            self.loop_rx_waits += 1
             receiver(left * 1e-9)
             left = wake_ns - time.perf_counter_ns()
 
@@ -321,7 +324,7 @@ class RealtimeClock:
             "clock": "realtime",
             **self.stats().to_dict(),
             "rt_priority": self.sched_fifo,
-            "receive": "loop thread" if self.receiver is not None else "receive thread",
+            "receive": "loop thread" if self.loop_rx_waits else "receive thread",
         }
 
     def stats(self) -> TimingStats:
