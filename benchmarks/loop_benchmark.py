@@ -47,12 +47,14 @@ from pathlib import Path
 from typing import Any
 
 from guidectl.design import design_for_profile
+from guidectl.errors import LinkTimeoutError
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
 from guidectl.loop.clock import Clock, SampleTriggeredClock
 from guidectl.loop.engine import GuideLoop, LoopConfig
 from guidectl.loop.timing import LatencyHistogram, RealtimeClock
-from guidectl.protocol.messages import ActuatorCommand, ActuatorMode
+from guidectl.port import RigCommand, RigInputs
+from guidectl.protocol.messages import ActuatorCommand, ActuatorMode, EdgeStatus, SliderStatus
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 
@@ -245,6 +247,51 @@ def guidectl_loop(
     return out
 
 
+class NullPort:
+    """A rig port with no I/O: every read is the same fresh, valid snapshot; writes are
+    dropped. The cycle against it is the loop's own cost, the reference for what the
+    I/O, the receive side and the scheduler add (and for how fast the machine is now)."""
+
+    def __init__(self) -> None:
+        self.inputs = RigInputs()
+        for h in self.inputs.heads:
+            h.position, h.status, h.fresh, h.age = 1e-4, EdgeStatus.VALID, True, 0
+        s = self.inputs.slider
+        s.stroke, s.status, s.fresh, s.age = 0.0, SliderStatus.OK, True, 0
+        self.inputs.link_fresh = True
+
+    def read(self) -> RigInputs:
+        self._k = getattr(self, "_k", 0) + 1
+        wiggle = 1e-4 + (self._k % 7) * 1e-6  # a live reading (not "stuck")
+        for h in self.inputs.heads:
+            h.position = wiggle
+        return self.inputs
+
+    def write(self, t: float, command: RigCommand) -> None:
+        self.inputs.slider.stroke = command.stroke  # a slider that follows
+
+    def reconnect(self) -> bool:
+        return False
+
+    def describe(self) -> str:
+        return "null port"
+
+    def close(self, command: RigCommand | None = None) -> None:
+        pass
+
+
+def null_port_cycle(design: Any, cycles: int = 5000) -> dict[str, float]:
+    """The cycle's own cost: :meth:`GuideLoop.cycle` against :class:`NullPort`."""
+    loop = GuideLoop(NullPort(), load_profile(), design.controller(), LoopConfig())
+    h = LatencyHistogram()
+    clock = time.perf_counter_ns
+    for k in range(cycles):
+        t0 = clock()
+        loop.cycle(k * 1e-3)
+        h.add(clock() - t0)
+    return _hist_dict(h)
+
+
 @contextlib.contextmanager
 def one_core_busy(on: bool) -> Iterator[int | None]:
     """A process spinning on one core (started here, killed by its PID)."""
@@ -272,7 +319,17 @@ def variants(rt: int | None) -> dict[str, dict[str, Any]]:
 
 
 def _run_on_rig(fn: Callable[[RigLink], dict[str, Any]]) -> dict[str, Any]:
-    with VirtualRig("socketcand", clock="realtime") as rig:
+    for attempt in range(2):  # a loaded machine may start the sim too slowly once
+        try:
+            return _run_on_rig_once(fn)
+        except LinkTimeoutError as exc:
+            if attempt:
+                return {"error": str(exc)}
+    raise AssertionError("unreachable")
+
+
+def _run_on_rig_once(fn: Callable[[RigLink], dict[str, Any]]) -> dict[str, Any]:
+    with VirtualRig("socketcand", clock="realtime", ready_timeout=60.0) as rig:
         cfg = rig.link_config()
         link = open_link(cfg.pop("kind"), **cfg)
         try:
@@ -294,6 +351,7 @@ def run_condition(args: argparse.Namespace, design: Any, busy: bool) -> dict[str
         )
     with one_core_busy(busy) as pid:
         out["busy_pid"] = pid
+        out["null_port_cycle"] = null_port_cycle(design)
         for name, fn in todo.items():
             if args.only and name not in args.only:
                 continue
@@ -311,6 +369,8 @@ def _uptime() -> str:
 
 def print_condition(title: str, res: dict[str, Any]) -> None:
     print(f"== {title} ({res['uptime_before']} -> {res['uptime_after']})")
+    n = res["null_port_cycle"]
+    print(f"the cycle alone (no I/O): p50 {n['p50_us']:.0f} us p99 {n['p99_us']:.0f} us")
     head = (
         f"{'variant':16s} {'cycles':>11s} {'late p50':>8s} {'p99':>6s} {'max':>7s} "
         f"{'ovr/10k':>7s} {'cmp p50':>7s} {'p99':>5s} {'s->c p50':>8s} {'p99':>6s} "
@@ -318,7 +378,9 @@ def print_condition(title: str, res: dict[str, Any]) -> None:
     )
     print(head)
     for name, r in res.items():
-        if not isinstance(r, dict):
+        if isinstance(r, dict) and "error" in r:
+            print(f"{name:16s} not run: {r['error']}")
+        if not isinstance(r, dict) or "cycles" not in r:
             continue
         c = r.get("compute", {})
         w = r["wire_sensor_to_command"]

@@ -50,40 +50,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "socketcand link, real time) is started as a subprocess with the profile's default "
         "disturbance; with --link the loop drives a real rig.",
     )
-    p.add_argument("--rig", default=DEFAULT_PROFILE, help="rig profile (name or TOML path)")
-    p.add_argument(
-        "--link",
-        choices=["can", "serial"],
-        help="a real rig: 'can' (python-can; give --interface/--channel/... or use can.rc) "
-        "or 'serial' (give --url)",
-    )
-    p.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
-    p.add_argument("--channel", help="python-can channel")
-    p.add_argument("--bitrate", type=int_range(5000, 1_000_000), help="CAN bitrate")
-    p.add_argument("--host", help="socketcand host (loopback for the virtual rig)")
-    p.add_argument("--port", type=port_number, help="socketcand port")
-    p.add_argument("--url", help="pyserial URL for --link serial (/dev/ttyUSB0, socket://...)")
-    p.add_argument(
-        "--virtual-link",
-        choices=["inproc", "socketcand", "slcan", "serial"],
-        help="link to the virtual rig: inproc (in this process, lockstep only; the default "
-        "with --lockstep) or a firmware-sim subprocess on socketcand (the default in real "
-        "time), slcan or serial",
-    )
-    p.add_argument(
-        "--lockstep",
-        action="store_true",
-        help="advance a virtual rig in lockstep (fast, deterministic): the one guidectl "
-        "starts, or with --link a `firmware-sim --lockstep` started by you",
-    )
-    p.add_argument(
-        "--fidelity",
-        choices=["machine", "first", "second", "numeric"],
-        default="machine",
-        help="the virtual rig's plant: machine (default: the numeric web with web mass, a "
-        "real drive, lagging heads, a truth drawn from the profile's tolerances with --seed) "
-        "or the thesis' ideal models",
-    )
+    _add_rig_arguments(p)
     p.add_argument(
         "--controller",
         choices=list(CONTROLLERS),
@@ -121,12 +88,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--canopen", metavar="TOML", help="[cia402] settings of the drive (scaling, mode, ...)"
     )
     p.add_argument(
-        "--trigger",
-        choices=["clock", "sensor"],
-        default="clock",
-        help="run each cycle on the loop's own clock (default) or on the guiding head's frame",
-    )
-    p.add_argument(
         "--duration",
         type=finite_float(0, 1e6, lo_open=True),
         help="seconds to run (default: until Ctrl-C)",
@@ -153,6 +114,57 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--can-log", choices=["asc", "blf", "none"], default="asc", help="CAN traffic log format"
     )
+    _add_timing_arguments(p)
+    p.add_argument("--json", action="store_true", help="end with one JSON summary line")
+    p.set_defaults(func=run_command)
+
+
+def _add_rig_arguments(p: argparse.ArgumentParser) -> None:
+    """The rig: profile, real link or virtual rig."""
+    p.add_argument("--rig", default=DEFAULT_PROFILE, help="rig profile (name or TOML path)")
+    p.add_argument(
+        "--link",
+        choices=["can", "serial"],
+        help="a real rig: 'can' (python-can; give --interface/--channel/... or use can.rc) "
+        "or 'serial' (give --url)",
+    )
+    p.add_argument("--interface", help="python-can interface (socketcan, pcan, slcan, ...)")
+    p.add_argument("--channel", help="python-can channel")
+    p.add_argument("--bitrate", type=int_range(5000, 1_000_000), help="CAN bitrate")
+    p.add_argument("--host", help="socketcand host (loopback for the virtual rig)")
+    p.add_argument("--port", type=port_number, help="socketcand port")
+    p.add_argument("--url", help="pyserial URL for --link serial (/dev/ttyUSB0, socket://...)")
+    p.add_argument(
+        "--virtual-link",
+        choices=["inproc", "socketcand", "slcan", "serial"],
+        help="link to the virtual rig: inproc (in this process, lockstep only; the default "
+        "with --lockstep) or a firmware-sim subprocess on socketcand (the default in real "
+        "time), slcan or serial",
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="advance a virtual rig in lockstep (fast, deterministic): the one guidectl "
+        "starts, or with --link a `firmware-sim --lockstep` started by you",
+    )
+    p.add_argument(
+        "--fidelity",
+        choices=["machine", "first", "second", "numeric"],
+        default="machine",
+        help="the virtual rig's plant: machine (default: the numeric web with web mass, a "
+        "real drive, lagging heads, a truth drawn from the profile's tolerances with --seed) "
+        "or the thesis' ideal models",
+    )
+
+
+def _add_timing_arguments(p: argparse.ArgumentParser) -> None:
+    """What drives the cycle, and how the loop thread is scheduled."""
+    p.add_argument(
+        "--trigger",
+        choices=["clock", "sensor"],
+        default="clock",
+        help="run each cycle on the loop's own clock (default) or on the guiding head's frame",
+    )
     p.add_argument(
         "--rt-priority",
         "--sched-fifo",
@@ -169,8 +181,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "link's receive thread (always so with --trigger sensor)",
     )
     p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
-    p.add_argument("--json", action="store_true", help="end with one JSON summary line")
-    p.set_defaults(func=run_command)
 
 
 def _real_link_config(args: argparse.Namespace) -> dict[str, Any]:
