@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -339,6 +340,10 @@ def _run_on_rig_once(fn: Callable[[RigLink], dict[str, Any]]) -> dict[str, Any]:
             link.shutdown()
 
 
+def _guidectl_on(link: RigLink, **kwargs: Any) -> dict[str, Any]:
+    return guidectl_loop(link, **kwargs)
+
+
 def run_condition(args: argparse.Namespace, design: Any, busy: bool) -> dict[str, Any]:
     """Every variant once, with or without one core busy."""
     out: dict[str, Any] = {"uptime_before": _uptime()}
@@ -346,8 +351,13 @@ def run_condition(args: argparse.Namespace, design: Any, busy: bool) -> dict[str
         "naive_sleep": lambda link: naive_loop(link, args.seconds, args.rate, design)
     }
     for name, v in variants(args.rt_priority).items():
-        todo[name] = lambda link, v=v: guidectl_loop(
-            link, args.seconds, args.rate, design, v, args.profile
+        todo[name] = functools.partial(
+            _guidectl_on,
+            seconds=args.seconds,
+            rate=args.rate,
+            design=design,
+            variant=v,
+            profile_parts=args.profile,
         )
     with one_core_busy(busy) as pid:
         out["busy_pid"] = pid
