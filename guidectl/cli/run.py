@@ -137,12 +137,6 @@ def _add_controller_options(p: argparse.ArgumentParser) -> None:
 def _add_loop_options(p: argparse.ArgumentParser) -> None:
     """The loop: trigger, duration, mode and set points, rate, logs, scheduling."""
     p.add_argument(
-        "--trigger",
-        choices=["clock", "sensor"],
-        default="clock",
-        help="run each cycle on the loop's own clock (default) or on the guiding head's frame",
-    )
-    p.add_argument(
         "--duration",
         type=finite_float(0, 1e6, lo_open=True),
         help="seconds to run (default: until Ctrl-C)",
@@ -169,9 +163,34 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--can-log", choices=["asc", "blf", "none"], default="asc", help="CAN traffic log format"
     )
-    p.add_argument("--sched-fifo", type=int_range(1, 99), help="try SCHED_FIFO at this priority")
-    p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
+    _add_timing_arguments(p)
     p.add_argument("--json", action="store_true", help="end with one JSON summary line")
+
+
+def _add_timing_arguments(p: argparse.ArgumentParser) -> None:
+    """What drives the cycle, and how the loop thread is scheduled."""
+    p.add_argument(
+        "--trigger",
+        choices=["clock", "sensor"],
+        default="clock",
+        help="run each cycle on the loop's own clock (default) or on the guiding head's frame",
+    )
+    p.add_argument(
+        "--rt-priority",
+        "--sched-fifo",
+        dest="sched_fifo",
+        metavar="N",
+        type=int_range(1, 99),
+        help="run the loop's thread in SCHED_FIFO at priority N (1-99) for the run; an "
+        "error if the OS refuses (needs root or CAP_SYS_NICE)",
+    )
+    p.add_argument(
+        "--receive-in-loop",
+        action="store_true",
+        help="the loop's thread receives the rig's frames while it waits, instead of the "
+        "link's receive thread (always so with --trigger sensor)",
+    )
+    p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
 
 
 def _real_link_config(args: argparse.Namespace) -> dict[str, Any]:
@@ -264,6 +283,7 @@ def _loop_config(args: argparse.Namespace, profile: RigProfile, rate: float) -> 
         jog_speed=args.jog_speed * 1e-3,
         stale_action=args.stale_action,
         sensor_timeout=profile.sensors_timeout,
+        receive_in_loop=True if getattr(args, "receive_in_loop", False) else None,
     )
 
 
@@ -305,8 +325,10 @@ def _clock(args: argparse.Namespace, link: RigLink, cfg: LoopConfig) -> Clock:
         return LockstepClock(link, cycle_us=round(1e6 / cfg.rate_hz))
     if args.trigger == "sensor":
         head = SOURCE_HEADS[cfg.source][0]
-        return SampleTriggeredClock(link, EDGE_SENSOR_MESSAGES[head - 1], cfg.rate_hz)
-    return RealtimeClock(cfg.rate_hz, sched_fifo=args.sched_fifo, cpu=args.cpu)
+        return SampleTriggeredClock(
+            link, EDGE_SENSOR_MESSAGES[head - 1], cfg.rate_hz, rt_priority=args.sched_fifo
+        )
+    return RealtimeClock(cfg.rate_hz, rt_priority=args.sched_fifo, cpu=args.cpu)
 
 
 def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
@@ -334,6 +356,8 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
             raise ConfigError("--actuator cia402 needs a CAN bus, not --link serial")
         if not 1 <= args.node_id <= 127:
             raise ConfigError(f"--node-id must lie in 1..127 (got {args.node_id})")
+    if args.sched_fifo is not None and args.lockstep:
+        raise ConfigError("--rt-priority is for a loop in real time, not --lockstep")
     if args.trigger == "sensor" and args.lockstep:
         raise ConfigError(
             "--trigger sensor runs on the sensor's frames in real time, not --lockstep"
