@@ -262,6 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         clock=args.clock,
         seed=args.seed,
         guard=lambda: DriveGuard(round(args.heartbeat_timeout * 1000), STUCK_TIMEOUT_US),
+        native_actuator=drive is None,
     )
     stop = threading.Event()
 

@@ -147,6 +147,11 @@ class RigNode:
     guard : callable, optional
         Makes the :class:`~firmware_sim.guard.DriveGuard` (at start and after every rig
         restart); default ``DriveGuard()`` with the protocol's timeouts.
+    native_actuator : bool
+        The slider takes the rig's own ``ActuatorCommand`` (default). ``False`` when a
+        CANopen drive positions it (``firmware-sim --drive cia402``): the guard's rules
+        are the native actuator's firmware and do not disable that drive nor put the
+        rig in fault (the drive watches SYNC and guidectl's heartbeat itself).
     """
 
     def __init__(
@@ -157,8 +162,10 @@ class RigNode:
         codec: Codec | None = None,
         seed: int = 0,
         guard: Callable[[], DriveGuard] = DriveGuard,
+        native_actuator: bool = True,
     ) -> None:
         self._make_guard = guard
+        self.native_actuator = bool(native_actuator)
         self.bus = bus
         self.plant = plant
         self.clock: Clock = clock
@@ -488,6 +495,8 @@ class RigNode:
             )
 
     def _guard_tick(self) -> None:
+        if not self.native_actuator:
+            return  # a CANopen drive positions the slider: its own watchdogs apply
         fault = self.guard.tick(self.sim_us)
         if fault is None:
             return

@@ -60,6 +60,8 @@ SW_FAULT = 0x0008
 CW_FAULT_RESET = 0x0080
 CW_NEW_SETPOINT = 0x0010
 CW_CHANGE_IMMEDIATELY = 0x0020
+RESET_PHASE = 10
+"""Commands per phase of the non-blocking fault reset (0, then bit 7)."""
 MODE_CODES = {DriveMode.CSP: 8, DriveMode.PP: 1}
 SUPPORTED_BITS = {DriveMode.CSP: 0x0080, DriveMode.PP: 0x0001}
 
@@ -154,12 +156,15 @@ class Cia402Actuator:
         self._hb_task: Any = None
         self._last_target: int | None = None
         self._pp_toggle = False
-        self._reset_edge = 0
+        self._reset_pending = False
+        self._reset_count = 0
+        self._sync_taken = False
         self._velocity_target: float | None = None
-        self._t_tpdo: float | None = None
+        self._t_tpdo: int | None = None
         self._answered_seq = -1
         self._latency: deque[float] = deque(maxlen=100_000)
         self.syncs_sent = 0
+        self._pumping = False
         self._fb_callbacks: list[Callable[[Timed[SliderFeedback]], None]] = []
 
     # -- bring-up ---------------------------------------------------------------------------
@@ -270,6 +275,60 @@ class Cia402Actuator:
         rpdo[0x6040].raw = 0
 
     # -- SYNC --------------------------------------------------------------------------------
+    def take_sync(self) -> None:
+        """The caller produces SYNC from now on (:meth:`send_sync`, a SYNC-driven loop's
+        clock): the SYNC thread stops."""
+        self._sync_taken = True
+        self._stop.set()
+        if self._sync_thread is not None:
+            self._sync_thread.join(1.0)
+            self._sync_thread = None
+
+    def send_sync(self) -> None:
+        """Send one SYNC now (after :meth:`take_sync`) and check the drive's heartbeat."""
+        try:
+            self.network.sync.transmit()
+            self.syncs_sent += 1
+        except can.CanError as exc:
+            log.debug("SYNC send failed: %s", exc)
+        self._check_heartbeat()
+
+    def take_receive(self) -> None:
+        """The caller reads the drive's bus from now on (:meth:`pump`): canopen's
+        notifier thread stops, so a TPDO reaches the loop without a thread hand-off."""
+        notifier = self.network.notifier
+        if notifier is not None and not self._pumping:
+            notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            self._pumping = True
+
+    def release_receive(self) -> None:
+        """Give the bus back to a notifier thread of canopen's (undo :meth:`take_receive`)."""
+        if self._pumping and self.network.bus is not None:
+            self.network.notifier = can.Notifier(
+                self.network.bus, self.network.listeners, self.network.NOTIFIER_CYCLE
+            )
+        self._pumping = False
+
+    def pump(self, timeout: float) -> Timed[SliderFeedback] | None:
+        """In the calling thread: read the bus (handing every frame to canopen: TPDOs,
+        EMCY, heartbeats, SDO) until the next TPDO1 or ``timeout``; its feedback or
+        ``None``. Needs :meth:`take_receive`."""
+        bus, notify = self.network.bus, self.network.notify
+        seq = self._fb_seq
+        deadline = time.monotonic() + timeout
+        while self._fb_seq == seq:
+            left = deadline - time.monotonic()
+            if left <= 0 or bus is None:
+                return None
+            try:
+                msg = bus.recv(left)
+            except can.CanError as exc:
+                log.debug("drive bus: %s", exc)
+                return None
+            if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
+                notify(msg.arbitration_id, msg.data, msg.timestamp)
+        return self._feedback
+
     def _sync_loop(self) -> None:
         period = self.sync_period_s
         next_t = time.monotonic()
@@ -289,6 +348,7 @@ class Cia402Actuator:
 
     # -- callbacks (network thread) -----------------------------------------------------------
     def _on_tpdo(self, pdo_map: Any) -> None:
+        t_in = time.perf_counter_ns()  # TPDO in: before it is decoded
         t = self._clock()
         sw = int(pdo_map[0x6041].raw)
         counts = int(pdo_map[0x6064].raw)
@@ -307,12 +367,13 @@ class Cia402Actuator:
                 self._events.append(("actuator_fault", "statusword fault bit"))
             elif self._statusword & SW_FAULT and not sw & SW_FAULT:
                 self._fault = None
+                self._reset_pending = False
                 self._events.append(("fault_cleared", ""))
             self._statusword = sw
             self._counter = (self._counter + 1) % 16
             self._feedback = Timed(SliderFeedback(stroke, status, self._counter), t)
             self._fb_seq += 1
-            self._t_tpdo = time.perf_counter()
+            self._t_tpdo = t_in
             self._lock.notify_all()
             feedback = self._feedback
         for callback in self._fb_callbacks:  # a SYNC-driven loop without a thread hop
@@ -395,10 +456,10 @@ class Cia402Actuator:
         except can.CanError as exc:
             log.debug("RPDO send failed: %s", exc)
             return False
-        t_sent = time.perf_counter()
+        t_sent = time.perf_counter_ns()
         with self._lock:
             if self._t_tpdo is not None and self._answered_seq != self._fb_seq:
-                self._latency.append(t_sent - self._t_tpdo)
+                self._latency.append((t_sent - self._t_tpdo) * 1e-9)
                 self._answered_seq = self._fb_seq
         return True
 
@@ -410,10 +471,13 @@ class Cia402Actuator:
             "NOT READY TO SWITCH ON",
         )
         if state in ("FAULT", "FAULT REACTION ACTIVE"):
-            if self._reset_edge:  # 0 then 0x80: a rising edge of bit 7
-                self._reset_edge -= 1
-                return CW_FAULT_RESET if self._reset_edge == 0 else 0
-            return 0
+            if not self._reset_pending:
+                return 0
+            # 0 then 0x80, each held for RESET_PHASE commands until the drive leaves
+            # FAULT: a rising edge of bit 7 that several SYNCs see (the drive applies
+            # only the last RPDO before each SYNC, so a one-command pulse may be lost)
+            self._reset_count += 1
+            return CW_FAULT_RESET if (self._reset_count // RESET_PHASE) % 2 else 0
         if state == target:
             return State402.CW_COMMANDS_CODE[target]  # hold it: 0x0F or 0x06
         if (state, target) in State402.TRANSITIONTABLE:
@@ -439,6 +503,12 @@ class Cia402Actuator:
         """Call ``callback(feedback)`` on the receive thread for every TPDO1; it may call
         :meth:`command` at once (the lowest TPDO → RPDO latency: no thread wake-up)."""
         self._fb_callbacks.append(callback)
+
+    @property
+    def tpdo_perf_ns(self) -> int:
+        """:func:`time.perf_counter_ns` when the last TPDO1 came in (0: none yet)."""
+        with self._lock:
+            return self._t_tpdo or 0
 
     def link_ok(self) -> bool:
         """The drive's heartbeat arrives (within ``heartbeat_timeout``). A heartbeat found
@@ -472,8 +542,10 @@ class Cia402Actuator:
             return out
 
     def request_fault_reset(self) -> None:
-        """Reset a fault from :meth:`command` (non-blocking: two cycles, 0 then bit 7)."""
-        self._reset_edge = 2
+        """Reset a fault from :meth:`command` (non-blocking: controlword 0, then bit 7,
+        until the statusword leaves FAULT)."""
+        self._reset_pending = True
+        self._reset_count = 0
 
     def reset_fault(self) -> bool:
         """Reset a fault and enable again with ``BaseNode402.reset_from_fault``
@@ -511,7 +583,10 @@ class Cia402Actuator:
                 rpdo = self.node.rpdo[1]
                 rpdo[0x6040].raw = State402.CW_SHUTDOWN
                 rpdo.transmit()
-                time.sleep(3 * self.sync_period_s)
+                for _ in range(3):
+                    time.sleep(self.sync_period_s)
+                    if self._sync_taken:  # CSP applies it at a SYNC: the loop sent them
+                        self.send_sync()
             except can.CanError as exc:
                 log.debug("disable failed: %s", exc)
         self._started = False
@@ -522,6 +597,7 @@ class Cia402Actuator:
         if self._hb_task is not None:
             self._hb_task.stop()
             self._hb_task = None
+        self.release_receive()
         if self._owns_network:
             self.network.disconnect()
             self._owns_network = False

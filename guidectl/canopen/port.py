@@ -50,6 +50,7 @@ class Cia402Port:
         self._last_rx = 0.0
         self._age = NEVER
         self._reset_asked = False
+        self._sensors_ok = True
 
     @property
     def link(self) -> Any:
@@ -78,6 +79,7 @@ class Cia402Port:
         if self.drive.fault() is not None:
             slider.status = SliderStatus.FAULT
         inputs.slider = slider
+        self._sensors_ok = inputs.link_ok
         inputs.link_ok = inputs.link_ok and self.drive.link_ok()
         for name, detail in self.drive.events():
             self.drive_events.append((name, detail))
@@ -94,7 +96,16 @@ class Cia402Port:
         self.sensors.heartbeat(t)
 
     def reconnect(self) -> bool:
+        """Re-open the sensors' link unless only the drive is lost: a drive whose
+        heartbeat stopped comes back by itself (its next heartbeat), and re-opening a
+        healthy sensor link would only make the web look lost too."""
+        if self._sensors_ok and not self.drive.link_ok():
+            return False
         return self.sensors.reconnect()
+
+    def reset_backoff(self) -> None:
+        """The link is healthy again (the sensors' reconnect back-off restarts)."""
+        self.sensors.reset_backoff()
 
     def describe(self) -> str:
         return f"{self.sensors.describe()} + CiA 402 drive node {self.drive.config.node_id}"

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from guidectl.canopen import Cia402Config, load_canopen_config, open_cia402_actuator
+from guidectl.canopen.clock import SyncClock
 from guidectl.canopen.port import Cia402Port
 from guidectl.cli.common import (
     emit_json,
@@ -122,9 +123,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--trigger",
-        choices=["clock", "sensor"],
-        default="clock",
-        help="run each cycle on the loop's own clock (default) or on the guiding head's frame",
+        choices=["clock", "sensor", "sync"],
+        help="run each cycle on the loop's own clock (default), on the guiding head's frame, "
+        "or (--actuator cia402, its default) SYNC-driven: the loop sends SYNC and runs on "
+        "the drive's TPDO",
+    )
+    p.add_argument(
+        "--switch-interval",
+        type=finite_float(50, 100_000),
+        help="with --trigger sync: the interpreter's thread switch interval while the loop "
+        "runs, us (CPython's default 5000; a smaller one shortens the TPDO -> RPDO tail)",
     )
     p.add_argument(
         "--duration",
@@ -279,9 +287,15 @@ def _header(
     }
 
 
-def _clock(args: argparse.Namespace, link: RigLink, cfg: LoopConfig) -> Clock:
+def _clock(args: argparse.Namespace, link: RigLink, cfg: LoopConfig, port: RigPort) -> Clock:
     if args.lockstep:
         return LockstepClock(link, cycle_us=round(1e6 / cfg.rate_hz))
+    if args.trigger == "sync" and isinstance(port, Cia402Port):
+        interval = None if args.switch_interval is None else args.switch_interval * 1e-6
+        return SyncClock(
+            port.drive, cfg.rate_hz, sched_fifo=args.sched_fifo, cpu=args.cpu,
+            switch_interval_s=interval,
+        )  # fmt: skip
     if args.trigger == "sensor":
         head = SOURCE_HEADS[cfg.source][0]
         return SampleTriggeredClock(link, EDGE_SENSOR_MESSAGES[head - 1], cfg.rate_hz)
@@ -313,6 +327,10 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
             raise ConfigError("--actuator cia402 needs a CAN bus, not --link serial")
         if not 1 <= args.node_id <= 127:
             raise ConfigError(f"--node-id must lie in 1..127 (got {args.node_id})")
+    if args.trigger is None:
+        args.trigger = "sync" if args.actuator == "cia402" else "clock"
+    if args.trigger == "sync" and args.actuator != "cia402":
+        raise ConfigError("--trigger sync runs on a CiA 402 drive's TPDO: add --actuator cia402")
     if args.trigger == "sensor" and args.lockstep:
         raise ConfigError(
             "--trigger sensor runs on the sensor's frames in real time, not --lockstep"
@@ -345,11 +363,14 @@ def run_command(args: argparse.Namespace) -> int:
             profile,
             controller,
             config,
-            clock=rig_clock or _clock(args, link, config),
+            clock=rig_clock or _clock(args, link, config, port),
             cycle_log=cycle_log,
             frame_log=frame_log,
         )
-        _run(loop, args)
+        try:
+            _run(loop, args)
+        finally:
+            getattr(loop.clock, "close", lambda: None)()
         summary = loop.summary(out / "cycles.csv")
         if isinstance(port, Cia402Port):
             summary["actuator"] = {

@@ -95,7 +95,7 @@ def test_lost_sync_faults_the_drive_with_emcy_and_fault_reset_recovers(
 ) -> None:
     node = _bring_up(master, mode=8, node_id=sim_rig.drive.node_id)
     node.state = "OPERATION ENABLED"
-    master.sync.stop()  # SYNC lost: 0x2000 (20) x 0x1006 (2 ms) = 40 ms
+    master.sync.stop()  # SYNC lost: 0x2000 (100) x 0x1006 (2 ms) = 0.2 s
     emcy = node.emcy.wait(0x8700, 2.0)
     assert emcy is not None and emcy.register & 0x10
     assert node.sdo[0x6041].raw & 0x4F == 0x08  # FAULT (over SDO: no SYNC, no TPDO)
