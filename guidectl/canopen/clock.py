@@ -87,18 +87,20 @@ class SyncClock:
         self._last_sync = 0
         self._cycle_start = 0
         self._k = 0
+        self._seq = 0
 
     def start(self) -> None:
         """Take SYNC (and the bus) from the drive's threads; the first SYNC goes now."""
-        self.drive.take_sync()
-        if self.pump:
+        if self.pump:  # first: stopping the notifier takes up to its cycle (1 s)
             self.drive.take_receive()
+        self.drive.take_sync()
         if self.switch_interval_s is not None:
             self._old_interval = sys.getswitchinterval()
             sys.setswitchinterval(self.switch_interval_s)
         self._sched.start()
         self._next_sync = time.perf_counter_ns()
         self._k = 0
+        self._seq = self.drive.feedback_seq
         self._await_tpdo()
         self._cycle_start = time.perf_counter_ns()
 
@@ -128,8 +130,12 @@ class SyncClock:
                 self.missed += 1
                 return 0
             wait_s = max(0, min(self._next_sync, since + self._timeout_ns) - now) * 1e-9
-            fb = self.drive.pump(wait_s) if self.pump else self.drive.wait_feedback(wait_s)
+            if self.pump:
+                fb = self.drive.pump(wait_s, self._seq)
+            else:
+                fb = self.drive.wait_feedback(wait_s, self._seq)
             if fb is not None:
+                self._seq = self.drive.feedback_seq
                 t_in = self.drive.tpdo_perf_ns
                 self.sync_to_tpdo.add(t_in - self._last_sync)
                 late = max(0, time.perf_counter_ns() - t_in)
@@ -183,5 +189,5 @@ class SyncClock:
             "sync_to_tpdo_p50_us": pct(self.sync_to_tpdo, 50),
             "sync_to_tpdo_p99_us": pct(self.sync_to_tpdo, 99),
             "pump": self.pump,
-            "switch_interval_s": sys.getswitchinterval(),
+            "switch_interval_s": self.switch_interval_s or sys.getswitchinterval(),
         }

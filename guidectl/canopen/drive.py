@@ -295,7 +295,9 @@ class Cia402Actuator:
 
     def take_receive(self) -> None:
         """The caller reads the drive's bus from now on (:meth:`pump`): canopen's
-        notifier thread stops, so a TPDO reaches the loop without a thread hand-off."""
+        notifier thread stops, so a TPDO reaches the loop without a thread hand-off.
+        Blocking SDO transfers then need the caller to pump (or
+        :meth:`release_receive` first)."""
         notifier = self.network.notifier
         if notifier is not None and not self._pumping:
             notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
@@ -309,12 +311,13 @@ class Cia402Actuator:
             )
         self._pumping = False
 
-    def pump(self, timeout: float) -> Timed[SliderFeedback] | None:
+    def pump(self, timeout: float, after: int | None = None) -> Timed[SliderFeedback] | None:
         """In the calling thread: read the bus (handing every frame to canopen: TPDOs,
-        EMCY, heartbeats, SDO) until the next TPDO1 or ``timeout``; its feedback or
-        ``None``. Needs :meth:`take_receive`."""
+        EMCY, heartbeats, SDO) until the next TPDO1 (with ``after``: one after that
+        :attr:`feedback_seq`) or ``timeout``; its feedback or ``None``. Needs
+        :meth:`take_receive`."""
         bus, notify = self.network.bus, self.network.notify
-        seq = self._fb_seq
+        seq = self._fb_seq if after is None else after
         deadline = time.monotonic() + timeout
         while self._fb_seq == seq:
             left = deadline - time.monotonic()
@@ -492,10 +495,19 @@ class Cia402Actuator:
             return self._feedback
 
     # -- status ---------------------------------------------------------------------------
-    def wait_feedback(self, timeout: float) -> Timed[SliderFeedback] | None:
-        """Block until the next TPDO (after the next SYNC); ``None`` on timeout."""
+    @property
+    def feedback_seq(self) -> int:
+        """How many TPDO1s have come in."""
         with self._lock:
-            seq = self._fb_seq
+            return self._fb_seq
+
+    def wait_feedback(
+        self, timeout: float, after: int | None = None
+    ) -> Timed[SliderFeedback] | None:
+        """Block until the next TPDO (after the next SYNC), or with ``after`` (a
+        :attr:`feedback_seq`) until one after that; ``None`` on timeout."""
+        with self._lock:
+            seq = self._fb_seq if after is None else after
             self._lock.wait_for(lambda: self._fb_seq != seq, timeout)
             return self._feedback if self._fb_seq != seq else None
 
