@@ -75,6 +75,13 @@ def _metrics(summary: dict[str, Any], log_path: Path, max_rate: float) -> dict[s
     }
 
 
+def _fifo_process(pid: int, priority: int) -> None:
+    """SCHED_FIFO for every thread of process ``pid`` (threads it starts later inherit
+    it): the rig is the machine, which the host's other load does not slow down."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+
+
 def run_case(actuator: str, seed: int, seconds: float, args: argparse.Namespace) -> dict[str, Any]:
     """One real-time run on a firmware-sim subprocess -> metrics."""
     profile = load_profile(args.rig)
@@ -85,6 +92,8 @@ def run_case(actuator: str, seed: int, seconds: float, args: argparse.Namespace)
         extra += ["--drive", "cia402", "--node-id", str(NODE_ID)]
     rig = VirtualRig("socketcand", rig=args.rig, fidelity="machine", extra_args=extra)
     with rig, tempfile.TemporaryDirectory() as tmp:
+        if args.rig_fifo:
+            _fifo_process(rig.proc.pid, args.rig_fifo)
         cfg = rig.link_config()
 
         def factory() -> Any:
@@ -153,10 +162,15 @@ def main() -> None:
     ap.add_argument("--trigger", choices=["sync", "clock"], default="sync")
     ap.add_argument("--no-pump", action="store_true", help="SyncClock without pump")
     ap.add_argument("--sched-fifo", type=int, help="SCHED_FIFO priority for the loop thread")
+    ap.add_argument(
+        "--rig-fifo", type=int, help="SCHED_FIFO priority for the rig subprocess (all threads)"
+    )
     ap.add_argument("--switch-interval-us", type=float, help="sys.setswitchinterval, µs")
     ap.add_argument("--out", type=Path, help="also write the rows as JSON")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
+    if args.switch_interval_us:  # both actuators: the same interpreter settings
+        sys.setswitchinterval(args.switch_interval_us * 1e-6)
     load = os.getloadavg()
     rows = []
     for seed in _seeds(args.seeds):  # alternate: both see the same machine load
@@ -167,7 +181,9 @@ def main() -> None:
     load_end = os.getloadavg()
     print(
         f"{args.rig}, {args.seconds:g} s x seeds {args.seeds}, real time, trigger "
-        f"{args.trigger}; load average {load[0]:.1f} at start, {load_end[0]:.1f} at end"
+        f"{args.trigger}, loop SCHED_FIFO {args.sched_fifo}, rig SCHED_FIFO {args.rig_fifo}, "
+        f"switch interval {args.switch_interval_us or 5000:g} us; load average "
+        f"{load[0]:.1f} at start, {load_end[0]:.1f} at end"
     )
     print("| actuator | measured p99 / max µm | measured IAE mm·s | true p99 / max µm | "
           "true IAE mm·s | at rate limit | faults | TPDO→RPDO p50 / p99 µs |")  # fmt: skip

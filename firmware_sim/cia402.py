@@ -103,7 +103,8 @@ class DriveTapBus(can.BusABC):
         self.inner = inner
         self.drive = drive
         self.channel_info = getattr(inner, "channel_info", "drive tap")
-        super().__init__(channel=getattr(inner, "channel", None))
+        channel: Any = getattr(inner, "channel", None)
+        super().__init__(channel=channel)
 
     def __getattr__(self, name: str) -> Any:  # rejected, dropped_clients, send_corrupted ...
         return getattr(self.inner, name)
@@ -312,7 +313,7 @@ class Cia402Drive:
             self.node.emcy.send(0x8210, 0x11)  # PDO not processed due to length error
             return
         if pdo_map.trans_type is not None and pdo_map.trans_type <= 240:
-            self._rpdo_pending[pdo_map.cob_id] = data  # applied at the next SYNC
+            self._rpdo_pending[int(pdo_map.cob_id or 0)] = data  # applied at the next SYNC
         else:
             self._apply_rpdo(pdo_map, data)
 
@@ -325,14 +326,15 @@ class Cia402Drive:
             except canopen.sdo.SdoAbortedError as exc:
                 log.debug("drive: RPDO write 0x%04X refused: %s", var.index, exc)
 
-    def _on_sync(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_sync(self, can_id: int, data: bytearray, timestamp: float) -> None:
         self.stats.syncs += 1
         self._last_sync = self.clock()
         if not self._pdos_ready:
             return
         self._sync_count += 1
         for pdo_map in self.node.rpdo.values():
-            pending = self._rpdo_pending.pop(pdo_map.cob_id, None) if pdo_map.enabled else None
+            cob_id = int(pdo_map.cob_id or 0)
+            pending = self._rpdo_pending.pop(cob_id, None) if pdo_map.enabled else None
             if pending is not None:
                 self._apply_rpdo(pdo_map, pending)
         if self.state == DriveState.OPERATION_ENABLED and self._raw(0x6061) == MODE_CSP:
@@ -469,7 +471,7 @@ class Cia402Drive:
             if self.state in _VOLTAGE:
                 self.fault(EMCY_HEARTBEAT, "heartbeat_lost")
 
-    def _on_heartbeat(self, can_id: int, data: bytes, timestamp: float) -> None:
+    def _on_heartbeat(self, can_id: int, data: bytearray, timestamp: float) -> None:
         entry = self._raw(0x1016, 1)
         if can_id == 0x700 + ((entry >> 16) & 0x7F):
             self._hb_seen = self.clock()
@@ -495,4 +497,3 @@ def parse_node_id(text: str) -> int:
     if not 1 <= value <= 127:
         raise argparse.ArgumentTypeError(f"a CANopen node ID is 1-127, got {text!r}")
     return value
-

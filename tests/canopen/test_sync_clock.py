@@ -132,8 +132,10 @@ def test_guidectl_run_on_the_simulated_drive(tmp_path) -> None:
     act = summary["actuator"]
     assert act["kind"] == "cia402" and act["node_id"] == 9 and act["mode"] == "csp"
     timing = act["tpdo_to_rpdo"]
-    assert timing["samples"] > 1000 and 0 < timing["p50_us"] <= timing["p99_us"]
+    # one cycle per TPDO: as many as the rig (a Python process) answers SYNCs -- on a
+    # loaded 2-core machine far fewer than 1000 a second
+    assert timing["samples"] > 300 and 0 < timing["p50_us"] <= timing["p99_us"], summary["loop"]
     names = [f["name"] for f in summary["faults"]]
     assert "rig_fault" not in names  # no ActuatorCommand: the rig's guard stays out of it
-    assert summary["error_mm"]["samples"] > 2000
+    assert summary["error_mm"]["samples"] > 500, summary["loop"]
     assert summary["true_error_mm"]["p99"] < 0.5  # guided: the default disturbance is mm
