@@ -116,6 +116,8 @@ def run_case(actuator: str, seed: int, seconds: float, args: argparse.Namespace)
                     switch_interval_s=args.switch_interval_us * 1e-6
                     if args.switch_interval_us else None,
                 )  # fmt: skip
+        if args.host_fifo:  # this process's other threads (receive, heartbeats, logs)
+            _fifo_process(os.getpid(), args.host_fifo)
         log_path = Path(tmp) / "cycles.csv"
         loop = GuideLoop(
             port, profile, controller,
@@ -165,6 +167,11 @@ def main() -> None:
     ap.add_argument(
         "--rig-fifo", type=int, help="SCHED_FIFO priority for the rig subprocess (all threads)"
     )
+    ap.add_argument(
+        "--host-fifo", type=int,
+        help="SCHED_FIFO priority for all of this process's threads before the loop starts "
+        "(the loop thread then takes --sched-fifo)",
+    )  # fmt: skip
     ap.add_argument("--switch-interval-us", type=float, help="sys.setswitchinterval, µs")
     ap.add_argument("--out", type=Path, help="also write the rows as JSON")
     args = ap.parse_args()
@@ -182,6 +189,7 @@ def main() -> None:
     print(
         f"{args.rig}, {args.seconds:g} s x seeds {args.seeds}, real time, trigger "
         f"{args.trigger}, loop SCHED_FIFO {args.sched_fifo}, rig SCHED_FIFO {args.rig_fifo}, "
+        f"other threads SCHED_FIFO {args.host_fifo}, "
         f"switch interval {args.switch_interval_us or 5000:g} us; load average "
         f"{load[0]:.1f} at start, {load_end[0]:.1f} at end"
     )

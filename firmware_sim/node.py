@@ -151,7 +151,9 @@ class RigNode:
         The slider takes the rig's own ``ActuatorCommand`` (default). ``False`` when a
         CANopen drive positions it (``firmware-sim --drive cia402``): the guard's rules
         are the native actuator's firmware and do not disable that drive nor put the
-        rig in fault (the drive watches SYNC and guidectl's heartbeat itself).
+        rig in fault (the drive watches SYNC and guidectl's heartbeat itself), and the
+        rig sends no ``SliderFeedback`` (the drive's TPDO reports the slider; at 1 kHz
+        both would take the 1 Mbit/s bus past its capacity).
     """
 
     def __init__(
@@ -447,8 +449,9 @@ class RigNode:
                 continue
             r = out.sensors[idx - 1]
             self._send(name, EdgeReading(r.position, r.status).to_signals())
-        slider_status = SliderStatus.FAULT if self.guard.fault else out.slider_status
-        self._send("SliderFeedback", SliderFeedback(out.stroke, slider_status).to_signals())
+        if self.native_actuator:  # with a CANopen drive its TPDO reports the slider
+            slider_status = SliderStatus.FAULT if self.guard.fault else out.slider_status
+            self._send("SliderFeedback", SliderFeedback(out.stroke, slider_status).to_signals())
         t1, _, t3, t4 = out.true_heads
         self._send("SimTruth", SimTruth(t1, t3, t4).to_signals())
         ms = self.sim_us // 1000
