@@ -9,6 +9,8 @@ actuator from the TPDO's arrival (canopen callback) to the return of the RPDO se
 
     python benchmarks/canopen_benchmark.py                       # virtual bus, in process
     python benchmarks/canopen_benchmark.py --link socketcand     # firmware-sim subprocess
+    python benchmarks/canopen_benchmark.py --link socketcand --sync-clock --sched-fifo 50 \
+        --switch-interval-us 200 --rig-fifo 40                    # guidectl run's loop
 
 Prints the figures (µs) and, with ``--json``, one JSON line.
 """
@@ -16,8 +18,10 @@ Prints the figures (µs) and, with ``--json``, one JSON line.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
 import threading
 import time
 
@@ -28,12 +32,14 @@ from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.node import RigNode
 from firmware_sim.plant import Plant
 from guidectl.canopen import Cia402Actuator, Cia402Config, open_cia402_actuator
+from guidectl.canopen.clock import SyncClock
 from guidectl.link.contracts import Timed
 from guidectl.protocol.messages import SliderFeedback
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 
 NODE_ID = 9
+OPTS = argparse.Namespace(sync_clock=False, sched_fifo=None, switch_interval_us=None, rig_fifo=None)
 
 
 def _loop(
@@ -55,7 +61,22 @@ def _loop(
         if t > 1.0:
             err_max = max(err_max, abs(ref - fb.value.stroke_m))
 
-    if in_callback:
+    if OPTS.sync_clock:  # guidectl run's SYNC-driven loop: SyncClock
+        clock = SyncClock(
+            act, rate_hz, sched_fifo=OPTS.sched_fifo,
+            switch_interval_s=OPTS.switch_interval_us * 1e-6 if OPTS.switch_interval_us else None,
+        )  # fmt: skip
+        clock.start()
+        try:
+            while time.monotonic() - t0 < seconds:
+                clock.wait()
+                fb = act.feedback()
+                if fb is not None:
+                    step(fb)
+        finally:
+            clock.close()
+        missed = clock.missed
+    elif in_callback:
         act.add_feedback_callback(step)
         time.sleep(seconds)
     else:
@@ -117,6 +138,10 @@ def run_socketcand(seconds: float, rate_hz: float, in_callback: bool) -> dict[st
     )  # fmt: skip
     rig.start()
     try:
+        if OPTS.rig_fifo:  # the rig is the machine: the host's load does not slow it
+            for tid in os.listdir(f"/proc/{rig.proc.pid}/task"):
+                with contextlib.suppress(ProcessLookupError):
+                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(OPTS.rig_fifo))
         cfg = rig.link_config()
         cfg.pop("kind")
         act = open_cia402_actuator(Cia402Config(node_id=NODE_ID), cfg, loop_rate_hz=rate_hz)
@@ -140,21 +165,37 @@ def main() -> None:
         help="compute and send the RPDO in the TPDO callback (receive thread) instead of "
         "waking a loop thread",
     )
+    parser.add_argument(
+        "--sync-clock", action="store_true",
+        help="the loop on guidectl.canopen.clock.SyncClock (SYNC from the loop thread, the "
+        "TPDO read on it), as guidectl run --actuator cia402",
+    )  # fmt: skip
+    parser.add_argument("--sched-fifo", type=int, help="with --sync-clock: SCHED_FIFO priority")
+    parser.add_argument("--switch-interval-us", type=float, help="with --sync-clock")
+    parser.add_argument("--rig-fifo", type=int, help="socketcand: SCHED_FIFO for the rig")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    OPTS.__dict__.update(vars(args))
     run = run_virtual if args.link == "virtual" else run_socketcand
     out = {"link": args.link, **run(args.seconds, args.rate, args.in_callback)}
     if args.json:
         print(json.dumps(out))
         return
     where = "in the TPDO callback" if args.in_callback else "loop thread woken by the TPDO"
+    if args.sync_clock:
+        where = (
+            f"SyncClock, SCHED_FIFO {args.sched_fifo}, switch interval "
+            f"{args.switch_interval_us or 5000:g} us, rig SCHED_FIFO {args.rig_fifo}"
+        )
     print(f"CiA 402 SYNC-driven loop ({where}), {args.link}, {args.rate:g} Hz, {args.seconds:g} s")
     print(f"  cycles {out['cycles']}, SYNC sent {out['syncs_sent']}, "
           f"TPDO waits timed out {out['missed_tpdo']}")  # fmt: skip
     print(f"  TPDO in -> RPDO out: p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
           f"max {out['max_us']:.0f} us ({out['samples']} samples)")  # fmt: skip
-    print(f"  tracking error (after 1 s) max {out['tracking_error_max_mm']:.3f} mm; "
-          f"commands refused (link lost) {out['commands_refused']}; events {out['events']}")
+    print(
+        f"  tracking error (after 1 s) max {out['tracking_error_max_mm']:.3f} mm; "
+        f"commands refused (link lost) {out['commands_refused']}; events {out['events']}"
+    )
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import logging
 import math
@@ -79,7 +80,8 @@ def _fifo_process(pid: int, priority: int) -> None:
     """SCHED_FIFO for every thread of process ``pid`` (threads it starts later inherit
     it): the rig is the machine, which the host's other load does not slow down."""
     for tid in os.listdir(f"/proc/{pid}/task"):
-        os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+        with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
 
 
 def run_case(actuator: str, seed: int, seconds: float, args: argparse.Namespace) -> dict[str, Any]:

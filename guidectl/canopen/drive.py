@@ -35,6 +35,7 @@ Faults: an EMCY from the drive, or a statusword with the fault bit, is an
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 from collections import deque
@@ -60,6 +61,9 @@ SW_FAULT = 0x0008
 CW_FAULT_RESET = 0x0080
 CW_NEW_SETPOINT = 0x0010
 CW_CHANGE_IMMEDIATELY = 0x0020
+RPDO1_LAYOUT = struct.Struct("<Hi")
+"""RPDO1 as mapped: controlword 0x6040 (UNSIGNED16), target position 0x607A (INTEGER32)."""
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 RESET_PHASE = 10
 """Commands per phase of the non-blocking fault reset (0, then bit 7)."""
 MODE_CODES = {DriveMode.CSP: 8, DriveMode.PP: 1}
@@ -165,6 +169,8 @@ class Cia402Actuator:
         self._latency: deque[float] = deque(maxlen=100_000)
         self.syncs_sent = 0
         self._pumping = False
+        self._last_rpdo: tuple[int, int] | None = None
+        self._rpdo_cob_id = 0x200 + config.node_id
         self._fb_callbacks: list[Callable[[Timed[SliderFeedback]], None]] = []
 
     # -- bring-up ---------------------------------------------------------------------------
@@ -269,6 +275,7 @@ class Cia402Actuator:
                 node.tpdo[n].enabled = False
         node.rpdo.save()
         node.tpdo.save()
+        self._rpdo_cob_id = int(rpdo.cob_id or 0x200 + self.config.node_id)
         tpdo.add_callback(self._on_tpdo)
         # start from where the slider is: no jump when the RPDO first goes out
         rpdo[0x607A].raw = node.sdo[0x6064].raw
@@ -451,11 +458,12 @@ class Cia402Actuator:
                 cw |= CW_CHANGE_IMMEDIATELY | (CW_NEW_SETPOINT if self._pp_toggle else 0)
             else:
                 self._pp_toggle = False
-        rpdo = self.node.rpdo[1]
-        rpdo[0x6040].raw = cw
-        rpdo[0x607A].raw = target
+        # the RPDO as _map_pdos mapped it, packed here: canopen's per-variable encoding
+        # was the largest part of TPDO in -> RPDO out (p50 56 us of 164 in the guide loop)
+        target = min(max(target, INT32_MIN), INT32_MAX)
+        self._last_rpdo = (cw, target)
         try:
-            rpdo.transmit()
+            self.network.send_message(self._rpdo_cob_id, RPDO1_LAYOUT.pack(cw, target))
         except can.CanError as exc:
             log.debug("RPDO send failed: %s", exc)
             return False
@@ -465,6 +473,13 @@ class Cia402Actuator:
                 self._latency.append((t_sent - self._t_tpdo) * 1e-9)
                 self._answered_seq = self._fb_seq
         return True
+
+    def _rpdo_map(self) -> Any:
+        """canopen's RPDO1 with the last command's values (for its own transmissions)."""
+        rpdo = self.node.rpdo[1]
+        if self._last_rpdo is not None:
+            rpdo[0x6040].raw, rpdo[0x607A].raw = self._last_rpdo
+        return rpdo
 
     def _controlword(self, sw: int, target: str) -> int:
         """The controlword that takes the drive one step toward ``target`` (non-blocking,
@@ -562,7 +577,7 @@ class Cia402Actuator:
     def reset_fault(self) -> bool:
         """Reset a fault and enable again with ``BaseNode402.reset_from_fault``
         (blocking, up to about a second); ``True`` if the drive is enabled."""
-        rpdo = self.node.rpdo[1]
+        rpdo = self._rpdo_map()
         rpdo.start(self.sync_period_s)  # as in start(): BaseNode402 only sets the data
         try:
             wait = max(self.node.TIMEOUT_CHECK_TPDO, 50 * self.sync_period_s)
@@ -592,7 +607,7 @@ class Cia402Actuator:
         """Disable the drive (``READY TO SWITCH ON``), stop SYNC and heartbeat; safe twice."""
         if self._started and self.link_ok():
             try:
-                rpdo = self.node.rpdo[1]
+                rpdo = self._rpdo_map()
                 rpdo[0x6040].raw = State402.CW_SHUTDOWN
                 rpdo.transmit()
                 for _ in range(3):

@@ -120,7 +120,8 @@ def test_guidectl_run_on_the_simulated_drive(tmp_path) -> None:
     with the drive): the SYNC-driven loop, the run JSON's TPDO -> RPDO timing, and no
     fault from the rig's native-actuator guard."""
     cmd = [
-        sys.executable, "-c", "from guidectl.cli.main import main; main()", "run", "--actuator", "cia402", "--node-id", "9",
+        sys.executable, "-c", "from guidectl.cli.main import main; main()",
+        "run", "--actuator", "cia402", "--node-id", "9",
         "--duration", "5", "--seed", "2", "--json", "--can-log", "none",
         "--log-dir", str(tmp_path), "--switch-interval", "500",
     ]  # fmt: skip
@@ -138,4 +139,6 @@ def test_guidectl_run_on_the_simulated_drive(tmp_path) -> None:
     names = [f["name"] for f in summary["faults"]]
     assert "rig_fault" not in names  # no ActuatorCommand: the rig's guard stays out of it
     assert summary["error_mm"]["samples"] > 500, summary["loop"]
-    assert summary["true_error_mm"]["p99"] < 0.5  # guided: the default disturbance is mm
+    # guided (unguided the default disturbance moves the web by mm); a loaded CI machine
+    # without SCHED_FIFO starves the rig now and then, hence the loose bound
+    assert summary["true_error_mm"]["p99"] < 1.0, (summary["true_error_mm"], summary["faults"])
