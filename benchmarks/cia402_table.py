@@ -148,7 +148,8 @@ def _row(name: str, rs: list[dict[str, Any]]) -> str:
     if rs[0].get("tpdo_to_rpdo"):
         p50 = np.median([r["tpdo_to_rpdo"]["p50_us"] for r in rs])
         p99 = np.median([r["tpdo_to_rpdo"]["p99_us"] for r in rs])
-        timing = f"{p50:.0f} / {p99:.0f}"
+        issue = np.median([r["tpdo_to_rpdo"]["issue_p99_us"] for r in rs])
+        timing = f"{p50:.0f} / {p99:.0f} (to the send call: p99 {issue:.0f})"
     return (
         f"| {name} | {m('measured_p99_um'):.1f} / {m('measured_max_um'):.1f} | "
         f"{m('measured_iae_mm_s'):.2f} | {m('true_p99_um'):.1f} / {m('true_max_um'):.1f} | "
@@ -196,7 +197,7 @@ def main() -> None:
         f"{load[0]:.1f} at start, {load_end[0]:.1f} at end"
     )
     print("| actuator | measured p99 / max µm | measured IAE mm·s | true p99 / max µm | "
-          "true IAE mm·s | at rate limit | faults | TPDO→RPDO p50 / p99 µs |")  # fmt: skip
+          "true IAE mm·s | at rate limit | faults | TPDO→RPDO p50 / p99 µs (median) |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|")
     for name in args.actuators.split(","):
         print(_row(name, [r for r in rows if r["actuator"] == name]))

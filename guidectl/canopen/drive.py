@@ -81,12 +81,16 @@ class DriveFault:
 
 @dataclass(frozen=True)
 class DriveTiming:
-    """TPDO received → RPDO sent, in a loop that answers each TPDO (µs)."""
+    """TPDO received → RPDO sent, in a loop that answers each TPDO (µs): until the send
+    returned (``p50_us`` ...; includes taking the interpreter back after the socket write),
+    and until the send was called (``issue_p50_us`` ...)."""
 
     samples: int
     p50_us: float
     p99_us: float
     max_us: float
+    issue_p50_us: float = float("nan")
+    issue_p99_us: float = float("nan")
 
 
 class Cia402Actuator:
@@ -167,6 +171,7 @@ class Cia402Actuator:
         self._t_tpdo: int | None = None
         self._answered_seq = -1
         self._latency: deque[float] = deque(maxlen=100_000)
+        self._latency_issue: deque[float] = deque(maxlen=100_000)
         self.syncs_sent = 0
         self._pumping = False
         self._last_rpdo: tuple[int, int] | None = None
@@ -458,12 +463,14 @@ class Cia402Actuator:
                 cw |= CW_CHANGE_IMMEDIATELY | (CW_NEW_SETPOINT if self._pp_toggle else 0)
             else:
                 self._pp_toggle = False
-        # the RPDO as _map_pdos mapped it, packed here: canopen's per-variable encoding
-        # was the largest part of TPDO in -> RPDO out (p50 56 us of 164 in the guide loop)
+        # the RPDO as _map_pdos mapped it, packed here (canopen's per-variable encoding
+        # took ~8 us more per cycle)
         target = min(max(target, INT32_MIN), INT32_MAX)
         self._last_rpdo = (cw, target)
+        data = RPDO1_LAYOUT.pack(cw, target)
+        t_issue = time.perf_counter_ns()
         try:
-            self.network.send_message(self._rpdo_cob_id, RPDO1_LAYOUT.pack(cw, target))
+            self.network.send_message(self._rpdo_cob_id, data)
         except can.CanError as exc:
             log.debug("RPDO send failed: %s", exc)
             return False
@@ -471,6 +478,7 @@ class Cia402Actuator:
         with self._lock:
             if self._t_tpdo is not None and self._answered_seq != self._fb_seq:
                 self._latency.append((t_sent - self._t_tpdo) * 1e-9)
+                self._latency_issue.append((t_issue - self._t_tpdo) * 1e-9)
                 self._answered_seq = self._fb_seq
         return True
 
@@ -594,13 +602,17 @@ class Cia402Actuator:
         TPDO count)."""
         with self._lock:
             data = sorted(self._latency)
+            issue = sorted(self._latency_issue)
         if not data:
             return DriveTiming(0, float("nan"), float("nan"), float("nan"))
 
-        def pct(q: float) -> float:
-            return data[min(len(data) - 1, int(q * len(data)))] * 1e6
+        def pct(d: list[float], q: float) -> float:
+            return d[min(len(d) - 1, int(q * len(d)))] * 1e6
 
-        return DriveTiming(len(data), pct(0.5), pct(0.99), data[-1] * 1e6)
+        return DriveTiming(
+            len(data), pct(data, 0.5), pct(data, 0.99), data[-1] * 1e6,
+            pct(issue, 0.5), pct(issue, 0.99),
+        )  # fmt: skip
 
     # -- shutdown ---------------------------------------------------------------------------
     def shutdown(self) -> None:

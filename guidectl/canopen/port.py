@@ -119,6 +119,10 @@ class Cia402Port:
             self.sensors.close(None)
 
     def timing(self) -> dict[str, float]:
-        """The drive's TPDO-in -> RPDO-out latency (µs) for the run summary."""
+        """The drive's TPDO-in -> RPDO-out latency (µs) for the run summary: until the
+        RPDO's send returned, and (``issue_*``) until it was called."""
         t = self.drive.timing()
-        return {"samples": t.samples, "p50_us": t.p50_us, "p99_us": t.p99_us, "max_us": t.max_us}
+        return {
+            "samples": t.samples, "p50_us": t.p50_us, "p99_us": t.p99_us, "max_us": t.max_us,
+            "issue_p50_us": t.issue_p50_us, "issue_p99_us": t.issue_p99_us,
+        }  # fmt: skip

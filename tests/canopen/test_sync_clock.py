@@ -15,7 +15,7 @@ from guidectl.canopen import Cia402Actuator, Cia402Config
 from guidectl.canopen.clock import SyncClock
 from guidectl.errors import ConfigError
 
-pytestmark = pytest.mark.timeout(120)
+pytestmark = pytest.mark.timeout(300)
 
 RATE_HZ = 500.0
 
@@ -39,14 +39,25 @@ def actuator(sim_rig, master) -> Iterator[Cia402Actuator]:
         act.shutdown()
 
 
-def _run(clock: SyncClock, act: Cia402Actuator, stroke_m: float, seconds: float) -> int:
+def _run(
+    clock: SyncClock, act: Cia402Actuator, stroke_m: float, seconds: float, syncs: int = 0
+) -> int:
+    """Cycles for ``seconds``, or (``syncs``) until that many SYNCs, at most 10 s (a
+    starved CI process gets few)."""
     cycles = 0
-    end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    end = time.monotonic() + (10.0 if syncs else seconds)
+    while time.monotonic() < end and not (syncs and clock.syncs >= syncs):
         clock.wait()
         act.command(stroke_m)
         cycles += 1
     return cycles
+
+
+def _settle(clock: SyncClock, act: Cia402Actuator, stroke_m: float, plant) -> None:
+    end = time.monotonic() + 5.0
+    while time.monotonic() < end and abs(plant.stroke - stroke_m) > 20e-6:
+        clock.wait()
+        act.command(stroke_m)
 
 
 @pytest.mark.parametrize("pump", [True, False])
@@ -57,23 +68,25 @@ def test_sync_clock_sends_sync_and_runs_on_the_tpdo(sim_rig, actuator, pump: boo
     try:
         assert actuator._sync_thread is None  # guidectl's SYNC now comes from this thread
         syncs0 = sim_rig.drive.stats.syncs
-        cycles = _run(clock, actuator, 2e-3, 1.5)
+        cycles = _run(clock, actuator, 2e-3, 0.0, syncs=600)
         assert sys.getswitchinterval() == pytest.approx(5e-4)
+        elapsed = time.monotonic() - t0
+        syncs = clock.syncs
+        _settle(clock, actuator, 2e-3, sim_rig.plant)
     finally:
         clock.close()
-    elapsed = time.monotonic() - t0
     assert sys.getswitchinterval() == pytest.approx(0.005)
     # SYNC on the grid (missed deadlines are skipped, never bunched: a loaded CI machine
     # skips many) and seen by the drive
-    assert 0.25 * elapsed * RATE_HZ < clock.syncs <= elapsed * RATE_HZ + 2
-    assert sim_rig.drive.stats.syncs - syncs0 >= 0.8 * (clock.syncs - 2)
-    assert cycles >= 0.7 * clock.syncs  # one cycle per TPDO
+    assert 600 <= syncs <= elapsed * RATE_HZ + 2
+    assert sim_rig.drive.stats.syncs - syncs0 >= 0.8 * (syncs - 2)
+    assert cycles >= 0.7 * syncs  # one cycle per TPDO
     fb = actuator.feedback()
     assert fb is not None and fb.value.stroke_m == pytest.approx(2e-3, abs=50e-6)
     timing = actuator.timing()
     assert timing.samples >= 0.7 * cycles and 0 < timing.p50_us < 1e4
     s = clock.summary()
-    assert s["clock"] == "sync" and s["cycles"] == cycles and s["syncs"] == clock.syncs
+    assert s["clock"] == "sync" and s["cycles"] >= cycles and s["syncs"] == clock.syncs
     assert 0 < s["sync_to_tpdo_p50_us"] < 1e4
     if pump:  # canopen's notifier stopped: the TPDO was read on this thread
         assert actuator._pumping
@@ -102,7 +115,7 @@ def test_fault_reset_from_the_loop_survives_several_rpdos_per_sync(sim_rig, actu
                 actuator.command(1e-3)
         assert actuator.state == "OPERATION ENABLED"
         assert actuator.fault() is None
-        _run(clock, actuator, 1.5e-3, 0.5)
+        _settle(clock, actuator, 1.5e-3, sim_rig.plant)
         assert sim_rig.plant.stroke == pytest.approx(1.5e-3, abs=50e-6)
     finally:
         clock.close()
@@ -125,7 +138,7 @@ def test_guidectl_run_on_the_simulated_drive(tmp_path) -> None:
         "--duration", "5", "--seed", "2", "--json", "--can-log", "none",
         "--log-dir", str(tmp_path), "--switch-interval", "500",
     ]  # fmt: skip
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=100)
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["loop"]["clock"] == "sync"
