@@ -51,6 +51,61 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "socketcand link, real time) is started as a subprocess with the profile's default "
         "disturbance; with --link the loop drives a real rig.",
     )
+    _add_rig_options(p)
+    p.add_argument(
+        "--controller",
+        choices=list(CONTROLLERS),
+        default="design",
+        help="the design (default; pi-lead is its old name) or a baseline: simc-pi "
+        "(Skogestad's SIMC PI) or zn-pid (Ziegler-Nichols PID)",
+    )
+    p.add_argument(
+        "--no-feedforward",
+        action="store_true",
+        help="the design without its feed-forward from the upstream head",
+    )
+    p.add_argument(
+        "--soft-deadband",
+        type=finite_float(0, 1e4),
+        default=0.0,
+        help="reduced-gain dead band, um (the gain inside is 0.25)",
+    )
+    _add_drive_options(p)
+    p.add_argument(
+        "--duration",
+        type=finite_float(0, 1e6, lo_open=True),
+        help="seconds to run (default: until Ctrl-C)",
+    )
+    p.add_argument("--mode", choices=[m.value for m in Mode], default="auto")
+    p.add_argument("--source", choices=[s.value for s in GuideSource], default="edge1")
+    p.add_argument(
+        "--guide-point",
+        type=finite_float(-1e5, 1e5, why="beyond +-100 mm of centre is off the guide"),
+        default=0.0,
+        help="guide point, um",
+    )
+    p.add_argument("--deadband", type=finite_float(0, 1e4), default=0.0, help="dead band, um")
+    p.add_argument(
+        "--jog-speed", type=finite_float(-1000, 1000), default=0.0, help="manual jog speed, mm/s"
+    )
+    p.add_argument("--stale-action", choices=["hold", "centre"], default="hold")
+    p.add_argument(
+        "--rate",
+        type=finite_float(MIN_LOOP_RATE, MAX_LOOP_RATE),
+        help="loop rate, Hz (default: the profile's)",
+    )
+    p.add_argument("--log-dir", default="guidectl-logs", help="where run logs go")
+    p.add_argument(
+        "--can-log", choices=["asc", "blf", "none"], default="asc", help="CAN traffic log format"
+    )
+    p.add_argument("--sched-fifo", type=int_range(1, 99), help="try SCHED_FIFO at this priority")
+    p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
+    p.add_argument("--json", action="store_true", help="end with one JSON summary line")
+    p.set_defaults(func=run_command)
+
+
+def _add_rig_options(p: argparse.ArgumentParser) -> None:
+    """``guidectl run``: which rig, over which link, and the virtual rig's options."""
     p.add_argument("--rig", default=DEFAULT_PROFILE, help="rig profile (name or TOML path)")
     p.add_argument(
         "--link",
@@ -86,28 +141,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "or the thesis' ideal models",
     )
     p.add_argument(
-        "--controller",
-        choices=list(CONTROLLERS),
-        default="design",
-        help="the design (default; pi-lead is its old name) or a baseline: simc-pi "
-        "(Skogestad's SIMC PI) or zn-pid (Ziegler-Nichols PID)",
-    )
-    p.add_argument(
-        "--no-feedforward",
-        action="store_true",
-        help="the design without its feed-forward from the upstream head",
-    )
-    p.add_argument(
-        "--soft-deadband",
-        type=finite_float(0, 1e4),
-        default=0.0,
-        help="reduced-gain dead band, um (the gain inside is 0.25)",
-    )
-    p.add_argument(
         "--seed",
         type=seed_value,
         help="virtual rig: seed of its noise, disturbance phases and truth draw",
     )
+
+
+def _add_drive_options(p: argparse.ArgumentParser) -> None:
+    """``guidectl run``: the slider's actuator (native or a CiA 402 drive) and the trigger."""
     p.add_argument(
         "--actuator",
         choices=["native", "cia402"],
@@ -134,37 +175,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="with --trigger sync: the interpreter's thread switch interval while the loop "
         "runs, us (CPython's default 5000; a smaller one shortens the TPDO -> RPDO tail)",
     )
-    p.add_argument(
-        "--duration",
-        type=finite_float(0, 1e6, lo_open=True),
-        help="seconds to run (default: until Ctrl-C)",
-    )
-    p.add_argument("--mode", choices=[m.value for m in Mode], default="auto")
-    p.add_argument("--source", choices=[s.value for s in GuideSource], default="edge1")
-    p.add_argument(
-        "--guide-point",
-        type=finite_float(-1e5, 1e5, why="beyond +-100 mm of centre is off the guide"),
-        default=0.0,
-        help="guide point, um",
-    )
-    p.add_argument("--deadband", type=finite_float(0, 1e4), default=0.0, help="dead band, um")
-    p.add_argument(
-        "--jog-speed", type=finite_float(-1000, 1000), default=0.0, help="manual jog speed, mm/s"
-    )
-    p.add_argument("--stale-action", choices=["hold", "centre"], default="hold")
-    p.add_argument(
-        "--rate",
-        type=finite_float(MIN_LOOP_RATE, MAX_LOOP_RATE),
-        help="loop rate, Hz (default: the profile's)",
-    )
-    p.add_argument("--log-dir", default="guidectl-logs", help="where run logs go")
-    p.add_argument(
-        "--can-log", choices=["asc", "blf", "none"], default="asc", help="CAN traffic log format"
-    )
-    p.add_argument("--sched-fifo", type=int_range(1, 99), help="try SCHED_FIFO at this priority")
-    p.add_argument("--cpu", type=nonneg_int, help="pin the loop to this CPU")
-    p.add_argument("--json", action="store_true", help="end with one JSON summary line")
-    p.set_defaults(func=run_command)
 
 
 def _real_link_config(args: argparse.Namespace) -> dict[str, Any]:

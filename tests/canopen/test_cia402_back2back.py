@@ -90,9 +90,7 @@ def test_state_machine_csp_target_moves_the_slider(sim_rig, master) -> None:
     assert sim_rig.drive.stats.syncs > 100 and sim_rig.drive.stats.tpdos > 100
 
 
-def test_lost_sync_faults_the_drive_with_emcy_and_fault_reset_recovers(
-    sim_rig, master
-) -> None:
+def test_lost_sync_faults_the_drive_with_emcy_and_fault_reset_recovers(sim_rig, master) -> None:
     node = _bring_up(master, mode=8, node_id=sim_rig.drive.node_id)
     node.state = "OPERATION ENABLED"
     master.sync.stop()  # SYNC lost: 0x2000 (100) x 0x1006 (2 ms) = 0.2 s
