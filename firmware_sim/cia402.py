@@ -103,7 +103,8 @@ class DriveTapBus(can.BusABC):
         self.inner = inner
         self.drive = drive
         self.channel_info: str = str(getattr(inner, "channel_info", "drive tap"))
-        super().__init__(channel=self.channel_info)
+        channel: Any = getattr(inner, "channel", None)
+        super().__init__(channel=channel)
 
     def __getattr__(self, name: str) -> Any:  # rejected, dropped_clients, send_corrupted ...
         return getattr(self.inner, name)

@@ -147,6 +147,13 @@ class RigNode:
     guard : callable, optional
         Makes the :class:`~firmware_sim.guard.DriveGuard` (at start and after every rig
         restart); default ``DriveGuard()`` with the protocol's timeouts.
+    native_actuator : bool
+        The slider takes the rig's own ``ActuatorCommand`` (default). ``False`` when a
+        CANopen drive positions it (``firmware-sim --drive cia402``): the guard's rules
+        are the native actuator's firmware and do not disable that drive nor put the
+        rig in fault (the drive watches SYNC and guidectl's heartbeat itself), and the
+        rig sends no ``SliderFeedback`` (the drive's TPDO reports the slider; at 1 kHz
+        both would take the 1 Mbit/s bus past its capacity).
     """
 
     def __init__(
@@ -157,8 +164,10 @@ class RigNode:
         codec: Codec | None = None,
         seed: int = 0,
         guard: Callable[[], DriveGuard] = DriveGuard,
+        native_actuator: bool = True,
     ) -> None:
         self._make_guard = guard
+        self.native_actuator = bool(native_actuator)
         self.bus = bus
         self.plant = plant
         self.clock: Clock = clock
@@ -440,8 +449,9 @@ class RigNode:
                 continue
             r = out.sensors[idx - 1]
             self._send(name, EdgeReading(r.position, r.status).to_signals())
-        slider_status = SliderStatus.FAULT if self.guard.fault else out.slider_status
-        self._send("SliderFeedback", SliderFeedback(out.stroke, slider_status).to_signals())
+        if self.native_actuator:  # with a CANopen drive its TPDO reports the slider
+            slider_status = SliderStatus.FAULT if self.guard.fault else out.slider_status
+            self._send("SliderFeedback", SliderFeedback(out.stroke, slider_status).to_signals())
         t1, _, t3, t4 = out.true_heads
         self._send("SimTruth", SimTruth(t1, t3, t4).to_signals())
         ms = self.sim_us // 1000
@@ -488,6 +498,8 @@ class RigNode:
             )
 
     def _guard_tick(self) -> None:
+        if not self.native_actuator:
+            return  # a CANopen drive positions the slider: its own watchdogs apply
         fault = self.guard.tick(self.sim_us)
         if fault is None:
             return

@@ -35,6 +35,7 @@ Faults: an EMCY from the drive, or a statusword with the fault bit, is an
 from __future__ import annotations
 
 import logging
+import struct
 import threading
 import time
 from collections import deque
@@ -60,6 +61,11 @@ SW_FAULT = 0x0008
 CW_FAULT_RESET = 0x0080
 CW_NEW_SETPOINT = 0x0010
 CW_CHANGE_IMMEDIATELY = 0x0020
+RPDO1_LAYOUT = struct.Struct("<Hi")
+"""RPDO1 as mapped: controlword 0x6040 (UNSIGNED16), target position 0x607A (INTEGER32)."""
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+RESET_PHASE = 10
+"""Commands per phase of the non-blocking fault reset (0, then bit 7)."""
 MODE_CODES = {DriveMode.CSP: 8, DriveMode.PP: 1}
 SUPPORTED_BITS = {DriveMode.CSP: 0x0080, DriveMode.PP: 0x0001}
 
@@ -75,12 +81,16 @@ class DriveFault:
 
 @dataclass(frozen=True)
 class DriveTiming:
-    """TPDO received → RPDO sent, in a loop that answers each TPDO (µs)."""
+    """TPDO received → RPDO sent, in a loop that answers each TPDO (µs): until the send
+    returned (``p50_us`` ...; includes taking the interpreter back after the socket write),
+    and until the send was called (``issue_p50_us`` ...)."""
 
     samples: int
     p50_us: float
     p99_us: float
     max_us: float
+    issue_p50_us: float = float("nan")
+    issue_p99_us: float = float("nan")
 
 
 class Cia402Actuator:
@@ -154,12 +164,18 @@ class Cia402Actuator:
         self._hb_task: Any = None
         self._last_target: int | None = None
         self._pp_toggle = False
-        self._reset_edge = 0
+        self._reset_pending = False
+        self._reset_count = 0
+        self._sync_taken = False
         self._velocity_target: float | None = None
-        self._t_tpdo: float | None = None
+        self._t_tpdo: int | None = None
         self._answered_seq = -1
         self._latency: deque[float] = deque(maxlen=100_000)
+        self._latency_issue: deque[float] = deque(maxlen=100_000)
         self.syncs_sent = 0
+        self._pumping = False
+        self._last_rpdo: tuple[int, int] | None = None
+        self._rpdo_cob_id = 0x200 + config.node_id
         self._fb_callbacks: list[Callable[[Timed[SliderFeedback]], None]] = []
 
     # -- bring-up ---------------------------------------------------------------------------
@@ -264,12 +280,70 @@ class Cia402Actuator:
                 node.tpdo[n].enabled = False
         node.rpdo.save()
         node.tpdo.save()
+        self._rpdo_cob_id = int(rpdo.cob_id or 0x200 + self.config.node_id)
         tpdo.add_callback(self._on_tpdo)
         # start from where the slider is: no jump when the RPDO first goes out
         rpdo[0x607A].raw = node.sdo[0x6064].raw
         rpdo[0x6040].raw = 0
 
     # -- SYNC --------------------------------------------------------------------------------
+    def take_sync(self) -> None:
+        """The caller produces SYNC from now on (:meth:`send_sync`, a SYNC-driven loop's
+        clock): the SYNC thread stops."""
+        self._sync_taken = True
+        self._stop.set()
+        if self._sync_thread is not None:
+            self._sync_thread.join(1.0)
+            self._sync_thread = None
+
+    def send_sync(self) -> None:
+        """Send one SYNC now (after :meth:`take_sync`) and check the drive's heartbeat."""
+        try:
+            self.network.sync.transmit()
+            self.syncs_sent += 1
+        except can.CanError as exc:
+            log.debug("SYNC send failed: %s", exc)
+        self._check_heartbeat()
+
+    def take_receive(self) -> None:
+        """The caller reads the drive's bus from now on (:meth:`pump`): canopen's
+        notifier thread stops, so a TPDO reaches the loop without a thread hand-off.
+        Blocking SDO transfers then need the caller to pump (or
+        :meth:`release_receive` first)."""
+        notifier = self.network.notifier
+        if notifier is not None and not self._pumping:
+            notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
+            self._pumping = True
+
+    def release_receive(self) -> None:
+        """Give the bus back to a notifier thread of canopen's (undo :meth:`take_receive`)."""
+        if self._pumping and self.network.bus is not None:
+            self.network.notifier = can.Notifier(
+                self.network.bus, self.network.listeners, self.network.NOTIFIER_CYCLE
+            )
+        self._pumping = False
+
+    def pump(self, timeout: float, after: int | None = None) -> Timed[SliderFeedback] | None:
+        """In the calling thread: read the bus (handing every frame to canopen: TPDOs,
+        EMCY, heartbeats, SDO) until the next TPDO1 (with ``after``: one after that
+        :attr:`feedback_seq`) or ``timeout``; its feedback or ``None``. Needs
+        :meth:`take_receive`."""
+        bus, notify = self.network.bus, self.network.notify
+        seq = self._fb_seq if after is None else after
+        deadline = time.monotonic() + timeout
+        while self._fb_seq == seq:
+            left = deadline - time.monotonic()
+            if left <= 0 or bus is None:
+                return None
+            try:
+                msg = bus.recv(left)
+            except can.CanError as exc:
+                log.debug("drive bus: %s", exc)
+                return None
+            if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
+                notify(msg.arbitration_id, msg.data, msg.timestamp)
+        return self._feedback
+
     def _sync_loop(self) -> None:
         period = self.sync_period_s
         next_t = time.monotonic()
@@ -289,6 +363,7 @@ class Cia402Actuator:
 
     # -- callbacks (network thread) -----------------------------------------------------------
     def _on_tpdo(self, pdo_map: Any) -> None:
+        t_in = time.perf_counter_ns()  # TPDO in: before it is decoded
         t = self._clock()
         sw = int(pdo_map[0x6041].raw)
         counts = int(pdo_map[0x6064].raw)
@@ -307,12 +382,13 @@ class Cia402Actuator:
                 self._events.append(("actuator_fault", "statusword fault bit"))
             elif self._statusword & SW_FAULT and not sw & SW_FAULT:
                 self._fault = None
+                self._reset_pending = False
                 self._events.append(("fault_cleared", ""))
             self._statusword = sw
             self._counter = (self._counter + 1) % 16
             self._feedback = Timed(SliderFeedback(stroke, status, self._counter), t)
             self._fb_seq += 1
-            self._t_tpdo = time.perf_counter()
+            self._t_tpdo = t_in
             self._lock.notify_all()
             feedback = self._feedback
         for callback in self._fb_callbacks:  # a SYNC-driven loop without a thread hop
@@ -387,20 +463,31 @@ class Cia402Actuator:
                 cw |= CW_CHANGE_IMMEDIATELY | (CW_NEW_SETPOINT if self._pp_toggle else 0)
             else:
                 self._pp_toggle = False
-        rpdo = self.node.rpdo[1]
-        rpdo[0x6040].raw = cw
-        rpdo[0x607A].raw = target
+        # the RPDO as _map_pdos mapped it, packed here (canopen's per-variable encoding
+        # took ~8 us more per cycle)
+        target = min(max(target, INT32_MIN), INT32_MAX)
+        self._last_rpdo = (cw, target)
+        data = RPDO1_LAYOUT.pack(cw, target)
+        t_issue = time.perf_counter_ns()
         try:
-            rpdo.transmit()
+            self.network.send_message(self._rpdo_cob_id, data)
         except can.CanError as exc:
             log.debug("RPDO send failed: %s", exc)
             return False
-        t_sent = time.perf_counter()
+        t_sent = time.perf_counter_ns()
         with self._lock:
             if self._t_tpdo is not None and self._answered_seq != self._fb_seq:
-                self._latency.append(t_sent - self._t_tpdo)
+                self._latency.append((t_sent - self._t_tpdo) * 1e-9)
+                self._latency_issue.append((t_issue - self._t_tpdo) * 1e-9)
                 self._answered_seq = self._fb_seq
         return True
+
+    def _rpdo_map(self) -> Any:
+        """canopen's RPDO1 with the last command's values (for its own transmissions)."""
+        rpdo = self.node.rpdo[1]
+        if self._last_rpdo is not None:
+            rpdo[0x6040].raw, rpdo[0x607A].raw = self._last_rpdo
+        return rpdo
 
     def _controlword(self, sw: int, target: str) -> int:
         """The controlword that takes the drive one step toward ``target`` (non-blocking,
@@ -410,10 +497,13 @@ class Cia402Actuator:
             "NOT READY TO SWITCH ON",
         )
         if state in ("FAULT", "FAULT REACTION ACTIVE"):
-            if self._reset_edge:  # 0 then 0x80: a rising edge of bit 7
-                self._reset_edge -= 1
-                return CW_FAULT_RESET if self._reset_edge == 0 else 0
-            return 0
+            if not self._reset_pending:
+                return 0
+            # 0 then 0x80, each held for RESET_PHASE commands until the drive leaves
+            # FAULT: a rising edge of bit 7 that several SYNCs see (the drive applies
+            # only the last RPDO before each SYNC, so a one-command pulse may be lost)
+            self._reset_count += 1
+            return CW_FAULT_RESET if (self._reset_count // RESET_PHASE) % 2 else 0
         if state == target:
             return State402.CW_COMMANDS_CODE[target]  # hold it: 0x0F or 0x06
         if (state, target) in State402.TRANSITIONTABLE:
@@ -428,10 +518,19 @@ class Cia402Actuator:
             return self._feedback
 
     # -- status ---------------------------------------------------------------------------
-    def wait_feedback(self, timeout: float) -> Timed[SliderFeedback] | None:
-        """Block until the next TPDO (after the next SYNC); ``None`` on timeout."""
+    @property
+    def feedback_seq(self) -> int:
+        """How many TPDO1s have come in."""
         with self._lock:
-            seq = self._fb_seq
+            return self._fb_seq
+
+    def wait_feedback(
+        self, timeout: float, after: int | None = None
+    ) -> Timed[SliderFeedback] | None:
+        """Block until the next TPDO (after the next SYNC), or with ``after`` (a
+        :attr:`feedback_seq`) until one after that; ``None`` on timeout."""
+        with self._lock:
+            seq = self._fb_seq if after is None else after
             self._lock.wait_for(lambda: self._fb_seq != seq, timeout)
             return self._feedback if self._fb_seq != seq else None
 
@@ -439,6 +538,12 @@ class Cia402Actuator:
         """Call ``callback(feedback)`` on the receive thread for every TPDO1; it may call
         :meth:`command` at once (the lowest TPDO → RPDO latency: no thread wake-up)."""
         self._fb_callbacks.append(callback)
+
+    @property
+    def tpdo_perf_ns(self) -> int:
+        """:func:`time.perf_counter_ns` when the last TPDO1 came in (0: none yet)."""
+        with self._lock:
+            return self._t_tpdo or 0
 
     def link_ok(self) -> bool:
         """The drive's heartbeat arrives (within ``heartbeat_timeout``). A heartbeat found
@@ -472,13 +577,15 @@ class Cia402Actuator:
             return out
 
     def request_fault_reset(self) -> None:
-        """Reset a fault from :meth:`command` (non-blocking: two cycles, 0 then bit 7)."""
-        self._reset_edge = 2
+        """Reset a fault from :meth:`command` (non-blocking: controlword 0, then bit 7,
+        until the statusword leaves FAULT)."""
+        self._reset_pending = True
+        self._reset_count = 0
 
     def reset_fault(self) -> bool:
         """Reset a fault and enable again with ``BaseNode402.reset_from_fault``
         (blocking, up to about a second); ``True`` if the drive is enabled."""
-        rpdo = self.node.rpdo[1]
+        rpdo = self._rpdo_map()
         rpdo.start(self.sync_period_s)  # as in start(): BaseNode402 only sets the data
         try:
             wait = max(self.node.TIMEOUT_CHECK_TPDO, 50 * self.sync_period_s)
@@ -495,23 +602,30 @@ class Cia402Actuator:
         TPDO count)."""
         with self._lock:
             data = sorted(self._latency)
+            issue = sorted(self._latency_issue)
         if not data:
             return DriveTiming(0, float("nan"), float("nan"), float("nan"))
 
-        def pct(q: float) -> float:
-            return data[min(len(data) - 1, int(q * len(data)))] * 1e6
+        def pct(d: list[float], q: float) -> float:
+            return d[min(len(d) - 1, int(q * len(d)))] * 1e6
 
-        return DriveTiming(len(data), pct(0.5), pct(0.99), data[-1] * 1e6)
+        return DriveTiming(
+            len(data), pct(data, 0.5), pct(data, 0.99), data[-1] * 1e6,
+            pct(issue, 0.5), pct(issue, 0.99),
+        )  # fmt: skip
 
     # -- shutdown ---------------------------------------------------------------------------
     def shutdown(self) -> None:
         """Disable the drive (``READY TO SWITCH ON``), stop SYNC and heartbeat; safe twice."""
         if self._started and self.link_ok():
             try:
-                rpdo = self.node.rpdo[1]
+                rpdo = self._rpdo_map()
                 rpdo[0x6040].raw = State402.CW_SHUTDOWN
                 rpdo.transmit()
-                time.sleep(3 * self.sync_period_s)
+                for _ in range(3):
+                    time.sleep(self.sync_period_s)
+                    if self._sync_taken:  # CSP applies it at a SYNC: the loop sent them
+                        self.send_sync()
             except can.CanError as exc:
                 log.debug("disable failed: %s", exc)
         self._started = False
@@ -522,6 +636,7 @@ class Cia402Actuator:
         if self._hb_task is not None:
             self._hb_task.stop()
             self._hb_task = None
+        self.release_receive()
         if self._owns_network:
             self.network.disconnect()
             self._owns_network = False
