@@ -45,7 +45,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
 from guidectl.design.analysis import closed_loop, fast_margins, frequency_grid
-from guidectl.design.compensator import Compensator, DesignSpec, _phase_at
+from guidectl.design.compensator import Compensator, DesignSpec, best_pi_lead
 from guidectl.design.model import LoopPlant
 from guidectl.errors import ConfigError
 from guidectl.rig.profile import RigProfile
@@ -67,8 +67,9 @@ log = logging.getLogger(__name__)
 class Tolerances:
     """Relative tolerances of the rig's parameters (``0.1`` = +-10 %).
 
-    The defaults stand in for a profile ``[tolerances]`` section: modulus +-10 %,
-    thickness +-5 %, tension +-10 %, servo corner +-20 %.
+    :meth:`from_profile` reads a profile's ``[tolerances]``; the defaults (modulus
+    +-10 %, thickness +-5 %, tension +-10 %, servo corner +-20 %, the shipped profiles'
+    values) stand in for a profile without that section.
     """
 
     modulus: float = 0.10
@@ -80,6 +81,19 @@ class Tolerances:
         for k, v in asdict(self).items():
             if not (math.isfinite(v) and 0.0 <= v < 1.0):
                 raise ConfigError(f"tolerances.{k}: must lie in [0, 1) (got {v!r})")
+
+    @classmethod
+    def from_profile(cls, profile: RigProfile) -> Tolerances:
+        """The profile's ``[tolerances]`` of the four parameters the linear model has.
+
+        A profile without a ``[tolerances]`` section (every fraction 0) gets the class
+        defaults, so the design is still checked off its nominal point.
+        """
+        values = {k: profile.tolerance(k) for k in ("modulus", "thickness", "tension")}
+        values["servo_corner"] = profile.tolerance("servo_corner")
+        if not any(values.values()):
+            return cls()
+        return cls(**values)
 
     def corners(self, profile: RigProfile) -> list[tuple[dict[str, float], RigProfile]]:
         """Every corner of the tolerance box: ``(relative draw, profile)`` pairs."""
@@ -345,31 +359,6 @@ class PointBudgetDesign:
         }
 
 
-def _best_pi_lead(plant: LoopPlant, spec: DesignSpec, wc: float) -> Compensator | None:
-    Ts = plant.Ts
-    omega = frequency_grid(plant, Ts, 800)
-    p_resp = plant.frequency_response(omega, Ts)
-    p_c = complex(plant.frequency_response(np.array([wc]), Ts)[0])
-    arg_p = _phase_at(np.append(p_resp[omega < wc], p_c), np.append(omega[omega < wc], wc), wc)
-    pm_design = spec.pm_deg + spec.pm_slack_deg
-    gm_design = spec.gm_db + spec.gm_slack_db
-    best: Compensator | None = None
-    for lead in np.arange(0.0, spec.max_lead_deg + 1e-9, 5.0):
-        phi_i = min(spec.max_pi_lag_deg, 180.0 + arg_p + lead - pm_design)
-        if phi_i < 5.0:
-            continue
-        ti = 1.0 / (wc * math.tan(math.radians(phi_i)))
-        trial = Compensator("pi-lead", 1.0, ti, float(lead), wc, prewarp=wc)
-        kp = 1.0 / abs(complex(trial.response(np.array([wc]), Ts)[0]) * p_c)
-        trial = replace(trial, Kp=kp)
-        pm, gm, wgc, _ms = fast_margins(trial.response(omega, Ts) * p_resp, omega)
-        if pm < pm_design - 0.5 or gm < gm_design or not wgc <= wc * 1.05:
-            continue
-        if best is None or trial.Ki > best.Ki:
-            best = trial
-    return best
-
-
 def design_budgeted(
     plant: LoopPlant,
     budget: Budget,
@@ -402,7 +391,7 @@ def design_budgeted(
     floor = 0.1 / plant.T1
     rejected: list[tuple[float, str]] = []
     while wc >= floor:
-        comp = _best_pi_lead(plant, spec, wc)
+        comp = best_pi_lead(plant, spec, wc)
         why = ""
         rep: BudgetReport | None = None
         rob: tuple[float, float, dict[str, float], dict[str, float], bool] | None = None

@@ -97,6 +97,7 @@ __all__ = [
     "Compensator",
     "DesignSpec",
     "PointDesign",
+    "best_pi_lead",
     "design_pi_lead",
     "ultimate_gain",
     "ziegler_nichols",
@@ -304,6 +305,63 @@ def _phase_at(plant_resp: NDArray[np.complex128], omega: NDArray[np.float64], w:
     return math.degrees(float(np.interp(math.log(w), np.log(omega), ph)))
 
 
+def best_pi_lead(
+    plant: LoopPlant,
+    spec: DesignSpec,
+    wc: float,
+    omega: NDArray[np.float64] | None = None,
+    p_resp: NDArray[np.complex128] | None = None,
+    Ts: float | None = None,
+) -> Compensator | None:
+    """The PI-lead with the largest ``Ki`` crossing over at ``wc`` within the margins.
+
+    The one home of the design rule's inner search (step 2 of the module notes): for
+    each lead phase ``0..max_lead_deg`` (5 deg steps) the PI lag ``phi_i = min(max_pi_lag,
+    180 + arg P(wc) + phi_m - PM_design)``, ``Kp`` for ``|L(wc)| = 1``; a candidate
+    counts if the discrete loop has PM >= ``pm_deg + pm_slack``, GM >= ``gm_db +
+    gm_slack`` and its gain crossover is not above ``1.05 wc``.
+
+    Parameters
+    ----------
+    plant : LoopPlant
+    spec : DesignSpec
+    wc : float
+        Crossover, rad/s.
+    omega, p_resp : array, optional
+        A frequency grid and the plant's response on it (default computed here).
+    Ts : float, optional
+        Sample time (default the plant's loop period).
+
+    Returns
+    -------
+    Compensator or None
+        None when no lead phase meets the margins at ``wc``.
+    """
+    Ts = plant.Ts if Ts is None else float(Ts)
+    if omega is None or p_resp is None:
+        omega = frequency_grid(plant, Ts, 800)
+        p_resp = plant.frequency_response(omega, Ts)
+    p_c = complex(plant.frequency_response(np.array([wc]), Ts)[0])
+    arg_p = _phase_at(np.append(p_resp[omega < wc], p_c), np.append(omega[omega < wc], wc), wc)
+    pm_design = spec.pm_deg + spec.pm_slack_deg
+    gm_design = spec.gm_db + spec.gm_slack_db
+    best: Compensator | None = None
+    for lead in np.arange(0.0, spec.max_lead_deg + 1e-9, 5.0):
+        phi_i = min(spec.max_pi_lag_deg, 180.0 + arg_p + lead - pm_design)
+        if phi_i < 5.0:
+            continue
+        ti = 1.0 / (wc * math.tan(math.radians(phi_i)))
+        trial = Compensator("pi-lead", 1.0, ti, float(lead), wc, prewarp=wc)
+        kp = 1.0 / abs(complex(trial.response(np.array([wc]), Ts)[0]) * p_c)
+        trial = replace(trial, Kp=kp)
+        pm, gm, wgc, _ms = fast_margins(trial.response(omega, Ts) * p_resp, omega)
+        if pm < pm_design - 0.5 or gm < gm_design or not wgc <= wc * 1.05:
+            continue
+        if best is None or trial.Ki > best.Ki:
+            best = trial
+    return best
+
+
 def design_pi_lead(
     plant: LoopPlant, spec: DesignSpec | None = None, Ts: float | None = None
 ) -> PointDesign:
@@ -338,32 +396,14 @@ def design_pi_lead(
         reason = f"sampling frequency / {spec.sample_ratio:g}"
     omega = frequency_grid(plant, Ts, 800)
     p_resp = plant.frequency_response(omega, Ts)
-    pm_design = spec.pm_deg + spec.pm_slack_deg
-    gm_design = spec.gm_db + spec.gm_slack_db
     w_floor = 0.1 / plant.T1
     wc = cap
     margins_ok_somewhere = False
     limited_by = "cap"
     while wc >= w_floor:
-        p_c = complex(plant.frequency_response(np.array([wc]), Ts)[0])
-        arg_p = _phase_at(np.append(p_resp[omega < wc], p_c), np.append(omega[omega < wc], wc), wc)
-        best: tuple[float, Compensator] | None = None
-        for lead in np.arange(0.0, spec.max_lead_deg + 1e-9, 5.0):
-            phi_i = min(spec.max_pi_lag_deg, 180.0 + arg_p + lead - pm_design)
-            if phi_i < 5.0:
-                continue
-            ti = 1.0 / (wc * math.tan(math.radians(phi_i)))
-            trial = Compensator("pi-lead", 1.0, ti, float(lead), wc, prewarp=wc)
-            kp = 1.0 / abs(complex(trial.response(np.array([wc]), Ts)[0]) * p_c)
-            trial = replace(trial, Kp=kp)
-            pm, gm, wgc, _ms = fast_margins(trial.response(omega, Ts) * p_resp, omega)
-            if pm < pm_design - 0.5 or gm < gm_design or not wgc <= wc * 1.05:
-                continue
-            if best is None or trial.Ki > best[0]:
-                best = (trial.Ki, trial)
-        if best is not None:
+        comp = best_pi_lead(plant, spec, wc, omega, p_resp, Ts)
+        if comp is not None:
             margins_ok_somewhere = True
-            comp = best[1]
             rate = peak_rate_for_upstream_step(comp, plant, spec.rate_step, Ts)
             if rate <= plant.servo_max_rate:
                 log.debug(
@@ -383,7 +423,8 @@ def design_pi_lead(
     why = "stroke-rate limit" if margins_ok_somewhere else "margin targets"
     raise ConfigError(
         f"design: no crossover between {w_floor:.3g} and {cap:.3g} rad/s meets the {why} "
-        f"(PM >= {pm_design:g} deg, GM >= {gm_design:g} dB, servo.max_rate "
+        f"(PM >= {spec.pm_deg + spec.pm_slack_deg:g} deg, GM >= "
+        f"{spec.gm_db + spec.gm_slack_db:g} dB, servo.max_rate "
         f"{plant.servo_max_rate:g} m/s) at speed {plant.speed:.4g} m/s"
     )
 

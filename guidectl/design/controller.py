@@ -365,6 +365,33 @@ class Controller:
             return self.deadband_gain * e
         return e - math.copysign((1.0 - self.deadband_gain) * b, e)
 
+    def _follow_speed(self, speed: float, dt: float) -> bool:
+        """Reschedule the gains and the feed-forward on the measured speed (nan: keep
+        them); return whether the web moves (not at standstill)."""
+        if speed != speed:  # nan: keep the gains in use
+            moving = not self._standstill
+            speed = self._speed_used if self._has_gains else self.schedule.speeds[0]
+            v_ff = self._ff_speed if self._ff_speed == self._ff_speed else speed
+        else:
+            moving = speed >= self.standstill_speed
+            v_ff = speed
+        if self.feedforward is not None and moving and v_ff > 0.0:
+            # the feed-forward follows T1 = L/V of the measured speed, not the grid's range
+            fs = self._ff_speed
+            if dt != self._ff_dt or not abs(v_ff - fs) <= self._deadband * fs:
+                self._set_feedforward(v_ff, dt)
+        lo_v, hi_v = self.schedule.speeds[0], self.schedule.speeds[-1]
+        speed = lo_v if speed < lo_v else (hi_v if speed > hi_v else speed)
+        su = self._speed_used
+        if (
+            not self._has_gains
+            or dt != self._dt_used
+            or abs(speed - su) > self._deadband * su
+            or (speed != su and speed in (lo_v, hi_v))
+        ):
+            self._set_gains(speed, dt)
+        return moving
+
     # -- the loop -------------------------------------------------------------------------
     def update(self, error: float, speed: float, dt: float, upstream: float | None = None) -> float:
         """One loop step: the stroke command for the current web error.
@@ -396,28 +423,7 @@ class Controller:
         """
         if not (dt > 0.0 and dt < math.inf):
             raise ConfigError(f"dt: must be finite and > 0 s (got {dt!r})")
-        if speed != speed:  # nan: keep the gains in use
-            moving = not self._standstill
-            speed = self._speed_used if self._has_gains else self.schedule.speeds[0]
-            v_ff = self._ff_speed if self._ff_speed == self._ff_speed else speed
-        else:
-            moving = speed >= self.standstill_speed
-            v_ff = speed
-        if self.feedforward is not None and moving and v_ff > 0.0:
-            # the feed-forward follows T1 = L/V of the measured speed, not the grid's range
-            fs = self._ff_speed
-            if dt != self._ff_dt or not abs(v_ff - fs) <= self._deadband * fs:
-                self._set_feedforward(v_ff, dt)
-        lo_v, hi_v = self.schedule.speeds[0], self.schedule.speeds[-1]
-        speed = lo_v if speed < lo_v else (hi_v if speed > hi_v else speed)
-        su = self._speed_used
-        if (
-            not self._has_gains
-            or dt != self._dt_used
-            or abs(speed - su) > self._deadband * su
-            or (speed != su and speed in (lo_v, hi_v))
-        ):
-            self._set_gains(speed, dt)
+        moving = self._follow_speed(speed, dt)
         e = self._shape(float(error))
         kp = self._kp
         if self._auto and not moving:

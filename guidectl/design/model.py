@@ -366,46 +366,23 @@ class LoopPlant:
         }
 
 
-def build_plant(
-    profile: RigProfile,
-    speed: float | None = None,
-    *,
-    stroke: float = 0.0,
-    loop_rate: float | None = None,
-    delay_cycles: int = 1,
-    order: int = 2,
-    tension: float | None = None,
-) -> LoopPlant:
-    """Linearise the guide loop of a rig at one web speed.
+def _web_polynomials(ent: Any, ext: Any, xi: float, order: int) -> tuple[NDArray[np.float64], ...]:
+    """``(n_e0, n_th, den_w, num2, den2)``: the web at the roller (thesis' ``W_e0``,
+    ``W_Ltheta`` over ``den_w``) and the exiting span to the head (``num2/den2``)."""
+    war = dynamics.web_at_roller(ent.KeL, ent.T1, ent.shear_parameter, order=order)
+    w2 = dynamics.between_rollers(ext.KeL, ext.T1, xi, order=order)
+    den_w = np.asarray(war.den[0][0], dtype=float)
+    n_e0 = _pad(np.asarray(war.num[0][0], dtype=float), den_w.size)
+    n_th = _pad(np.asarray(war.num[0][1], dtype=float), den_w.size)
+    num2, den2 = (np.asarray(x[0][0], dtype=float) for x in (w2.num, w2.den))
+    return n_e0, n_th, den_w, num2, den2
 
-    Parameters
-    ----------
-    profile : RigProfile
-        The rig (:func:`guidectl.rig.load_profile`).
-    speed : float, optional
-        Web speed, m/s, in ``(0, machine.max_speed]`` (default ``machine.speed``).
-    stroke : float, optional
-        Operating slider stroke, m (default mid-stroke).
-    loop_rate : float, optional
-        Controller rate, Hz (default ``loop.rate``).
-    delay_cycles : int, optional
-        Transport delay of the link in loop cycles (default 1).
-    order : {1, 2}
-        Web model: Ch. III or Ch. IV (default, the virtual rig's ``"second"``).
-    tension : float, optional
-        Web tension, N (default ``machine.tension``).
 
-    Returns
-    -------
-    LoopPlant
-
-    Raises
-    ------
-    ConfigError
-        Naming ``speed``, ``stroke``, ``loop_rate``, ``delay_cycles`` or ``order``.
-    """
-    V = check_speed(profile, speed)
-    rate, k = _check_loop(profile.loop_rate if loop_rate is None else loop_rate, delay_cycles)
+def _pose(
+    profile: RigProfile, stroke: float, order: int
+) -> tuple[float, tuple[float, float, float, float]]:
+    """The operating stroke (validated, as the web model's order) and the guide's pose
+    and slopes there."""
     if order not in (1, 2):
         raise ConfigError(f"order: must be 1 or 2 (got {order!r})")
     guide = profile.guide()
@@ -415,34 +392,25 @@ def build_plant(
     except (TypeError, ValueError, StrokeRangeError) as exc:
         raise ConfigError(f"stroke: {exc}") from None
     theta0, z0, dth, dzd = guide.pose(d0)
-    ent = profile.entering_span(speed=V, tension=tension)
-    ext = profile.exiting_span(speed=V, tension=tension)
-    L = ent.length
-    xi = profile.exit_sensor_fraction
-    tau = 1.0 / (2.0 * math.pi * profile.servo_corner_frequency)
+    return d0, (float(theta0), float(z0), float(dth), float(dzd))
 
-    war = dynamics.web_at_roller(ent.KeL, ent.T1, ent.shear_parameter, order=order)
-    w2 = dynamics.between_rollers(ext.KeL, ext.T1, xi, order=order)
-    den_w = np.asarray(war.den[0][0], dtype=float)
-    n_e0 = _pad(np.asarray(war.num[0][0], dtype=float), den_w.size)
-    n_th = _pad(np.asarray(war.num[0][1], dtype=float), den_w.size)
-    num2 = np.asarray(w2.num[0][0], dtype=float)
-    den2 = np.asarray(w2.den[0][0], dtype=float)
 
-    # y_L / d = dz (1 - W_e0) + L dth W_Ltheta   (common denominator den_w)
-    num_yl = dzd * (den_w - n_e0) + L * dth * n_th
-    p_cont = control.tf(
-        np.polymul(np.polymul([1.0], num_yl), num2),
-        np.polymul(np.polymul([tau, 1.0], den_w), den2),
-        inputs=["u"],
-        outputs=["y2"],
-        name="plant",
-    )
-    disturbance = control.tf(
-        np.polymul(n_e0, num2), np.polymul(den_w, den2), inputs=["y0"], outputs=["y2"]
-    )
+def _block_state_space(
+    n_e0: NDArray[np.float64],
+    n_th: NDArray[np.float64],
+    den_w: NDArray[np.float64],
+    num2: NDArray[np.float64],
+    den2: NDArray[np.float64],
+    tau: float,
+    dzd: float,
+    l_dth: float,
+) -> control.StateSpace:
+    """Block-wise realisation ``x = [d, x_web, x_exit]`` of the loop plant.
 
-    # Block-wise state space: x = [d, x_web, x_exit]
+    Inputs ``[u, y0]``, outputs ``[y2, yL, d, d_rate]``: the servo ``1/(tau s + 1)``,
+    the web at the roller (inputs ``e0 = y0 - dz d`` and ``L theta = L dth d``, common
+    denominator ``den_w``), the exiting span ``num2/den2`` driven by ``y_L``.
+    """
     Aw, Bw, Cw = _common_den_ss([n_e0, n_th], den_w)
     Ae, Be, Ce, De = _siso_ss(num2, den2)
     nw, ne = Aw.shape[0], Ae.shape[0]
@@ -454,7 +422,7 @@ def build_plant(
     A[0, 0] = -1.0 / tau
     B[0, 0] = 1.0 / tau
     # web inputs: e0 = y0 - dz d, Ltheta = L dth d
-    A[iw, 0] = -dzd * Bw[:, 0] + L * dth * Bw[:, 1]
+    A[iw, 0] = -dzd * Bw[:, 0] + l_dth * Bw[:, 1]
     A[iw, iw] = Aw
     B[iw, 1] = Bw[:, 0]
     # y_L = dz d + Cw x_w
@@ -472,10 +440,63 @@ def build_plant(
     C = np.vstack([c_y2, c_yl, c_d, c_rate])
     D = np.zeros((4, 2))
     D[3, 0] = 1.0 / tau
-    ss = control.ss(
+    return control.ss(
         A, B, C, D, inputs=["u", "y0"], outputs=["y2", "yL", "d", "d_rate"], name="plant"
     )
 
+
+def build_plant(
+    profile: RigProfile,
+    speed: float | None = None,
+    *,
+    stroke: float = 0.0,
+    loop_rate: float | None = None,
+    delay_cycles: int = 1,
+    order: int = 2,
+    tension: float | None = None,
+) -> LoopPlant:
+    """Linearise the guide loop of a rig at one web speed.
+
+    Parameters
+    ----------
+    profile : RigProfile
+        The rig (:func:`guidectl.rig.load_profile`).
+    speed, stroke, tension : float, optional
+        Web speed, m/s, in ``(0, machine.max_speed]`` (default ``machine.speed``);
+        operating slider stroke, m (default mid-stroke); web tension, N (default
+        ``machine.tension``).
+    loop_rate, delay_cycles : float, int, optional
+        Controller rate, Hz (default ``loop.rate``); transport delay of the link in
+        loop cycles (default 1).
+    order : {1, 2}
+        Web model: Ch. III or Ch. IV (default, the virtual rig's ``"second"``).
+
+    Returns
+    -------
+    LoopPlant
+
+    Raises
+    ------
+    ConfigError
+        Naming ``speed``, ``stroke``, ``loop_rate``, ``delay_cycles`` or ``order``.
+    """
+    V = check_speed(profile, speed)
+    rate, k = _check_loop(profile.loop_rate if loop_rate is None else loop_rate, delay_cycles)
+    d0, (theta0, z0, dth, dzd) = _pose(profile, stroke, order)
+    ent = profile.entering_span(speed=V, tension=tension)
+    ext = profile.exiting_span(speed=V, tension=tension)
+    L = ent.length
+    xi = profile.exit_sensor_fraction
+    tau = 1.0 / (2.0 * math.pi * profile.servo_corner_frequency)
+    n_e0, n_th, den_w, num2, den2 = _web_polynomials(ent, ext, xi, order)
+    # y_L / d = dz (1 - W_e0) + L dth W_Ltheta   (common denominator den_w)
+    num_yl = dzd * (den_w - n_e0) + L * dth * n_th
+    num_p, den_p = np.polymul(num_yl, num2), np.polymul(np.polymul([tau, 1.0], den_w), den2)
+    p_cont = control.tf(num_p, den_p, inputs=["u"], outputs=["y2"], name="plant")
+    disturbance = control.tf(
+        np.polymul(n_e0, num2), np.polymul(den_w, den2), inputs=["y0"], outputs=["y2"]
+    )
+    ss = _block_state_space(n_e0, n_th, den_w, num2, den2, tau, dzd, L * dth)
     ef_kc = (float(n_th[-1]) / float(den_w[-1])) if order == 2 else 1.0
     return LoopPlant(
         profile_name=profile.rig_name,

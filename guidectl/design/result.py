@@ -628,7 +628,7 @@ def _all_schedules(
         lo,
         int(points),
         Budget.from_profile(prof) if budget is None else budget,
-        Tolerances() if tolerances is None else tolerances,
+        Tolerances.from_profile(prof) if tolerances is None else tolerances,
     )
 
 
@@ -656,30 +656,19 @@ def design_for_profile(
     profile : RigProfile or str, optional
         The rig or a profile name / path (default ``shelton1968``).
     speed : float, optional
-        Design (reporting) speed, m/s, in ``(0, max_speed]`` (default ``machine.speed``).
-        Below the crawl speed the schedule is extended down to it.
-    loop_rate : float, optional
-        Controller rate, Hz (default ``loop.rate``).
-    delay_cycles : int
-        Link delay in loop cycles (default 1).
-    stroke : float
-        Operating slider stroke, m.
-    order : {1, 2}
-        Web model.
-    spec : DesignSpec, optional
-        Targets and rules.
-    crawl_fraction : float
-        Lowest scheduled speed over ``max_speed``.
-    points : int
-        Initial schedule grid size.
-    step : float
-        Guide-point step for the step metrics, m.
-    disturbance : float, optional
-        Upstream step, m (default ``spec.rate_step``, 1 mm).
-    budget : Budget, optional
-        Rate / noise budget (default from the profile's noise and disturbance).
-    tolerances : Tolerances, optional
-        Parameter tolerances for the robustness check (default :class:`Tolerances`).
+        Design speed, m/s, in ``(0, max_speed]`` (default ``machine.speed``; scheduled to).
+    loop_rate, delay_cycles, stroke, order
+        As for :func:`~guidectl.design.model.build_plant` (loop rate in Hz, link delay
+        in cycles, operating stroke in m, web model 1 or 2).
+    spec, budget, tolerances : optional
+        Targets and rules (:class:`DesignSpec`); the rate / noise :class:`Budget`
+        (default from the profile's noise and disturbance); the :class:`Tolerances` of
+        the robustness check (default the profile's ``[tolerances]``).
+    crawl_fraction, points : float, int
+        Lowest scheduled speed over ``max_speed``; initial schedule grid size.
+    step, disturbance : float
+        Guide-point step for the step metrics; upstream step (default
+        ``spec.rate_step``, 1 mm), m.
     standstill_fraction : float
         Standstill threshold as a fraction of ``machine.max_speed`` (default 2 %).
 
@@ -695,40 +684,66 @@ def design_for_profile(
     prof = profile if isinstance(profile, RigProfile) else load_profile(profile)
     spec = DesignSpec() if spec is None else spec
     budget = Budget.from_profile(prof) if budget is None else budget
-    tolerances = Tolerances() if tolerances is None else tolerances
+    tolerances = Tolerances.from_profile(prof) if tolerances is None else tolerances
     v = check_speed(prof, speed)
+    _check_fractions(crawl_fraction, standstill_fraction)
+    opts: dict[str, Any] = {"loop_rate": loop_rate, "delay_cycles": delay_cycles}
+    schedules = _all_schedules(
+        prof,
+        **opts,
+        stroke=stroke,
+        order=order,
+        spec=spec,
+        crawl_fraction=crawl_fraction,
+        points=points,
+        v_min=min(crawl_fraction * prof.machine_max_speed, v),
+        budget=budget,
+        tolerances=tolerances,
+    )
+    plant = build_plant(prof, v, **opts, stroke=stroke, order=order)
+    return _assemble(
+        prof,
+        plant,
+        schedules,
+        spec=spec,
+        budget=budget,
+        tolerances=tolerances,
+        step=step,
+        disturbance=spec.rate_step if disturbance is None else float(disturbance),
+        standstill_speed=standstill_fraction * prof.machine_max_speed,
+    )
+
+
+def _check_fractions(crawl_fraction: float, standstill_fraction: float) -> None:
     if not (math.isfinite(crawl_fraction) and 0.0 < crawl_fraction <= 1.0):
         raise ConfigError(f"crawl_fraction: must lie in (0, 1] (got {crawl_fraction!r})")
     if not (math.isfinite(standstill_fraction) and 0.0 <= standstill_fraction < crawl_fraction):
         raise ConfigError(
             f"standstill_fraction: must lie in [0, crawl_fraction) (got {standstill_fraction!r})"
         )
-    crawl = crawl_fraction * prof.machine_max_speed
-    sched, check, zn_sched, zn_check, simc_sched, simc_check, robust, pts = _all_schedules(
-        prof,
-        loop_rate=loop_rate,
-        delay_cycles=delay_cycles,
-        stroke=stroke,
-        order=order,
-        spec=spec,
-        crawl_fraction=crawl_fraction,
-        points=points,
-        v_min=min(crawl, v),
-        budget=budget,
-        tolerances=tolerances,
-    )
-    plant = build_plant(
-        prof, v, stroke=stroke, loop_rate=loop_rate, delay_cycles=delay_cycles, order=order
-    )
-    dist = spec.rate_step if disturbance is None else float(disturbance)
-    rate = plant.loop_rate
+
+
+def _assemble(
+    prof: RigProfile,
+    plant: LoopPlant,
+    schedules: Any,
+    *,
+    spec: DesignSpec,
+    budget: Budget,
+    tolerances: Tolerances,
+    step: float,
+    disturbance: float,
+    standstill_speed: float,
+) -> Design:
+    """The :class:`Design` at the plant's speed from the schedules of :func:`_all_schedules`."""
+    sched, check, zn_sched, zn_check, simc_sched, simc_check, robust, pts = schedules
+    v = plant.speed
     corners = [
-        (draw, _plant_at(q, rate, delay_cycles, stroke, order)(v))
+        (draw, _plant_at(q, plant.loop_rate, plant.delay_cycles, plant.stroke, plant.order)(v))
         for draw, q in tolerances.corners(prof)
     ]
     point = pts.get(v) or design_budgeted(plant, budget, corners, spec)
     ku, pu = ultimate_gain(plant)
-    fop = fit_fopdt(plant)
     return Design(
         profile=prof,
         plant=plant,
@@ -736,10 +751,10 @@ def design_for_profile(
         budget=budget,
         tolerances=tolerances,
         point=point,
-        design=_evaluate(sched.at(v), plant, step, dist),
-        zn=_evaluate(zn_sched.at(v), plant, step, dist),
-        simc=_evaluate(simc_sched.at(v), plant, step, dist),
-        fopdt=fop,
+        design=_evaluate(sched.at(v), plant, step, disturbance),
+        zn=_evaluate(zn_sched.at(v), plant, step, disturbance),
+        simc=_evaluate(simc_sched.at(v), plant, step, disturbance),
+        fopdt=fit_fopdt(plant),
         Ku=ku,
         Pu=pu,
         schedule=sched,
@@ -750,8 +765,8 @@ def design_for_profile(
         simc_schedule_check=simc_check,
         robust=robust,
         points=tuple(pts[s] for s in sched.speeds if s in pts),
-        feedforward=FeedForward.from_profile(prof, order=order, stroke=stroke),
-        standstill_speed=standstill_fraction * prof.machine_max_speed,
+        feedforward=FeedForward.from_profile(prof, order=plant.order, stroke=plant.stroke),
+        standstill_speed=standstill_speed,
     )
 
 
