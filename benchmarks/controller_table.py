@@ -23,9 +23,21 @@ web, the upstream head (so ``design`` runs with feed-forward; ``design-noff`` wi
 and the commanded stroke rate (``at rate lim`` = share of cycles the linear servo is
 asked for more than ``servo.max_rate``), but none of the rig's nonlinearity.
 
+Scoring: the true error carries the heads' drawn mounting offsets (``sensors.mounting_offset``,
+up to 50 um per head, drawn by the seed): the loop guides the *measured* edge to the guide
+point, so the web settles ``-offset`` away from it, and no controller can see that. The
+offset is the same for every controller on the same seed (the same truth draw), so the
+comparison is scored on the true error **about its run mean** (``true-mean p99``); the raw
+true p99 (offset included) is printed beside it, and so is the mean (``true bias``).
+
+Controllers: ``design``, ``design-noff`` (without feed-forward), ``simc-pi``, ``zn-pid``;
+a suffix ``@centre`` guides on the mean of heads 3 and 4 (centre guiding, the fused
+exiting-span heads) instead of head 3 alone -- its true error is then the web centre's.
+
 Usage::
 
-    python benchmarks/controller_table.py --rig shelton1968 --seconds 60 --seeds 1-5
+    nice -n 5 python benchmarks/controller_table.py --seconds 60 --seeds 1-5 --jobs 2
+    python benchmarks/controller_table.py --profile shelton1968-oversteer --seeds 1
 """
 
 from __future__ import annotations
@@ -42,13 +54,17 @@ from typing import Any
 import numpy as np
 
 from guidectl.design import design_for_profile
+from guidectl.loop.config import GuideSource
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.recorder import CycleLog
 from guidectl.rig import load_profile
 
 PATH = "rig"
-CONTROLLERS = ("design", "design-noff", "simc-pi", "zn-pid")
-"""``design-noff``: the design without its feed-forward from the upstream head."""
+CONTROLLERS = ("design", "design-noff", "simc-pi", "zn-pid", "design@centre", "simc-pi@centre")
+"""``design-noff``: the design without its feed-forward from the upstream head; ``@centre``:
+guided on the mean of the two exiting-span heads."""
+PROFILES = ("shelton1968", "shelton1968-oversteer")
+"""The default rig and the oversteering rig of the thesis' section 4.7."""
 
 
 def _read_log(path: Path) -> dict[str, np.ndarray]:
@@ -77,7 +93,8 @@ def run_case(rig: str, controller: str, seed: int, duration: float) -> dict[str,
 
     profile = load_profile(rig)
     design = _DESIGNS.get(rig) or _DESIGNS.setdefault(rig, design_for_profile(profile))
-    name, ff = (controller[:-5], False) if controller.endswith("-noff") else (controller, None)
+    name, _, source = controller.partition("@")
+    name, ff = (name[:-5], False) if name.endswith("-noff") else (name, None)
     ctrl = design.controller(name, feedforward=ff)
     rate = profile.loop_rate
     with tempfile.TemporaryDirectory() as tmp, open_inproc_rig(profile, seed=seed) as ip:
@@ -86,7 +103,11 @@ def run_case(rig: str, controller: str, seed: int, duration: float) -> dict[str,
             ip.link,
             profile,
             ctrl,
-            LoopConfig(rate_hz=rate, sensor_timeout=profile.sensors_timeout),
+            LoopConfig(
+                rate_hz=rate,
+                sensor_timeout=profile.sensors_timeout,
+                source=GuideSource(source or "edge1"),
+            ),
             clock=ip.clock,
             cycle_log=CycleLog(log_path, LOG_COLUMNS, {"kind": "controller_table"}),
         )
@@ -101,6 +122,7 @@ def run_case(rig: str, controller: str, seed: int, duration: float) -> dict[str,
     true = cols["true_error_m"][np.isfinite(cols["true_error_m"])]
     bias = float(np.mean(true)) if true.size else math.nan
     return {
+        "rig": rig,
         "controller": controller,
         "seed": seed,
         "measured_p99_um": em["p99"] * 1e3,
@@ -199,55 +221,99 @@ def _seeds(text: str) -> list[int]:
 
 
 def _fmt(x: Any, spec: str) -> str:
-    width = int(spec.split(".")[0])
-    return f"{'-':>{width}s}" if x is None else format(x, spec)
+    return "-" if x is None else format(x, spec)
+
+
+KEYS = (
+    "measured_p99_um",
+    "measured_max_um",
+    "measured_iae_mm_s",
+    "true_p99_um",
+    "true_max_um",
+    "true_iae_mm_s",
+    "true_bias_um",
+    "true_dyn_p99_um",
+    "rate_limit_share",
+)
+
+
+def _case(args: tuple[str, str, int, float, str]) -> dict[str, Any]:
+    rig, name, seed, seconds, path = args
+    case = run_case if path == PATH else run_case_model
+    return case(rig, name, seed, seconds)
+
+
+def table(rows: list[dict[str, Any]], rig: str, names: list[str]) -> list[str]:
+    """The table of one rig (mean over the seeds) as Markdown lines, with the ratios."""
+    head = (
+        "| controller | meas p99 um | meas max um | meas IAE mm.s | true p99 um (raw) "
+        "| true max um | true IAE mm.s | true bias um | **true-mean p99 um** | at rate lim |"
+    )
+    out = [head, "|" + "---|" * 10]
+    means: dict[str, dict[str, float | None]] = {}
+    for name in names:
+        rs = [r for r in rows if r["controller"] == name and r.get("rig", rig) == rig]
+        if not rs:
+            continue
+        m = {
+            k: (None if rs[0].get(k) is None else float(np.mean([r[k] for r in rs]))) for k in KEYS
+        }
+        means[name] = m
+        share = m["rate_limit_share"]
+        out.append(
+            f"| {name} | {_fmt(m['measured_p99_um'], '.1f')} | {_fmt(m['measured_max_um'], '.1f')}"
+            f" | {_fmt(m['measured_iae_mm_s'], '.3f')} | {_fmt(m['true_p99_um'], '.1f')}"
+            f" | {_fmt(m['true_max_um'], '.1f')} | {_fmt(m['true_iae_mm_s'], '.3f')}"
+            f" | {_fmt(m.get('true_bias_um'), '.1f')} | **{_fmt(m.get('true_dyn_p99_um'), '.1f')}**"
+            f" | {_fmt(None if share is None else share * 100, '.1f')} % |"
+        )
+    d = means.get("design")
+    for base in ("simc-pi", "zn-pid"):
+        b = means.get(base)
+        if d and b and b.get("true_dyn_p99_um") and b.get("true_p99_um"):
+            dyn = d["true_dyn_p99_um"] / b["true_dyn_p99_um"]
+            raw = d["true_p99_um"] / b["true_p99_um"]
+            out.append(f"\ndesign / {base}: true-mean p99 {dyn:.2f}, raw true p99 {raw:.2f}")
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--rig", default="shelton1968")
+    ap.add_argument(
+        "--profile",
+        "--rig",
+        dest="profiles",
+        default=",".join(PROFILES),
+        help="rig profile(s), comma-separated (default: the default and the oversteering rig)",
+    )
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--seeds", default="1-5")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS))
     ap.add_argument("--path", choices=["rig", "model"], default=PATH)
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes (at most 2 here)")
     ap.add_argument("--out", type=Path, help="also write the rows as JSON")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    rows = []
-    for name in args.controllers.split(","):
-        for seed in _seeds(args.seeds):
-            case = run_case if args.path == PATH else run_case_model
-            rows.append(case(args.rig, name, seed, args.seconds))
-    keys = (
-        "measured_p99_um",
-        "measured_max_um",
-        "measured_iae_mm_s",
-        "true_p99_um",
-        "true_max_um",
-        "true_iae_mm_s",
-        "true_bias_um",
-        "true_dyn_p99_um",
-        "rate_limit_share",
-    )
-    print(f"{args.rig}, {args.seconds:g} s, seeds {args.seeds}, path {args.path} (mean over seeds)")
-    print(
-        f"{'controller':12s}{'meas p99 um':>12s}{'meas max um':>12s}{'meas IAE mm.s':>14s}"
-        f"{'true p99 um':>12s}{'true max um':>12s}{'true IAE mm.s':>14s}"
-        f"{'true bias um':>13s}{'true-bias p99':>14s}{'at rate lim':>12s}"
-    )
-    for name in args.controllers.split(","):
-        rs = [r for r in rows if r["controller"] == name]
-        m = {
-            k: (None if rs[0].get(k) is None else float(np.mean([r[k] for r in rs])))
-            for k in keys
-        }
+    names = args.controllers.split(",")
+    rigs = args.profiles.split(",")
+    cases = [
+        (rig, name, seed, args.seconds, args.path)
+        for rig in rigs
+        for name in names
+        for seed in _seeds(args.seeds)
+    ]
+    if args.jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+            rows = list(pool.map(_case, cases))
+    else:
+        rows = [_case(c) for c in cases]
+    for rig in rigs:
         print(
-            f"{name:12s}{_fmt(m['measured_p99_um'], '12.1f')}{_fmt(m['measured_max_um'], '12.1f')}"
-            f"{_fmt(m['measured_iae_mm_s'], '14.3f')}{_fmt(m['true_p99_um'], '12.1f')}"
-            f"{_fmt(m['true_max_um'], '12.1f')}{_fmt(m['true_iae_mm_s'], '14.3f')}"
-            f"{_fmt(m.get('true_bias_um'), '13.1f')}{_fmt(m.get('true_dyn_p99_um'), '14.1f')}"
-            f"{m['rate_limit_share'] * 100:11.1f}%"
+            f"\n{rig}: {args.seconds:g} s, seeds {args.seeds}, path {args.path} (mean over seeds)\n"
         )
+        print("\n".join(table(rows, rig, names)))
     if args.out:
         args.out.write_text(json.dumps(rows, indent=1))
 

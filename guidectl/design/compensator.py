@@ -29,10 +29,22 @@ up to the servo corner the plant is a nearly flat gain (0.6-0.8) with modest lag
   phi_m - phi_i``. Extra lead lets ``phi_i`` grow but costs ``sqrt(alpha)``; it pays
   (to first order) only while ``180 + arg P - PM < 45 deg``. On the shipped rigs at 1 kHz with one
   delay cycle the plant keeps 130-160 deg at the capped crossover, so the search picks
-  **no lead** and a PI whose zero sits above crossover (integral-dominant, ``phi_i``
-  at its 80 deg cap, which keeps a proportional part for 1.5 % less ``Ki`` than pure
-  integral action); the lead switches in by itself for longer delays or slower loops
-  (``--delay-cycles``, ``--loop-rate``), which is why the structure has it.
+  **no lead** and the PI lag at its cap; the lead switches in by itself for longer
+  delays or slower loops (``--delay-cycles``, ``--loop-rate``), which is why the
+  structure has it.
+* **The PI lag cap (30 deg: the PI zero at 0.58 omega_c) comes from the drive's lost
+  motion**, which the linear model lacks. On the linear plant the largest ``Ki`` is an
+  integral-dominant PI (lag 80 deg, zero above crossover). On the honest rig, whose
+  ball screw has 25 um of backlash and Coulomb friction, that controller hunts: with
+  neither noise nor disturbance the web oscillates at ~2 Hz, 6.4 um rms (backlash's
+  describing function adds up to 90 deg of lag at small amplitudes, and an
+  integral-dominant loop keeps a phase below -90 deg over the whole band under
+  crossover, where the backlash locus lies). Measured (lockstep, seed 1, 12 s, no
+  noise, no disturbance; web rms) by cap: 80 deg 6.4 um, 60 deg 3.5, 45 deg 1.7, 30 deg
+  1.9 (the SIMC PI: 1.0); true p99 about the mean under the full default disturbance
+  and noise: 21.2 / 15.8 / 14.2 / 12.1 um on the default rig, 30.2 / - / 16.2 / 15.2 um
+  on the oversteering rig. The feed-forward carries the disturbance, so the feedback
+  loses little by giving up integral gain.
 
 Against Ziegler-Nichols
 -----------------------
@@ -57,7 +69,7 @@ Design rule (``design_pi_lead``)
    linear servo model (and the rate limit, which the linear model lacks) matter
    little; a twentieth of the sampling frequency keeps Tustin and the hold honest.
 2. Lead ``phi_m`` in ``0..60 deg`` (5 deg steps) centred on ``omega_c``; PI lag
-   ``phi_i = min(80 deg, 180 + arg P(omega_c) + phi_m - PM_design)``;
+   ``phi_i = min(max_pi_lag (30 deg), 180 + arg P(omega_c) + phi_m - PM_design)``;
    ``Kp`` sets ``|L(omega_c)| = 1``. ``PM_design = 45 + 5`` deg and ``GM_design = 6 + 2`` dB
    on the **discrete** loop with the delay, the slack covering gain-schedule
    interpolation. The ``phi_m`` with the largest ``Ki`` that meets the margins wins.
@@ -243,7 +255,8 @@ class DesignSpec:
     max_lead_deg : float
         Largest lead phase.
     max_pi_lag_deg : float
-        Largest PI phase lag at crossover (keeps a proportional part).
+        Largest PI phase lag at crossover (default 30 deg: a proportional-dominant PI
+        that does not hunt with the drive's backlash; see the module notes).
     rate_step : float
         Upstream step for the rate check, m.
     step_ratio : float
@@ -257,7 +270,7 @@ class DesignSpec:
     servo_ratio: float = 3.0
     sample_ratio: float = 20.0
     max_lead_deg: float = 60.0
-    max_pi_lag_deg: float = 80.0
+    max_pi_lag_deg: float = 30.0
     rate_step: float = 1e-3
     step_ratio: float = 0.9
 

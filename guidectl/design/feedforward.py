@@ -13,6 +13,11 @@ The stroke that cancels the upstream web's effect on ``y2`` is therefore::
     u_ff = F(s) y0,   F = -Pd/P = -(tau s + 1) W_e0 / (y_L/d)
                        = -(tau s + 1) n_e0(T1 s) / num_yl(T1 s)
 
+and, because the stroke arrives ``D`` late (the upstream head's lag, the link's delay,
+half a sample of the hold: about 3.5 ms on the shipped rigs, against ``T1`` of
+0.2 s), the servo factor is widened to ``(tau + D) s + 1`` (first-order prediction
+``e^{sD} ~ 1 + sD``; :attr:`FeedForward.lead_time`).
+
 ``W2`` cancels (the feed-forward acts before the exiting span), and ``F`` is proper
 (``deg num_yl >= deg n_e0 + 1`` for the second-order model, biproper for the first)
 with its poles at the zeros of ``y_L/d``, which are in the left half plane for a
@@ -93,6 +98,11 @@ class FeedForward:
         Servo time constant, s (0: the servo is not inverted).
     gain : float
         Scale on the whole filter (1 = full cancellation).
+    lead_time : float
+        How late the feed-forward's stroke arrives against the web it answers, s: the
+        upstream head's lag, the link delay and half a sample of the hold. It is
+        compensated to first order (``e^{s D} ~ 1 + s D``) in the servo factor, which
+        becomes ``(tau + D) s + 1`` (the order of ``F`` does not change).
     """
 
     span_length: float
@@ -100,6 +110,7 @@ class FeedForward:
     num_yl: tuple[float, ...]
     servo_tau: float
     gain: float = 1.0
+    lead_time: float = 0.0
 
     @classmethod
     def from_profile(
@@ -110,6 +121,8 @@ class FeedForward:
         stroke: float = 0.0,
         invert_servo: bool = True,
         tension: float | None = None,
+        delay_cycles: int = 1,
+        lead_time: float | None = None,
     ) -> FeedForward:
         """The feed-forward of a rig profile (its nominal web, the guide at ``stroke``).
 
@@ -124,6 +137,11 @@ class FeedForward:
             Include the servo's ``tau s + 1`` (default) or not.
         tension : float, optional
             Web tension, N (default ``machine.tension``).
+        delay_cycles : int
+            Link delay in loop cycles (default 1), part of the default ``lead_time``.
+        lead_time : float, optional
+            See the class attributes (default ``sensors.lag + (delay_cycles + 1/2) /
+            loop.rate``; 0 with ``invert_servo=False``).
         """
         ent = profile.entering_span(tension=tension)
         _, _, dth, dzd = profile.guide().pose(float(stroke))
@@ -133,6 +151,11 @@ class FeedForward:
         n_th = _pad(np.asarray(war.num[0][1], dtype=float), den_w.size)
         num_yl = dzd * (den_w - n_e0) + ent.length * dth * n_th
         tau = 1.0 / (2.0 * math.pi * profile.servo_corner_frequency) if invert_servo else 0.0
+        if lead_time is None:
+            lag = profile.sensors_lag or 0.0
+            lead_time = lag + (delay_cycles + 0.5) / profile.loop_rate if invert_servo else 0.0
+        if not (math.isfinite(lead_time) and lead_time >= 0.0):
+            raise ConfigError(f"lead_time: must be finite and >= 0 s (got {lead_time!r})")
         roots = np.roots(np.trim_zeros(num_yl, "f"))
         if np.any(roots.real >= 0.0):
             raise ConfigError(
@@ -143,6 +166,7 @@ class FeedForward:
             n_e0=tuple(float(v) for v in np.trim_zeros(n_e0, "f")),
             num_yl=tuple(float(v) for v in np.trim_zeros(num_yl, "f")),
             servo_tau=float(tau),
+            lead_time=float(lead_time),
         )
 
     # -- the filter --------------------------------------------------------------------
@@ -156,7 +180,7 @@ class FeedForward:
             n = len(p) - 1
             return np.array([c * t1 ** (n - i) for i, c in enumerate(p)])
 
-        num = -self.gain * np.polymul(scaled(self.n_e0), [self.servo_tau, 1.0])
+        num = -self.gain * np.polymul(scaled(self.n_e0), [self.servo_tau + self.lead_time, 1.0])
         den = scaled(self.num_yl)
         return np.asarray(np.trim_zeros(np.asarray(num, dtype=float), "f"), dtype=float), den
 
@@ -184,6 +208,7 @@ class FeedForward:
             "n_e0_in_T1s": list(self.n_e0),
             "num_yl_in_T1s": list(self.num_yl),
             "servo_tau_s": self.servo_tau,
+            "lead_time_s": self.lead_time,
             "gain": self.gain,
             "dc_gain": self.dc_gain,
         }

@@ -765,7 +765,9 @@ def _assemble(
         simc_schedule_check=simc_check,
         robust=robust,
         points=tuple(pts[s] for s in sched.speeds if s in pts),
-        feedforward=FeedForward.from_profile(prof, order=plant.order, stroke=plant.stroke),
+        feedforward=FeedForward.from_profile(
+            prof, order=plant.order, stroke=plant.stroke, delay_cycles=plant.delay_cycles
+        ),
         standstill_speed=standstill_speed,
     )
 

@@ -116,7 +116,7 @@ def test_feedforward_is_rescheduled_on_T1() -> None:
         t1 = ff.span_length / v
         # F(s) at s = j/T1 is the same at every speed apart from the servo term
         s = 1j / t1
-        f = np.polyval(num, s) / np.polyval(den, s) / (ff.servo_tau * s + 1.0)
+        f = np.polyval(num, s) / np.polyval(den, s) / ((ff.servo_tau + ff.lead_time) * s + 1.0)
         f0 = np.polyval(ff.n_e0, 1j) / np.polyval(ff.num_yl, 1j)
         assert f == pytest.approx(-f0, rel=1e-12)
     assert ff.dc_gain == pytest.approx(-ff.n_e0[-1] / ff.num_yl[-1])
