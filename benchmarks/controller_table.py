@@ -59,6 +59,8 @@ from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.recorder import CycleLog
 from guidectl.rig import load_profile
 
+log = logging.getLogger("controller_table")
+
 PATH = "rig"
 CONTROLLERS = ("design", "design-noff", "simc-pi", "zn-pid", "design@centre", "simc-pi@centre")
 """``design-noff``: the design without its feed-forward from the upstream head; ``@centre``:
@@ -302,20 +304,36 @@ def main() -> None:
         for name in names
         for seed in _seeds(args.seeds)
     ]
+    rows: list[dict[str, Any]] = []
+
+    def done(row: dict[str, Any]) -> None:
+        # each finished case at once (stderr, and the JSON file): a long table that is
+        # stopped early still leaves its finished cases
+        rows.append(row)
+        log.warning(
+            "%s %s seed %d: true-mean p99 %.1f um",
+            row.get("rig"),
+            row["controller"],
+            row["seed"],
+            row.get("true_dyn_p99_um", math.nan),
+        )
+        if args.out:
+            args.out.write_text(json.dumps(rows, indent=1))
+
     if args.jobs > 1:
         from concurrent.futures import ProcessPoolExecutor
 
         with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-            rows = list(pool.map(_case, cases))
+            for row in pool.map(_case, cases):
+                done(row)
     else:
-        rows = [_case(c) for c in cases]
+        for c in cases:
+            done(_case(c))
     for rig in rigs:
         print(
             f"\n{rig}: {args.seconds:g} s, seeds {args.seeds}, path {args.path} (mean over seeds)\n"
         )
         print("\n".join(table(rows, rig, names)))
-    if args.out:
-        args.out.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

@@ -40,7 +40,14 @@ from hil.plans import SweepSettings
 from hil.runner import ProgressCallback
 from hil.sweep_results import SweepResult, json_safe
 
-__all__ = ["AutotuneResult", "achieved_margins", "autotune", "write_fitted_profile"]
+__all__ = [
+    "AutotuneResult",
+    "achieved_margins",
+    "autotune",
+    "predicted_margins",
+    "verify",
+    "write_fitted_profile",
+]
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +60,7 @@ class AutotuneResult:
     profile_path: Path
     fit: dict[str, Any]
     truth: dict[str, Any]
-    predicted: dict[str, float]
+    predicted: dict[str, Any]
     achieved: dict[str, float]
     checks: dict[str, bool]
 
@@ -163,22 +170,17 @@ def autotune(
     ----------
     out : str or Path
         Result directory (must not hold an earlier autotune's sweeps).
-    rig : str, optional
+    rig, seed : str, int
         Rig profile the virtual rig runs and the design starts from (default
-        ``shelton1968``).
-    seed : int
-        The virtual rig's seed (both sweeps: the same truth).
-    fidelity : {"first", "second", "numeric"}
-        The virtual rig's web model.
-    noise : bool
-        Sensor noise on (default).
-    settings : SweepSettings, optional
-        How each point is measured.
-    points : tuple of float, optional
-        ``omega T1`` points of the open-loop sweep (default the thesis').
-    verify_ratios : tuple of float
-        Closed-loop points as multiples of the predicted crossover.
-    progress : ProgressCallback, optional
+        ``shelton1968``); the virtual rig's seed (both sweeps: the same truth).
+    fidelity, noise : str, bool
+        The virtual rig's web model (``first``, ``second``, ``numeric``, ``machine``);
+        sensor noise on (default).
+    settings, progress : SweepSettings, ProgressCallback, optional
+        How each point is measured; progress reports.
+    points, verify_ratios : tuple of float
+        ``omega T1`` points of the open-loop sweep (default the thesis'); closed-loop
+        points as multiples of the predicted crossover.
     kl_t1_tolerance, crossover_tolerance, pm_tolerance_deg : float
         The checks: fitted ``KL`` and ``T1`` against the rig's truth (relative),
         achieved crossover (relative) and phase margin (deg) against the prediction.
@@ -201,56 +203,27 @@ def autotune(
     }
     ol = sweep("steering-guide", out / "open-loop", rig=rig_arg, points=points, **common)
     fit = fit_sweep(ol)
-    fd = fit.to_dict()
-    fitted = profile_from_fit(base, fd)
+    fitted = profile_from_fit(base, fit.to_dict())
     prof_path = write_fitted_profile(
         rig_arg,
         fitted.web_modulus,
         out / "profile.toml",
         f"{base.rig_name} with the web fitted by hil autotune from {out / 'open-loop'}",
     )
-    design = design_for_profile(load_profile(prof_path))
-    m = design.design.margins
-    predicted = {
-        "crossover_hz": m.crossover_hz,
-        "phase_margin_deg": m.phase_margin_deg,
-        "gain_margin_db": m.gain_margin_db,
-        "binding": design.point.binding,
-    }
-    freqs = [r * m.crossover_hz for r in verify_ratios]
-    # the closed loop runs the fitted design on the original rig (its truth, same seed)
-    extra = ["--seed", str(int(seed)), "--no-disturbance"] + ([] if noise else ["--no-noise"])
-    with VirtualRig(
-        "socketcand", rig=rig_arg, clock="lockstep", fidelity=fidelity, extra_args=extra
-    ) as vr:
-        cfg = vr.link_config(rx_buffer_size=RX_BUFFER)
-        lk = open_link(cfg.pop("kind"), **cfg)
-        try:
-            cl = sweep(
-                "closed-loop",
-                out / "closed-loop",
-                rig=str(prof_path),
-                freqs=freqs,
-                link=lk,
-                rig_info=virtual_rig_info(vr, noise=noise, fidelity=fidelity),
-                **common,
-            )
-        finally:
-            lk.shutdown()
+    predicted = predicted_margins(prof_path)
+    freqs = [r * predicted["crossover_hz"] for r in verify_ratios]
+    cl = _closed_loop_sweep(out, rig_arg, prof_path, freqs, common)
     achieved = achieved_margins(cl)
     truth = {k: ol.header.get("rig", {}).get(k) for k in ("KL", "T1_s", "L_over_L1", "speed_m_s")}
-    checks: dict[str, bool] = {}
-    for name, key in (("KL", "KL"), ("T1", "T1_s")):
-        tv = truth.get(key)
-        fv = fit[name] if name in fit.parameters else math.nan
-        checks[f"{name}_within_{kl_t1_tolerance:g}"] = bool(
-            tv is not None and abs(fv / float(tv) - 1.0) <= kl_t1_tolerance
-        )
-    checks["crossover_within"] = bool(
-        abs(achieved["crossover_hz"] / predicted["crossover_hz"] - 1.0) <= crossover_tolerance
-    )
-    checks["phase_margin_within"] = bool(
-        abs(achieved["phase_margin_deg"] - predicted["phase_margin_deg"]) <= pm_tolerance_deg
+    fitted_kl_t1 = {n: fit[n] if n in fit.parameters else math.nan for n in ("KL", "T1")}
+    checks = verify(
+        fitted_kl_t1,
+        truth,
+        predicted,
+        achieved,
+        kl_t1_tolerance=kl_t1_tolerance,
+        crossover_tolerance=crossover_tolerance,
+        pm_tolerance_deg=pm_tolerance_deg,
     )
     res = AutotuneResult(
         out=out,
@@ -265,6 +238,90 @@ def autotune(
     (out / "autotune.json").write_text(json.dumps(res.to_dict(), indent=1), encoding="utf-8")
     log.info("autotune: %s", "passed" if res.passed else "FAILED")
     return res
+
+
+def predicted_margins(profile_path: str | Path) -> dict[str, Any]:
+    """The design's predicted crossover (Hz), phase / gain margin and what binds, for a
+    profile (the fitted one): :func:`guidectl.design.design_for_profile` at its speed."""
+    design = design_for_profile(load_profile(profile_path))
+    m = design.design.margins
+    return {
+        "crossover_hz": float(m.crossover_hz),
+        "phase_margin_deg": float(m.phase_margin_deg),
+        "gain_margin_db": float(m.gain_margin_db),
+        "binding": design.point.binding,
+    }
+
+
+def _closed_loop_sweep(
+    out: Path, rig_arg: str, prof_path: Path, freqs: list[float], common: dict[str, Any]
+) -> SweepResult:
+    """The fitted design's loop swept on the original rig (its truth: the same seed)."""
+    noise = bool(common["noise"])
+    fidelity = str(common["fidelity"])
+    extra = ["--seed", str(int(common["seed"])), "--no-disturbance"]
+    extra += [] if noise else ["--no-noise"]
+    with VirtualRig(
+        "socketcand", rig=rig_arg, clock="lockstep", fidelity=fidelity, extra_args=extra
+    ) as vr:
+        cfg = vr.link_config(rx_buffer_size=RX_BUFFER)
+        lk = open_link(cfg.pop("kind"), **cfg)
+        try:
+            return sweep(
+                "closed-loop",
+                out / "closed-loop",
+                rig=str(prof_path),
+                freqs=freqs,
+                link=lk,
+                rig_info=virtual_rig_info(vr, noise=noise, fidelity=fidelity),
+                **common,
+            )
+        finally:
+            lk.shutdown()
+
+
+def verify(
+    fitted: dict[str, float],
+    truth: dict[str, Any],
+    predicted: dict[str, Any],
+    achieved: dict[str, float],
+    *,
+    kl_t1_tolerance: float = 0.02,
+    crossover_tolerance: float = 0.10,
+    pm_tolerance_deg: float = 5.0,
+) -> dict[str, bool]:
+    """The autotune checks: fit against truth, achieved against predicted margins.
+
+    Parameters
+    ----------
+    fitted : dict
+        Fitted ``KL`` and ``T1`` (s).
+    truth : dict
+        The rig's true ``KL`` and ``T1_s`` (sweep header; a missing value fails).
+    predicted, achieved : dict
+        ``crossover_hz`` and ``phase_margin_deg`` of the design and of the closed-loop
+        sweep (:func:`achieved_margins`).
+    kl_t1_tolerance, crossover_tolerance, pm_tolerance_deg : float
+        Relative tolerance of ``KL`` / ``T1`` and of the crossover; phase margin, deg.
+
+    Returns
+    -------
+    dict of str to bool
+        ``KL_within_<tol>``, ``T1_within_<tol>``, ``crossover_within``,
+        ``phase_margin_within``.
+    """
+    checks: dict[str, bool] = {}
+    for name, key in (("KL", "KL"), ("T1", "T1_s")):
+        tv = truth.get(key)
+        fv = float(fitted.get(name, math.nan))
+        checks[f"{name}_within_{kl_t1_tolerance:g}"] = bool(
+            tv is not None and abs(fv / float(tv) - 1.0) <= kl_t1_tolerance
+        )
+    fc_p, fc_a = float(predicted["crossover_hz"]), float(achieved["crossover_hz"])
+    pm_p, pm_a = float(predicted["phase_margin_deg"]), float(achieved["phase_margin_deg"])
+    checks["crossover_within"] = bool(abs(fc_a / fc_p - 1.0) <= crossover_tolerance)
+    checks["phase_margin_within"] = bool(abs(pm_a - pm_p) <= pm_tolerance_deg)
+    return checks
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

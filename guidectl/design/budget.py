@@ -20,10 +20,11 @@ first crossover at which all of these hold:
     the sensor noise reaching the slider moves the *true* web at the sensing head by
     at most ``noise_share`` of the sensor's own noise (rms, ``T(z) n``): beyond it the
     guide shakes the web more than it rejects. The default 0.15 is chosen for the loop
-    with its feed-forward, which carries the measured upstream disturbance: measured on
-    the mismatched linear plant (``benchmarks/controller_table.py --path model``), true
-    p99 12.9 um at 0.25 (10.3 Hz), 8.1 um at 0.15 (4.9 Hz); without feed-forward the
-    trend reverses (16.4 um at 0.25, 22.0 um at 0.15).
+    with its feed-forward, which carries the measured upstream disturbance (measured
+    with the earlier integral-dominant PI on the mismatched linear plant,
+    ``benchmarks/controller_table.py --path model``: true p99 12.9 um at 0.25, 8.1 um at
+    0.15; without feed-forward the trend reverses). With the 30 deg PI lag cap it binds
+    at 3.2 Hz on the default and the oversteering rig.
 
 The constraint that failed at the next higher crossover is the one that **binds**
 (``sampling`` if the ceiling itself passes). Noise figures are exact H2 norms of the
