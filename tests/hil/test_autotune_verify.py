@@ -9,6 +9,7 @@ import math
 import control
 import numpy as np
 import pytest
+from scipy.optimize import brentq
 
 from guidectl.design import DesignSpec, build_plant
 from guidectl.design.compensator import best_pi_lead
@@ -38,10 +39,16 @@ def design_loop():
     p = build_plant(load_profile("shelton1968"))
     comp = best_pi_lead(p, DesignSpec(), 2 * math.pi * 3.2)
     assert comp is not None
-    # the discrete loop as python-control sees it (not the design's own margin code)
+    # the discrete loop as python-control sees it (not the design's own margin code); its
+    # gain crossing between 1.6 and 6.4 Hz (the verify points) found exactly by brentq
     L = control.ss(comp.discrete(p.Ts)) * control.ss(p.discrete())
-    gm, pm, _wg, wc = control.stability_margins(L)
-    return p, L, float(pm), float(wc) / (2 * math.pi)
+
+    def resp(f: float) -> complex:
+        return complex(np.asarray(L(np.exp(2j * math.pi * f * p.Ts))).ravel()[0])
+
+    fc = brentq(lambda f: abs(resp(f)) - 1.0, 1.6, 6.4, xtol=1e-9)
+    pm = math.degrees(np.angle(resp(fc))) % 360.0 - 180.0
+    return p, L, float(pm), float(fc)
 
 
 def test_achieved_margins_match_python_control_on_the_verify_points(design_loop) -> None:
