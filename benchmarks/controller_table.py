@@ -273,8 +273,8 @@ def table(rows: list[dict[str, Any]], rig: str, names: list[str]) -> list[str]:
     for base in ("simc-pi", "zn-pid"):
         b = means.get(base)
         if d and b and b.get("true_dyn_p99_um") and b.get("true_p99_um"):
-            dyn = d["true_dyn_p99_um"] / b["true_dyn_p99_um"]
-            raw = d["true_p99_um"] / b["true_p99_um"]
+            dyn = float(d["true_dyn_p99_um"] or math.nan) / float(b["true_dyn_p99_um"] or math.nan)
+            raw = float(d["true_p99_um"] or math.nan) / float(b["true_p99_um"] or math.nan)
             out.append(f"\ndesign / {base}: true-mean p99 {dyn:.2f}, raw true p99 {raw:.2f}")
     return out
 

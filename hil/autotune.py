@@ -204,27 +204,16 @@ def autotune(
     ol = sweep("steering-guide", out / "open-loop", rig=rig_arg, points=points, **common)
     fit = fit_sweep(ol)
     fitted = profile_from_fit(base, fit.to_dict())
-    prof_path = write_fitted_profile(
-        rig_arg,
-        fitted.web_modulus,
-        out / "profile.toml",
-        f"{base.rig_name} with the web fitted by hil autotune from {out / 'open-loop'}",
-    )
+    note = f"{base.rig_name} with the web fitted by hil autotune from {out / 'open-loop'}"
+    prof_path = write_fitted_profile(rig_arg, fitted.web_modulus, out / "profile.toml", note)
     predicted = predicted_margins(prof_path)
     freqs = [r * predicted["crossover_hz"] for r in verify_ratios]
     cl = _closed_loop_sweep(out, rig_arg, prof_path, freqs, common)
     achieved = achieved_margins(cl)
     truth = {k: ol.header.get("rig", {}).get(k) for k in ("KL", "T1_s", "L_over_L1", "speed_m_s")}
     fitted_kl_t1 = {n: fit[n] if n in fit.parameters else math.nan for n in ("KL", "T1")}
-    checks = verify(
-        fitted_kl_t1,
-        truth,
-        predicted,
-        achieved,
-        kl_t1_tolerance=kl_t1_tolerance,
-        crossover_tolerance=crossover_tolerance,
-        pm_tolerance_deg=pm_tolerance_deg,
-    )
+    tol = (kl_t1_tolerance, crossover_tolerance, pm_tolerance_deg)
+    checks = verify(fitted_kl_t1, truth, predicted, achieved, *tol)
     res = AutotuneResult(
         out=out,
         profile_path=prof_path,
@@ -285,7 +274,6 @@ def verify(
     truth: dict[str, Any],
     predicted: dict[str, Any],
     achieved: dict[str, float],
-    *,
     kl_t1_tolerance: float = 0.02,
     crossover_tolerance: float = 0.10,
     pm_tolerance_deg: float = 5.0,
