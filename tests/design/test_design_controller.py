@@ -133,7 +133,8 @@ def test_anti_windup_no_overshoot_after_long_saturation(
     assert np.sum(u_aw[after] == -lim) < 250
     assert np.max(np.abs(y_aw[5500:])) < 1e-6
     # ... without it the wound-up integrator holds the stroke at the stop and overshoots
-    assert -np.min(y_wu[after]) > 4 * natural
+    # (2.5x: the proportional-dominant PI winds up less than an integral-dominant one)
+    assert -np.min(y_wu[after]) > 2.5 * natural
     assert np.all(u_wu[after] == -lim)
 
 

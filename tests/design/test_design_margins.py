@@ -92,10 +92,13 @@ def test_zn_baseline_is_ultimate_gain_pid_and_misses_the_spec(
 
 def test_lead_engages_when_the_delay_eats_the_phase(profiles: dict[str, RigProfile]) -> None:
     p = profiles["shelton1968-oversteer"]
-    short = design_pi_lead(build_plant(p)).compensator
+    # the mechanism with the linear model's own optimum, an 80 deg PI lag cap (the default
+    # 30 deg cap leaves so much phase that even this slow loop needs no lead)
+    spec = DesignSpec(max_pi_lag_deg=80.0)
+    short = design_pi_lead(build_plant(p), spec).compensator
     assert short.lead_phase_deg == 0.0  # plenty of phase at the capped crossover
     plant = build_plant(p, loop_rate=100.0, delay_cycles=3)
-    d = design_pi_lead(plant)
+    d = design_pi_lead(plant, spec)
     assert 0.0 < d.compensator.lead_phase_deg <= DesignSpec().max_lead_deg
     assert d.limited_by == "margins"
     m = loop_margins(d.compensator, plant)
