@@ -20,10 +20,11 @@ first crossover at which all of these hold:
     the sensor noise reaching the slider moves the *true* web at the sensing head by
     at most ``noise_share`` of the sensor's own noise (rms, ``T(z) n``): beyond it the
     guide shakes the web more than it rejects. The default 0.15 is chosen for the loop
-    with its feed-forward, which carries the measured upstream disturbance: measured on
-    the mismatched linear plant (``benchmarks/controller_table.py --path model``), true
-    p99 12.9 um at 0.25 (10.3 Hz), 8.1 um at 0.15 (4.9 Hz); without feed-forward the
-    trend reverses (16.4 um at 0.25, 22.0 um at 0.15).
+    with its feed-forward, which carries the measured upstream disturbance (measured
+    with the earlier integral-dominant PI on the mismatched linear plant,
+    ``benchmarks/controller_table.py --path model``: true p99 12.9 um at 0.25, 8.1 um at
+    0.15; without feed-forward the trend reverses). With the 30 deg PI lag cap it binds
+    at 3.2 Hz on the default and the oversteering rig.
 
 The constraint that failed at the next higher crossover is the one that **binds**
 (``sampling`` if the ceiling itself passes). Noise figures are exact H2 norms of the
@@ -45,7 +46,7 @@ import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
 from guidectl.design.analysis import closed_loop, fast_margins, frequency_grid
-from guidectl.design.compensator import Compensator, DesignSpec, _phase_at
+from guidectl.design.compensator import Compensator, DesignSpec, best_pi_lead
 from guidectl.design.model import LoopPlant
 from guidectl.errors import ConfigError
 from guidectl.rig.profile import RigProfile
@@ -67,8 +68,9 @@ log = logging.getLogger(__name__)
 class Tolerances:
     """Relative tolerances of the rig's parameters (``0.1`` = +-10 %).
 
-    The defaults stand in for a profile ``[tolerances]`` section: modulus +-10 %,
-    thickness +-5 %, tension +-10 %, servo corner +-20 %.
+    :meth:`from_profile` reads a profile's ``[tolerances]``; the defaults (modulus
+    +-10 %, thickness +-5 %, tension +-10 %, servo corner +-20 %, the shipped profiles'
+    values) stand in for a profile without that section.
     """
 
     modulus: float = 0.10
@@ -80,6 +82,19 @@ class Tolerances:
         for k, v in asdict(self).items():
             if not (math.isfinite(v) and 0.0 <= v < 1.0):
                 raise ConfigError(f"tolerances.{k}: must lie in [0, 1) (got {v!r})")
+
+    @classmethod
+    def from_profile(cls, profile: RigProfile) -> Tolerances:
+        """The profile's ``[tolerances]`` of the four parameters the linear model has.
+
+        A profile without a ``[tolerances]`` section (every fraction 0) gets the class
+        defaults, so the design is still checked off its nominal point.
+        """
+        values = {k: profile.tolerance(k) for k in ("modulus", "thickness", "tension")}
+        values["servo_corner"] = profile.tolerance("servo_corner")
+        if not any(values.values()):
+            return cls()
+        return cls(**values)
 
     def corners(self, profile: RigProfile) -> list[tuple[dict[str, float], RigProfile]]:
         """Every corner of the tolerance box: ``(relative draw, profile)`` pairs."""
@@ -345,31 +360,6 @@ class PointBudgetDesign:
         }
 
 
-def _best_pi_lead(plant: LoopPlant, spec: DesignSpec, wc: float) -> Compensator | None:
-    Ts = plant.Ts
-    omega = frequency_grid(plant, Ts, 800)
-    p_resp = plant.frequency_response(omega, Ts)
-    p_c = complex(plant.frequency_response(np.array([wc]), Ts)[0])
-    arg_p = _phase_at(np.append(p_resp[omega < wc], p_c), np.append(omega[omega < wc], wc), wc)
-    pm_design = spec.pm_deg + spec.pm_slack_deg
-    gm_design = spec.gm_db + spec.gm_slack_db
-    best: Compensator | None = None
-    for lead in np.arange(0.0, spec.max_lead_deg + 1e-9, 5.0):
-        phi_i = min(spec.max_pi_lag_deg, 180.0 + arg_p + lead - pm_design)
-        if phi_i < 5.0:
-            continue
-        ti = 1.0 / (wc * math.tan(math.radians(phi_i)))
-        trial = Compensator("pi-lead", 1.0, ti, float(lead), wc, prewarp=wc)
-        kp = 1.0 / abs(complex(trial.response(np.array([wc]), Ts)[0]) * p_c)
-        trial = replace(trial, Kp=kp)
-        pm, gm, wgc, _ms = fast_margins(trial.response(omega, Ts) * p_resp, omega)
-        if pm < pm_design - 0.5 or gm < gm_design or not wgc <= wc * 1.05:
-            continue
-        if best is None or trial.Ki > best.Ki:
-            best = trial
-    return best
-
-
 def design_budgeted(
     plant: LoopPlant,
     budget: Budget,
@@ -402,7 +392,7 @@ def design_budgeted(
     floor = 0.1 / plant.T1
     rejected: list[tuple[float, str]] = []
     while wc >= floor:
-        comp = _best_pi_lead(plant, spec, wc)
+        comp = best_pi_lead(plant, spec, wc)
         why = ""
         rep: BudgetReport | None = None
         rob: tuple[float, float, dict[str, float], dict[str, float], bool] | None = None

@@ -29,10 +29,22 @@ up to the servo corner the plant is a nearly flat gain (0.6-0.8) with modest lag
   phi_m - phi_i``. Extra lead lets ``phi_i`` grow but costs ``sqrt(alpha)``; it pays
   (to first order) only while ``180 + arg P - PM < 45 deg``. On the shipped rigs at 1 kHz with one
   delay cycle the plant keeps 130-160 deg at the capped crossover, so the search picks
-  **no lead** and a PI whose zero sits above crossover (integral-dominant, ``phi_i``
-  at its 80 deg cap, which keeps a proportional part for 1.5 % less ``Ki`` than pure
-  integral action); the lead switches in by itself for longer delays or slower loops
-  (``--delay-cycles``, ``--loop-rate``), which is why the structure has it.
+  **no lead** and the PI lag at its cap; the lead switches in by itself for longer
+  delays or slower loops (``--delay-cycles``, ``--loop-rate``), which is why the
+  structure has it.
+* **The PI lag cap (30 deg: the PI zero at 0.58 omega_c) comes from the drive's lost
+  motion**, which the linear model lacks. On the linear plant the largest ``Ki`` is an
+  integral-dominant PI (lag 80 deg, zero above crossover). On the honest rig, whose
+  ball screw has 25 um of backlash and Coulomb friction, that controller hunts: with
+  neither noise nor disturbance the web oscillates at ~2 Hz, 6.4 um rms (backlash's
+  describing function adds up to 90 deg of lag at small amplitudes, and an
+  integral-dominant loop keeps a phase below -90 deg over the whole band under
+  crossover, where the backlash locus lies). Measured (lockstep, seed 1, 12 s, no
+  noise, no disturbance; web rms) by cap: 80 deg 6.4 um, 60 deg 3.5, 45 deg 1.7, 30 deg
+  1.9 (the SIMC PI: 1.0); true p99 about the mean under the full default disturbance
+  and noise: 21.2 / 15.8 / 14.2 / 12.1 um on the default rig, 30.2 / - / 16.2 / 15.2 um
+  on the oversteering rig. The feed-forward carries the disturbance, so the feedback
+  loses little by giving up integral gain.
 
 Against Ziegler-Nichols
 -----------------------
@@ -57,7 +69,7 @@ Design rule (``design_pi_lead``)
    linear servo model (and the rate limit, which the linear model lacks) matter
    little; a twentieth of the sampling frequency keeps Tustin and the hold honest.
 2. Lead ``phi_m`` in ``0..60 deg`` (5 deg steps) centred on ``omega_c``; PI lag
-   ``phi_i = min(80 deg, 180 + arg P(omega_c) + phi_m - PM_design)``;
+   ``phi_i = min(max_pi_lag (30 deg), 180 + arg P(omega_c) + phi_m - PM_design)``;
    ``Kp`` sets ``|L(omega_c)| = 1``. ``PM_design = 45 + 5`` deg and ``GM_design = 6 + 2`` dB
    on the **discrete** loop with the delay, the slack covering gain-schedule
    interpolation. The ``phi_m`` with the largest ``Ki`` that meets the margins wins.
@@ -97,6 +109,7 @@ __all__ = [
     "Compensator",
     "DesignSpec",
     "PointDesign",
+    "best_pi_lead",
     "design_pi_lead",
     "ultimate_gain",
     "ziegler_nichols",
@@ -242,7 +255,8 @@ class DesignSpec:
     max_lead_deg : float
         Largest lead phase.
     max_pi_lag_deg : float
-        Largest PI phase lag at crossover (keeps a proportional part).
+        Largest PI phase lag at crossover (default 30 deg: a proportional-dominant PI
+        that does not hunt with the drive's backlash; see the module notes).
     rate_step : float
         Upstream step for the rate check, m.
     step_ratio : float
@@ -256,7 +270,7 @@ class DesignSpec:
     servo_ratio: float = 3.0
     sample_ratio: float = 20.0
     max_lead_deg: float = 60.0
-    max_pi_lag_deg: float = 80.0
+    max_pi_lag_deg: float = 30.0
     rate_step: float = 1e-3
     step_ratio: float = 0.9
 
@@ -304,6 +318,63 @@ def _phase_at(plant_resp: NDArray[np.complex128], omega: NDArray[np.float64], w:
     return math.degrees(float(np.interp(math.log(w), np.log(omega), ph)))
 
 
+def best_pi_lead(
+    plant: LoopPlant,
+    spec: DesignSpec,
+    wc: float,
+    omega: NDArray[np.float64] | None = None,
+    p_resp: NDArray[np.complex128] | None = None,
+    Ts: float | None = None,
+) -> Compensator | None:
+    """The PI-lead with the largest ``Ki`` crossing over at ``wc`` within the margins.
+
+    The one home of the design rule's inner search (step 2 of the module notes): for
+    each lead phase ``0..max_lead_deg`` (5 deg steps) the PI lag ``phi_i = min(max_pi_lag,
+    180 + arg P(wc) + phi_m - PM_design)``, ``Kp`` for ``|L(wc)| = 1``; a candidate
+    counts if the discrete loop has PM >= ``pm_deg + pm_slack``, GM >= ``gm_db +
+    gm_slack`` and its gain crossover is not above ``1.05 wc``.
+
+    Parameters
+    ----------
+    plant : LoopPlant
+    spec : DesignSpec
+    wc : float
+        Crossover, rad/s.
+    omega, p_resp : array, optional
+        A frequency grid and the plant's response on it (default computed here).
+    Ts : float, optional
+        Sample time (default the plant's loop period).
+
+    Returns
+    -------
+    Compensator or None
+        None when no lead phase meets the margins at ``wc``.
+    """
+    Ts = plant.Ts if Ts is None else float(Ts)
+    if omega is None or p_resp is None:
+        omega = frequency_grid(plant, Ts, 800)
+        p_resp = plant.frequency_response(omega, Ts)
+    p_c = complex(plant.frequency_response(np.array([wc]), Ts)[0])
+    arg_p = _phase_at(np.append(p_resp[omega < wc], p_c), np.append(omega[omega < wc], wc), wc)
+    pm_design = spec.pm_deg + spec.pm_slack_deg
+    gm_design = spec.gm_db + spec.gm_slack_db
+    best: Compensator | None = None
+    for lead in np.arange(0.0, spec.max_lead_deg + 1e-9, 5.0):
+        phi_i = min(spec.max_pi_lag_deg, 180.0 + arg_p + lead - pm_design)
+        if phi_i < 5.0:
+            continue
+        ti = 1.0 / (wc * math.tan(math.radians(phi_i)))
+        trial = Compensator("pi-lead", 1.0, ti, float(lead), wc, prewarp=wc)
+        kp = 1.0 / abs(complex(trial.response(np.array([wc]), Ts)[0]) * p_c)
+        trial = replace(trial, Kp=kp)
+        pm, gm, wgc, _ms = fast_margins(trial.response(omega, Ts) * p_resp, omega)
+        if pm < pm_design - 0.5 or gm < gm_design or not wgc <= wc * 1.05:
+            continue
+        if best is None or trial.Ki > best.Ki:
+            best = trial
+    return best
+
+
 def design_pi_lead(
     plant: LoopPlant, spec: DesignSpec | None = None, Ts: float | None = None
 ) -> PointDesign:
@@ -338,32 +409,14 @@ def design_pi_lead(
         reason = f"sampling frequency / {spec.sample_ratio:g}"
     omega = frequency_grid(plant, Ts, 800)
     p_resp = plant.frequency_response(omega, Ts)
-    pm_design = spec.pm_deg + spec.pm_slack_deg
-    gm_design = spec.gm_db + spec.gm_slack_db
     w_floor = 0.1 / plant.T1
     wc = cap
     margins_ok_somewhere = False
     limited_by = "cap"
     while wc >= w_floor:
-        p_c = complex(plant.frequency_response(np.array([wc]), Ts)[0])
-        arg_p = _phase_at(np.append(p_resp[omega < wc], p_c), np.append(omega[omega < wc], wc), wc)
-        best: tuple[float, Compensator] | None = None
-        for lead in np.arange(0.0, spec.max_lead_deg + 1e-9, 5.0):
-            phi_i = min(spec.max_pi_lag_deg, 180.0 + arg_p + lead - pm_design)
-            if phi_i < 5.0:
-                continue
-            ti = 1.0 / (wc * math.tan(math.radians(phi_i)))
-            trial = Compensator("pi-lead", 1.0, ti, float(lead), wc, prewarp=wc)
-            kp = 1.0 / abs(complex(trial.response(np.array([wc]), Ts)[0]) * p_c)
-            trial = replace(trial, Kp=kp)
-            pm, gm, wgc, _ms = fast_margins(trial.response(omega, Ts) * p_resp, omega)
-            if pm < pm_design - 0.5 or gm < gm_design or not wgc <= wc * 1.05:
-                continue
-            if best is None or trial.Ki > best[0]:
-                best = (trial.Ki, trial)
-        if best is not None:
+        comp = best_pi_lead(plant, spec, wc, omega, p_resp, Ts)
+        if comp is not None:
             margins_ok_somewhere = True
-            comp = best[1]
             rate = peak_rate_for_upstream_step(comp, plant, spec.rate_step, Ts)
             if rate <= plant.servo_max_rate:
                 log.debug(
@@ -383,7 +436,8 @@ def design_pi_lead(
     why = "stroke-rate limit" if margins_ok_somewhere else "margin targets"
     raise ConfigError(
         f"design: no crossover between {w_floor:.3g} and {cap:.3g} rad/s meets the {why} "
-        f"(PM >= {pm_design:g} deg, GM >= {gm_design:g} dB, servo.max_rate "
+        f"(PM >= {spec.pm_deg + spec.pm_slack_deg:g} deg, GM >= "
+        f"{spec.gm_db + spec.gm_slack_db:g} dB, servo.max_rate "
         f"{plant.servo_max_rate:g} m/s) at speed {plant.speed:.4g} m/s"
     )
 
