@@ -328,7 +328,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, type=Path, help="result directory")
     p.add_argument("--rig", help="rig profile (shipped name or TOML path)")
     p.add_argument("--seed", type=int, default=0, help="the virtual rig's seed")
-    p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
+    p.add_argument(
+        "--fidelity",
+        choices=["machine", "first", "second", "numeric"],
+        default="second",
+        help="the virtual rig's plant: the thesis' ideal models (second, the default) or "
+        "machine (its truth drawn off the nominal profile with --seed)",
+    )
     p.add_argument(
         "--noise", action=argparse.BooleanOptionalAction, default=True, help="sensor noise"
     )

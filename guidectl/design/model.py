@@ -59,7 +59,8 @@ def check_speed(profile: RigProfile, speed: float | None) -> float:
     Raises
     ------
     ConfigError
-        ``speed: ...`` if the speed is not a finite number in ``(0, machine.max_speed]``.
+        ``speed: ...`` if the speed is not a finite number in ``(0, machine.max_speed]``
+        (widened by the profile's speed tolerance: a measured speed may lie that far above).
     """
     if speed is None:
         return float(profile.machine_speed)
@@ -67,12 +68,15 @@ def check_speed(profile: RigProfile, speed: float | None) -> float:
         v = float(speed)
     except (TypeError, ValueError):
         raise ConfigError(f"speed: expected a number of m/s (got {speed!r})") from None
-    vmax = profile.machine_max_speed
+    # a measured speed (a sweep's, a fit's) may lie above the setting by the machine's
+    # speed tolerance: the drive holds its set speed only that well
+    vmax = profile.machine_max_speed * (1.0 + profile.tolerance("speed"))
     if not math.isfinite(v) or v <= 0.0:
         raise ConfigError(f"speed: must be finite and > 0 m/s (got {speed!r})")
     if v > vmax * (1.0 + _SPEED_TOL):
         raise ConfigError(
-            f"speed: {v:.6g} m/s exceeds machine.max_speed {vmax:.6g} m/s of {profile.rig_name}"
+            f"speed: {v:.6g} m/s exceeds machine.max_speed (with its tolerance) {vmax:.6g} m/s"
+            f" of {profile.rig_name}"
         )
     return min(v, vmax)
 

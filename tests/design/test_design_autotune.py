@@ -36,3 +36,23 @@ def test_autotune_recovers_a_stiffer_web_and_meets_its_prediction(tmp_path) -> N
     assert m.crossover_hz == pytest.approx(res.predicted["crossover_hz"], rel=1e-6)
     assert abs(res.achieved["crossover_hz"] / m.crossover_hz - 1) <= 0.10
     assert abs(res.achieved["phase_margin_deg"] - m.phase_margin_deg) <= 5.0
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+def test_autotune_on_the_machine_rig_recovers_its_drawn_truth_and_meets_its_prediction(
+    tmp_path,
+) -> None:
+    """The ``machine`` rig draws its web and drive off the nominal profile (seed 3) and has
+    what the design model leaves out (drive friction and backlash, lagging heads, web
+    mass): the fit must find the drawn KL and T1 within 2 %, and the closed loop designed
+    from it must reach the predicted crossover within 10 % and phase margin within 5 deg."""
+    res = autotune(tmp_path / "at", seed=3, fidelity="machine", points=(0.5, 1.0, 2.0, 4.0, 8.0))
+    nominal_KL = load_profile("shelton1968").entering_span().KL
+    assert res.truth["KL"] != pytest.approx(nominal_KL, rel=0.02)  # the rig is mismatched
+    assert res.passed, res.checks
+    assert res.fit["KL"] == pytest.approx(res.truth["KL"], rel=0.02)
+    assert res.fit["T1"] == pytest.approx(res.truth["T1_s"], rel=0.02)
+    assert abs(res.achieved["crossover_hz"] / res.predicted["crossover_hz"] - 1) <= 0.10
+    assert abs(res.achieved["phase_margin_deg"] - res.predicted["phase_margin_deg"]) <= 5.0
