@@ -55,14 +55,28 @@ import can
 
 from firmware_sim.node import RigNode
 from firmware_sim.plant import DEFAULT_FIDELITY, Plant
-from guidectl.errors import ConfigError, LinkError, LinkTimeoutError
+from guidectl.errors import ConfigError, LinkError, LinkTimeoutError, ProtocolError
 from guidectl.link.base import Received, RigLink
 from guidectl.loop.clock import LockstepClock
 from guidectl.protocol.codec import COUNTER_SIGNAL, Codec, get_codec
-from guidectl.protocol.messages import NodeState
+from guidectl.protocol.messages import FaultCode, NodeState
 from guidectl.rig.profile import RigProfile
 
-__all__ = ["InprocLink", "InprocRig", "InprocStepper", "NodeBus", "open_inproc_rig"]
+__all__ = [
+    "INPROC_KINDS",
+    "DirectLink",
+    "DirectNode",
+    "InprocLink",
+    "InprocRig",
+    "InprocStepper",
+    "NodeBus",
+    "open_inproc_rig",
+]
+
+INPROC_KINDS = ("inproc", "inproc-codec")
+"""The in-process rig's link kinds: ``inproc`` codec-free (:class:`DirectLink`, the
+default), ``inproc-codec`` every frame packed and unpacked by cantools
+(:class:`InprocLink`)."""
 
 log = logging.getLogger(__name__)
 
@@ -189,6 +203,98 @@ class InprocLink(RigLink):
         return "in-process virtual rig"
 
 
+class DirectNode(RigNode):
+    """A :class:`RigNode` whose frames reach an in-process link without being packed.
+
+    Each message is stamped with its rolling counter and checked exactly as for the
+    wire, then quantised to the DBC's resolution
+    (:meth:`~guidectl.protocol.codec.Codec.quantise`: what the receiver would decode,
+    bit for bit) and handed to :meth:`DirectLink.deliver`. While a ``corrupt_frames``
+    fault is active the frames go the wire's way (packed, damaged, decoded by the link),
+    so the damage and its random draws are the codec path's own.
+    """
+
+    def __init__(self, link: DirectLink, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._deliver = link.deliver
+
+    def _send(self, name: str, signals: dict[str, Any]) -> None:
+        if self.faults and self._active(FaultCode.CORRUPT_FRAMES):
+            super()._send(name, signals)  # on the wire: packed, maybe damaged
+            return
+        if self._link_down():
+            return
+        signals = dict(signals)
+        if COUNTER_SIGNAL in signals:
+            signals[COUNTER_SIGNAL] = next(self._counters[name])
+        try:
+            values = self.codec.quantise(name, signals)
+        except ProtocolError as exc:
+            self.stats.rejected[f"tx_{exc.reason}"] += 1
+            log.warning("could not encode %s: %s", name, exc)
+            return
+        try:
+            self._deliver(name, values)
+        except can.CanError as exc:
+            self.stats.rejected["tx_error"] += 1
+            log.debug("send failed: %s", exc)
+            return
+        self.stats.tx_frames += 1
+
+
+class DirectLink(InprocLink):
+    """An :class:`InprocLink` that skips the bits: no frame is packed or unpacked.
+
+    A command is checked and quantised by the codec
+    (:meth:`~guidectl.protocol.codec.Codec.quantise`, the DBC's scale and range) and
+    applied by :meth:`RigNode.receive <firmware_sim.node.RigNode.receive>`; the node's
+    messages arrive through :meth:`deliver` with the bookkeeping of any link (rolling
+    counters, listeners -- the rig port's checks --, ``latest()``, ``recv()``,
+    statistics). The values are those of the codec path to the last bit, so a run equals
+    the :class:`InprocLink` run and the cross-process one. Frame taps (CAN logs) still
+    see every frame: it is encoded for them, only when a tap is attached.
+    """
+
+    kind = "inproc"
+
+    def deliver(self, name: str, signals: dict[str, Any]) -> None:
+        """A message from the node (quantised, counter stamped) arrives now."""
+        if self._closed:
+            raise can.CanOperationError("in-process link is shut down")
+        if self._taps:
+            self._tap(self.codec.frame_id(name), self.codec.encode(name, signals)[1], True)
+        self._on_decoded(name, signals, self._monotonic())
+
+    def _queue(self, name: str, signals: Mapping[str, Any] | Any) -> int | None:
+        """Stamp the counter, check and quantise, apply at the node now; the counter."""
+        if hasattr(signals, "to_signals"):
+            signals = signals.to_signals()
+        gen = self._tx_counters.get(name)
+        counter = -1 if gen is None else gen.peek()
+        values = self.codec.quantise(
+            name, signals if gen is None else {**signals, COUNTER_SIGNAL: counter}
+        )
+        if self._closed or self._link_error is not None:
+            with self._cond:
+                self._raise_if_unusable()
+        if gen is not None:
+            next(gen)
+        node = self._node
+        if node is None:
+            self._tx_errors += 1
+            self._tx_failing = True
+            return counter
+        if self._taps:
+            self._tap(*self.codec.encode(name, values), False)
+        node.receive(name, values)
+        self._tx_messages += 1
+        self._tx_failing = False
+        return counter
+
+    def describe(self) -> str:
+        return "in-process virtual rig (codec-free)"
+
+
 class InprocStepper:
     """The lockstep step of an in-process :class:`RigNode`: the
     :class:`~guidectl.loop.clock.LockstepStepper` contract (``step``, ``steps``,
@@ -278,7 +384,7 @@ class InprocRig:
         """What a ``firmware-sim`` ready line says about the rig, for run headers."""
         p = self.plant.profile
         return {
-            "link": "inproc",
+            "link": "inproc" if isinstance(self.link, DirectLink) else "inproc-codec",
             "clock": "lockstep",
             "rig": p.rig_name,
             "fidelity": self.plant.fidelity,
@@ -313,6 +419,7 @@ def open_inproc_rig(
     cycle_us: int | None = None,
     codec: Codec | None = None,
     step_timeout: float = 0.5,
+    kind: str = "inproc",
 ) -> InprocRig:
     """Build the virtual rig in this process, in lockstep, and a link and clock to it.
 
@@ -341,6 +448,11 @@ def open_inproc_rig(
         The protocol (packaged rig.dbc by default), shared by link and node.
     step_timeout : float
         See :class:`InprocStepper`.
+    kind : {"inproc", "inproc-codec"}
+        ``inproc`` (default): codec-free (:class:`DirectLink` / :class:`DirectNode`,
+        values quantised to the DBC's resolution, no frame packed); ``inproc-codec``:
+        every frame packed and unpacked by cantools (:class:`InprocLink`). Same seed,
+        same cycle log, bit for bit.
 
     Returns
     -------
@@ -357,9 +469,18 @@ def open_inproc_rig(
     plant = Plant(
         profile, fidelity=fidelity, dt=dt, seed=seed, disturbances=disturbances, noise=noise
     )
-    link = InprocLink(codec=codec)
-    bus = NodeBus(link)
-    node = RigNode(bus, plant, clock="lockstep", codec=codec, seed=seed)
+    if kind not in INPROC_KINDS:
+        raise ConfigError(f"in-process rig kind must be one of {INPROC_KINDS} (got {kind!r})")
+    link: InprocLink
+    node: RigNode
+    if kind == "inproc":
+        link = DirectLink(codec=codec)
+        bus = NodeBus(link)
+        node = DirectNode(link, bus, plant, clock="lockstep", codec=codec, seed=seed)
+    else:
+        link = InprocLink(codec=codec)
+        bus = NodeBus(link)
+        node = RigNode(bus, plant, clock="lockstep", codec=codec, seed=seed)
     node.state = NodeState.RUNNING  # what RigNode.run() does when the process serves
     link.attach(node)
     if cycle_us is None:

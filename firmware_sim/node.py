@@ -209,15 +209,36 @@ class RigNode:
             name, signals = self.codec.decode(
                 msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id
             )
-            fresh = self._check_counter(name, signals)
-            self._apply(name, signals, fresh)
         except ProtocolError as exc:
             self.stats.rejected[exc.reason] += 1
             log.debug("rejected frame 0x%X: %s", msg.arbitration_id, exc)
             return
+        self._accept(name, signals)
+
+    def receive(self, name: str, signals: dict[str, Any]) -> None:
+        """Apply one message already in decoded form (never raises on bad input).
+
+        For a peer in this process that hands over what :meth:`Codec.decode
+        <guidectl.protocol.codec.Codec.decode>` would have returned
+        (:meth:`Codec.quantise <guidectl.protocol.codec.Codec.quantise>`): the same
+        counter checks, firmware rules and statistics as :meth:`handle`.
+        """
+        if self._link_down():
+            self.stats.rejected["link_down"] += 1
+            return
+        self._accept(name, signals)
+
+    def _accept(self, name: str, signals: dict[str, Any]) -> None:
+        try:
+            fresh = self._check_counter(name, signals)
+            self._apply(name, signals, fresh)
+        except ProtocolError as exc:
+            self.stats.rejected[exc.reason] += 1
+            log.debug("rejected %s: %s", name, exc)
+            return
         except GuidectlError as exc:  # decoded, but a value the rig cannot act on
             self.stats.rejected["bad_value"] += 1
-            log.debug("rejected frame 0x%X: %s", msg.arbitration_id, exc)
+            log.debug("rejected %s: %s", name, exc)
             return
         self.stats.rx_messages[name] += 1
 
@@ -341,6 +362,13 @@ class RigNode:
         return [f for f in self.faults if f.code == code]
 
     def _link_down(self) -> bool:
+        if (  # the common case, without a clock read: no fault, no restart under way
+            not self.faults
+            and self.state != NodeState.INIT
+            and self._silent_until_wall < 0
+            and self.sim_us >= self._silent_until_us
+        ):
+            return False
         now = time.monotonic()
         for f in self._active(FaultCode.LINK_DROP):
             if f.until_wall is not None and now >= f.until_wall:
@@ -351,6 +379,8 @@ class RigNode:
             and (self.sim_us >= self._silent_until_us)
         ):
             self.state = NodeState.READY
+        if 0 <= self._silent_until_wall <= now:
+            self._silent_until_wall = -1.0  # the restart is over (in wall time)
         return (
             bool(self._active(FaultCode.LINK_DROP))
             or self.sim_us < self._silent_until_us

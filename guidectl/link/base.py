@@ -319,23 +319,36 @@ class RigLink(abc.ABC):
             if reason is not None:
                 self._rx_rejected[reason] += 1
                 return
-            self._rx_messages += 1
-            check = self._counters.get(name)
-            if check is not None:
-                check.check(int(signals[COUNTER_SIGNAL]))
-            frozen = MappingProxyType(signals)  # shared by latest() and recv(): read-only
-            # listeners see every decoded frame, in order, before latest() does
-            for listener in self._listeners:
-                try:
-                    listener(name, frozen, t_rx)
-                except Exception:  # a listener must never take the link down
-                    log.exception("frame listener failed")
-            self._latest[name] = Latest(frozen, t_rx)
-            if len(self._rxq) >= self._rx_buffer_size:
-                self._rxq.popleft()
-                self._rx_overflow += 1
-            self._rxq.append(Received(name, frozen, t_rx))
-            self._cond.notify_all()
+            self._accept_locked(name, signals, t_rx)
+
+    def _on_decoded(self, name: str, signals: dict[str, SignalValue], t_rx: float) -> None:
+        """Hand up one good message in decoded form, as :meth:`_on_frame` does after
+        decoding (a peer in this process that quantises instead of packing,
+        ``firmware_sim.inproc``, which taps the frame itself if a tap wants it)."""
+        with self._cond:
+            self._rx_frames += 1
+            self._rx_errors_in_row = 0
+            self._accept_locked(name, signals, t_rx)
+
+    def _accept_locked(self, name: str, signals: dict[str, SignalValue], t_rx: float) -> None:
+        # caller holds self._cond
+        self._rx_messages += 1
+        check = self._counters.get(name)
+        if check is not None:
+            check.check(int(signals[COUNTER_SIGNAL]))
+        frozen = MappingProxyType(signals)  # shared by latest() and recv(): read-only
+        # listeners see every decoded frame, in order, before latest() does
+        for listener in self._listeners:
+            try:
+                listener(name, frozen, t_rx)
+            except Exception:  # a listener must never take the link down
+                log.exception("frame listener failed")
+        self._latest[name] = Latest(frozen, t_rx)
+        if len(self._rxq) >= self._rx_buffer_size:
+            self._rxq.popleft()
+            self._rx_overflow += 1
+        self._rxq.append(Received(name, frozen, t_rx))
+        self._cond.notify_all()
 
     def _on_rx_error(self, exc: BaseException) -> bool:
         """Record a transport error (receive thread); ``True`` once the link has failed."""

@@ -177,6 +177,7 @@ class _Entry:
         "plain_keys",
         "choice_by_raw",
         "checks",
+        "conversions",
     )
 
     def __init__(self, message: Message) -> None:
@@ -212,6 +213,10 @@ class _Entry:
         # (name, low, high, choice names or None) per signal, for the encode fast path
         self.checks = tuple(
             (s.name, *self.limits[s.name], self.choice_names.get(s.name)) for s in message.signals
+        )
+        # (name, cantools conversion or None for a choice signal), for quantise
+        self.conversions = tuple(
+            (s.name, None if s.choices else s.conversion) for s in message.signals
         )
 
 
@@ -367,6 +372,33 @@ class Codec:
         if set(values) - set(used):
             return "unknown_signal"
         return "out_of_range"
+
+    # -- quantise (encode + decode without the bits) -----------------------------------
+    def quantise(self, name: str, signals: Mapping[str, Any]) -> dict[str, SignalValue]:
+        """What ``decode(*encode(name, signals))`` returns, without packing the frame.
+
+        Every signal goes through its own cantools conversion (the DBC's scale and
+        offset: ``raw_to_scaled(numeric_scaled_to_raw(v))``), so the values are those a
+        receiver decodes, to the last bit; choice names stay names. For an in-process
+        peer that shares this codec (``firmware_sim.inproc``). The checks are
+        :meth:`encode`'s: an invalid message raises the :class:`ProtocolError` that
+        :meth:`encode` raises; a multiplexed message takes the encode/decode path.
+        """
+        entry = self._by_name.get(name)
+        if entry is None:
+            raise ProtocolError(f"no message named {name!r}", "unknown_message")
+        if entry.plain_keys is None or not self._checked(entry, signals):
+            return self.decode(*self._encode_strict(entry, signals), is_extended_id=None)[1]
+        out: dict[str, SignalValue] = {}
+        for key, conversion in entry.conversions:
+            value = signals[key]
+            if conversion is None or type(value) is str:
+                out[key] = value
+            else:
+                out[key] = conversion.raw_to_scaled(
+                    conversion.numeric_scaled_to_raw(value), decode_choices=False
+                )
+        return out
 
     # -- decode --------------------------------------------------------------------
     def decode(

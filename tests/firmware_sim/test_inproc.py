@@ -1,7 +1,10 @@
 """The in-process lockstep rig against the cross-process one (firmware-sim over socketcand).
 
 The reference is the rig in its own process behind python-can's socketcand client: the
-same GuideLoop, profile, controller and seed must give the same cycle log, bit for bit.
+same GuideLoop, profile, controller and seed must give the same cycle log, bit for bit
+(tolerance zero), on the codec-free in-process rig (``inproc``, the default: values
+quantised by the DBC's own conversions, no frame packed) and on the one that packs every
+frame (``inproc-codec``).
 """
 
 from __future__ import annotations
@@ -13,14 +16,21 @@ from typing import Any
 import can
 import pytest
 
-from firmware_sim.inproc import InprocLink, InprocStepper, open_inproc_rig
+from firmware_sim.inproc import DirectLink, InprocLink, InprocStepper, open_inproc_rig
 from guidectl.design import design_for_profile
 from guidectl.errors import LinkError, LinkTimeoutError, ProtocolError
 from guidectl.link import open_link
 from guidectl.loop.clock import LockstepClock
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.recorder import CycleLog
-from guidectl.protocol.messages import FaultCode, Heartbeat, NodeState, SimControl
+from guidectl.protocol.messages import (
+    ActuatorCommand,
+    ActuatorMode,
+    FaultCode,
+    Heartbeat,
+    NodeState,
+    SimControl,
+)
 from guidectl.rig import load_profile
 from guidectl.rig.virtual import VirtualRig
 
@@ -79,7 +89,9 @@ def _same(a: Any, b: Any) -> bool:
 
 @pytest.mark.integration
 @pytest.mark.timeout(120)
-@pytest.mark.parametrize(("fidelity", "which"), [("second", "design"), ("numeric", "zn-pid")])
+@pytest.mark.parametrize(
+    ("fidelity", "which"), [("second", "design"), ("numeric", "zn-pid"), ("machine", "design")]
+)
 def test_inproc_equals_cross_process_lockstep(tmp_path: Path, fidelity: str, which: str) -> None:
     duration = 2.0
     rig = VirtualRig(
@@ -94,20 +106,25 @@ def test_inproc_equals_cross_process_lockstep(tmp_path: Path, fidelity: str, whi
             )
         finally:
             link.shutdown()
-    with open_inproc_rig(PROFILE, seed=SEED, fidelity=fidelity) as ip:
-        got, got_loop = _run(ip.link, ip.clock, tmp_path / "inproc.csv", which, duration)
-        assert ip.node.stats.rx_messages["ActuatorCommand"] == len(got.rows) + 1  # + the stop
+    # both in-process kinds: codec-free (the default) and every frame through cantools
+    for kind in ("inproc", "inproc-codec"):
+        with open_inproc_rig(PROFILE, seed=SEED, fidelity=fidelity, kind=kind) as ip:
+            assert isinstance(ip.link, DirectLink) == (kind == "inproc")
+            got, got_loop = _run(ip.link, ip.clock, tmp_path / f"{kind}.csv", which, duration)
+            assert ip.node.stats.rx_messages["ActuatorCommand"] == len(got.rows) + 1  # + stop
+            assert ip.node.stats.ignored_repeats == 0 and not ip.node.stats.drive_faults
 
-    assert len(ref.rows) == len(got.rows) == round(duration * PROFILE.loop_rate)
-    for k, (a, b) in enumerate(zip(ref.rows, got.rows, strict=True)):
-        diff = [c for c, x, y in zip(LOG_COLUMNS, a, b, strict=True) if not _same(x, y)]
-        assert not diff, f"cycle {k}: columns {diff} differ: {a} vs {b}"
-    # the files are identical too (header, every row)
-    assert (tmp_path / "socketcand.csv").read_bytes() == (tmp_path / "inproc.csv").read_bytes()
-    # and the run did something: the loop guided with noise and disturbance
-    assert got_loop.error_stats.n > 0.9 * len(got.rows)
-    assert got_loop.error_stats.max_abs > 0
-    assert [e.to_dict() for e in ref_loop.events] == [e.to_dict() for e in got_loop.events]
+        assert len(ref.rows) == len(got.rows) == round(duration * PROFILE.loop_rate)
+        for k, (a, b) in enumerate(zip(ref.rows, got.rows, strict=True)):
+            diff = [c for c, x, y in zip(LOG_COLUMNS, a, b, strict=True) if not _same(x, y)]
+            assert not diff, f"{kind} cycle {k}: columns {diff} differ: {a} vs {b}"
+        # the files are identical too (header, every row): tolerance zero
+        ref_bytes = (tmp_path / "socketcand.csv").read_bytes()
+        assert ref_bytes == (tmp_path / f"{kind}.csv").read_bytes()
+        # and the run did something: the loop guided with noise and disturbance
+        assert got_loop.error_stats.n > 0.9 * len(got.rows)
+        assert got_loop.error_stats.max_abs > 0
+        assert [e.to_dict() for e in ref_loop.events] == [e.to_dict() for e in got_loop.events]
 
 
 def test_same_seed_same_run_other_seed_other_run() -> None:
@@ -221,3 +238,54 @@ def test_closed_rig_refuses() -> None:
     assert isinstance(ip.link, InprocLink)
     with pytest.raises(can.CanOperationError):
         ip.bus.send(can.Message(arbitration_id=0x100, data=b"\0\0\0\0", is_extended_id=False))
+
+
+def test_codec_free_rig_keeps_the_firmware_rules() -> None:
+    """The codec-free rig is still strict firmware: heartbeat watchdog, repeated counters,
+    power-on rule -- the node's own code, fed quantised values."""
+    with open_inproc_rig(PROFILE, seed=0, noise=False, disturbances=False) as ip:
+        assert isinstance(ip.link, DirectLink)
+        cmd = ActuatorCommand(0.5e-3, 0.0, enable=True, mode=ActuatorMode.POSITION)
+        ip.link.send("ActuatorCommand", cmd)  # no heartbeat yet: not armed
+        ip.clock.step(2000)
+        assert not ip.node.guard.armed and not ip.plant.enable
+        ip.link.send("CtrlHeartbeat", Heartbeat(NodeState.RUNNING, 0.0))
+        ip.link.send("ActuatorCommand", cmd)
+        ip.clock.step(2000)
+        assert ip.node.guard.armed and ip.plant.enable
+        assert ip.plant.setpoint == pytest.approx(500e-6)
+        # the same counter again is a repeat: not applied
+        values = ip.link.codec.quantise(
+            "ActuatorCommand", {**cmd.to_signals(), "Counter": 7, "StrokeSetpoint": 900}
+        )
+        ip.node.receive("ActuatorCommand", values)
+        ip.node.receive("ActuatorCommand", values)
+        assert ip.node.stats.ignored_repeats == 1
+        assert ip.node.stats.counters["ActuatorCommand"].repeats == 1
+        # heartbeats stop: the watchdog disables the drive and the rig says fault
+        for _ in range(40):
+            ip.link.send("ActuatorCommand", cmd)
+            ip.clock.step(10_000)
+        assert ip.node.guard.fault is not None and not ip.plant.enable
+        assert ip.node.stats.drive_faults["heartbeat_lost"] == 1
+        assert ip.link.latest("RigHeartbeat").signals["State"] == "fault"  # type: ignore[union-attr]
+        # a value outside the DBC's range is refused as on the wire
+        with pytest.raises(ProtocolError):
+            ip.link.send("ActuatorCommand", {**cmd.to_signals(), "StrokeSetpoint": 1e12})
+
+
+def test_frame_log_sees_the_codec_free_rigs_frames() -> None:
+    """A CAN log (frame tap) of the codec-free rig holds the frames the codec would have
+    put on a wire: they decode to what the link received."""
+    with open_inproc_rig(PROFILE, seed=4) as ip:
+        frames: list[tuple[int, bytes, bool]] = []
+        ip.link.add_frame_tap(lambda fid, data, ts, rx: frames.append((fid, data, rx)))
+        ip.clock.step(1000)
+        codec = ip.link.codec
+        got = {}
+        for fid, data, rx in frames:
+            assert rx
+            name, signals = codec.decode(fid, data)
+            got[name] = signals
+        latest = ip.link.latest("EdgeSensor3")
+        assert latest is not None and got["EdgeSensor3"] == dict(latest.signals)
