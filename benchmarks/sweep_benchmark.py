@@ -1,13 +1,15 @@
 """Benchmark: a 12-point lockstep sweep on the virtual rig, wall time from start to result.
 
-Runs ``hil.experiments.sweep`` exactly as ``hil sweep`` does (virtual rig started as a subprocess,
-socketcand link, lockstep, default settings and sensor noise), 12 ``omega T1`` points
+Runs ``hil.experiments.sweep`` exactly as ``hil sweep`` does (the virtual rig in this
+process, codec-free, lockstep, default settings and sensor noise; ``--virtual-link
+socketcand`` for a firmware-sim subprocess), 12 ``omega T1`` points
 spaced evenly in log from 0.25 to 8, and prints the wall time (rig start, sweep,
 ``bode.png``) with the simulated time it covered and the worst deviation from theory.
-The target is < 20 s on 2 cores.
+The target is < 5 s on 2 cores (issue 12).
 
     python3 benchmarks/sweep_benchmark.py [--experiment steering-guide] [--points 12]
         [--fidelity second] [--no-noise] [--out DIR] [--json] [--cli]
+        [--virtual-link inproc|inproc-codec|socketcand]
 
 ``--cli`` times the command line instead (``python -m hil.cli sweep ...`` as a new
 process: interpreter start and imports included).
@@ -31,7 +33,7 @@ from hil.experiments import sweep
 from hil.sweep_results import SweepResult
 from hil.theory import EXPERIMENTS
 
-TARGET_S = 20.0
+TARGET_S = 5.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -44,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="keep the results here (default: a temp dir)")
     p.add_argument("--json", action="store_true", help="one JSON line on stdout")
     p.add_argument("--cli", action="store_true", help="time `hil sweep` as a new process")
+    p.add_argument(
+        "--virtual-link", choices=["inproc", "inproc-codec", "socketcand"], default="inproc"
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
     logging.getLogger("can.interfaces.socketcand.socketcand").setLevel(logging.ERROR)
@@ -67,6 +72,8 @@ def main(argv: list[str] | None = None) -> int:
                 "--noise" if args.noise else "--no-noise",
                 "--out",
                 str(out),
+                "--virtual-link",
+                args.virtual_link,
                 "--no-progress",
                 "--json",
             ]
@@ -74,7 +81,12 @@ def main(argv: list[str] | None = None) -> int:
             res = SweepResult.load(out)
         else:
             res = sweep(
-                args.experiment, out, points=points, fidelity=args.fidelity, noise=args.noise
+                args.experiment,
+                out,
+                points=points,
+                fidelity=args.fidelity,
+                noise=args.noise,
+                virtual_link=args.virtual_link,
             )
         wall = time.perf_counter() - t0
         cpu1 = os.times()
@@ -93,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         + (cpu1.children_user + cpu1.children_system)
         - (cpu0.children_user + cpu0.children_system),
         "how": "hil sweep (new process)" if args.cli else "hil.experiments.sweep()",
+        "virtual_link": args.virtual_link,
         "cpus": os.cpu_count(),
         "load_average": os.getloadavg()[0],
         "worst_err_db": float(np.nanmax(np.abs(err_db))),
@@ -102,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(report))
     else:
         print(
-            f"{args.experiment}: {len(res)}-point lockstep sweep ({report['how']}) in "
+            f"{args.experiment}: {len(res)}-point lockstep sweep ({report['how']}, "
+            f"{args.virtual_link}) in "
             f"{wall:.1f} s wall "
             f"(target < {TARGET_S:g} s; {sim_s:.1f} s simulated, CPU "
             f"{report['cpu_s']:.1f} s, {report['cpus']} CPUs, load "

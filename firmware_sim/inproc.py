@@ -263,7 +263,8 @@ class DirectLink(InprocLink):
             raise can.CanOperationError("in-process link is shut down")
         if self._taps:
             self._tap(self.codec.frame_id(name), self.codec.encode(name, signals)[1], True)
-        self._on_decoded(name, signals, self._monotonic())
+        # synchronous: the caller's thread delivers, so no thread can be waiting
+        self._on_decoded(name, signals, self._monotonic(), notify=False)
 
     def _queue(self, name: str, signals: Mapping[str, Any] | Any) -> int | None:
         """Stamp the counter, check and quantise, apply at the node now; the counter."""

@@ -687,18 +687,29 @@ def _trace(res: ScenarioResult, sc: Scenario, path: Path, opener: Opener = open)
 
 
 def _run_inproc(
-    sc: Scenario, profile: Any, cfg: LoopConfig, controller: Any, holder: dict[str, Any]
+    sc: Scenario,
+    profile: Any,
+    cfg: LoopConfig,
+    controller: Any,
+    holder: dict[str, Any],
+    kind: str = "inproc",
 ) -> tuple[Any, int]:
-    """The scenario on the virtual rig in this process (lockstep; the default)."""
+    """The scenario on the virtual rig in this process (lockstep; ``inproc``, codec-free,
+    the default, or ``inproc-codec``)."""
     from firmware_sim.inproc import open_inproc_rig  # the virtual rig, as the CLI starts it
 
     disturbances: bool | list[str] = (
         sc.disturbance if isinstance(sc.disturbance, bool) else list(sc.disturbance)
     )
     with open_inproc_rig(
-        profile, seed=1, fidelity=sc.fidelity, noise=sc.noise, disturbances=disturbances
+        profile,
+        seed=1,
+        fidelity=sc.fidelity,
+        noise=sc.noise,
+        disturbances=disturbances,
+        kind=kind,
     ) as ip:
-        runner = Runner(ip.link, profile, clock="lockstep")
+        runner = Runner(ip.link, profile, clock="lockstep", stepper=ip.clock.stepper)
         rec = runner.run(scenario_plan(sc, cfg, controller, holder))
         return rec, sum(ip.link.stats.rx_rejected.values())
 
@@ -761,7 +772,7 @@ def run_scenario(
     trace_path = output_path(out, sc.name, ".png")
     if link is None:  # in lockstep the virtual rig runs in this process by default
         link = "socketcand" if realtime else "inproc"
-    if link == "inproc" and realtime:
+    if link in ("inproc", "inproc-codec") and realtime:
         raise ConfigError("the in-process virtual rig runs in lockstep only")
     profile = load_profile(profile_override or sc.profile)
     extra = ["--seed", "1"]
@@ -776,8 +787,8 @@ def run_scenario(
     cfg = LoopConfig(**{"sensor_timeout": profile.sensors_timeout, **sc.loop})
     holder: dict[str, Any] = {"speed": profile.machine_speed, "tension": profile.machine_tension}
     try:
-        if link == "inproc":
-            rec, rejected = _run_inproc(sc, profile, cfg, controller, holder)
+        if link in ("inproc", "inproc-codec"):
+            rec, rejected = _run_inproc(sc, profile, cfg, controller, holder, link)
         else:
             rec, rejected = _run_subprocess(
                 sc, profile, cfg, controller, holder, link, realtime, profile_override, extra

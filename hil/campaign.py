@@ -725,7 +725,7 @@ def _run_scenario(
                     )
                 result = yield msg
 
-        runner = Runner(rig.link, known, clock="lockstep")
+        runner = Runner(rig.link, known, clock="lockstep", stepper=rig.clock.stepper)
         rec = runner.run(with_truth(scenario_plan(sc, cfg, controller, holder)))
         rejected = sum(rig.link.stats.rx_rejected.values())
     loop = holder.get("loop")

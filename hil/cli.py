@@ -91,7 +91,11 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=seed_value, default=0, help="the virtual rig's noise seed")
     p.add_argument(
-        "--virtual-link", choices=["socketcand", "slcan", "serial"], default="socketcand"
+        "--virtual-link",
+        choices=["inproc", "inproc-codec", "socketcand", "slcan", "serial"],
+        help="the virtual rig in this process (inproc: codec-free, the default in lockstep; "
+        "inproc-codec: every frame through cantools) or a firmware-sim subprocess on "
+        "socketcand (the default with --realtime), slcan or serial",
     )
     d = SweepSettings()
     m = p.add_argument_group("measurement")
@@ -392,8 +396,8 @@ def bench_command(args: argparse.Namespace) -> int:
             )
         else:
             load_scenario(p)
-    if args.link == "inproc" and args.realtime:
-        raise ConfigError("--link inproc runs in lockstep only (drop --realtime)")
+    if args.link in ("inproc", "inproc-codec") and args.realtime:
+        raise ConfigError(f"--link {args.link} runs in lockstep only (drop --realtime)")
 
     def row(res: Any) -> None:
         if args.json:
@@ -464,9 +468,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rig", help="rig profile overriding the scenarios' own")
     b.add_argument(
         "--link",
-        choices=["inproc", "socketcand", "slcan", "serial"],
-        help="the virtual rig in this process (inproc, the default in lockstep) or a "
-        "firmware-sim subprocess on socketcand (the default with --realtime), slcan or serial",
+        choices=["inproc", "inproc-codec", "socketcand", "slcan", "serial"],
+        help="the virtual rig in this process (inproc: codec-free, the default in lockstep; "
+        "inproc-codec: every frame through cantools) or a firmware-sim subprocess on "
+        "socketcand (the default with --realtime), slcan or serial",
     )
     b.add_argument("--realtime", action="store_true", help="timing-true run (default lockstep)")
     b.add_argument("--out", type=Path, default=Path("bench-out"), help="report directory")

@@ -145,6 +145,32 @@ def _connect(
         finally:
             lk.shutdown()
         return
+    virtual = {
+        "virtual": True,
+        "link": virtual_link,
+        "clock": clock,
+        "fidelity": fidelity,
+        "noise": noise,
+        "noise_sigma_m": profile.sensors_noise if noise else 0.0,
+        "disturbance": disturbance,
+        "seed": int(seed),
+    }
+    if virtual_link in ("inproc", "inproc-codec"):  # the virtual rig in this process
+        if clock != "lockstep":
+            raise ConfigError(f"--virtual-link {virtual_link} runs in lockstep only")
+        from firmware_sim.inproc import open_inproc_rig
+
+        with open_inproc_rig(
+            profile,
+            seed=int(seed),
+            fidelity=fidelity,
+            noise=noise,
+            disturbances=disturbance,
+            kind=virtual_link,
+        ) as ip:
+            truth: dict[str, Any] = ip.plant.truth()
+            yield ip.link, clock, {"name": profile.rig_name, **virtual, **truth}
+        return
     extra = ["--seed", str(int(seed))]
     if not noise:
         extra.append("--no-noise")
@@ -153,15 +179,8 @@ def _connect(
     vr = VirtualRig(virtual_link, rig=rig_arg, clock=clock, fidelity=fidelity, extra_args=extra)
     with vr:
         info = {
-            "virtual": True,
             "name": vr.info.get("rig", profile.rig_name),
-            "link": virtual_link,
-            "clock": clock,
-            "fidelity": fidelity,
-            "noise": noise,
-            "noise_sigma_m": profile.sensors_noise if noise else 0.0,
-            "disturbance": disturbance,
-            "seed": int(seed),
+            **virtual,
             **vr.info.get("truth", {}),
             "values": "true values the virtual rig ran with",
         }
@@ -216,7 +235,7 @@ def sweep(
     noise: bool = True,
     disturbance: bool = False,
     seed: int = 0,
-    virtual_link: str = "socketcand",
+    virtual_link: str | None = None,
     resume: bool = False,
     progress: ProgressCallback | None = None,
     plot: bool = True,
@@ -254,8 +273,10 @@ def sweep(
         The virtual rig's sensor noise (default on) and disturbance program (default off).
     seed : int
         The virtual rig's noise seed.
-    virtual_link : {"socketcand", "slcan", "serial"}
-        Link to the virtual rig.
+    virtual_link : {"inproc", "inproc-codec", "socketcand", "slcan", "serial"}, optional
+        Link to the virtual rig: in lockstep by default ``inproc`` (the rig in this
+        process, codec-free; ``inproc-codec`` packs every frame), in real time
+        ``socketcand`` (a firmware-sim subprocess).
     resume : bool
         Continue the sweep stored in ``out`` (its frequency list and settings), measuring
         only the points it lacks.
@@ -286,6 +307,8 @@ def sweep(
         raise ConfigError(f"clock must be lockstep or realtime (got {clock!r})")
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise ConfigError(f"seed must be an integer in 0 .. 2**32-1 (got {seed!r})")
+    if virtual_link is None:
+        virtual_link = "inproc" if clock == "lockstep" else "socketcand"
     out = Path(out)
     stored = ResultWriter.load(out)
     if stored is not None and not resume and stored.get("points"):

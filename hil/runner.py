@@ -40,7 +40,7 @@ from numpy.typing import NDArray
 from guidectl.design.controller import Controller
 from guidectl.errors import ExperimentError, GuidectlError, LinkError, LinkTimeoutError
 from guidectl.link.base import Received, RigLink
-from guidectl.loop.clock import ClockKind, LockstepClock, LockstepStepper
+from guidectl.loop.clock import ClockKind, LockstepClock, LockstepStepper, Stepper
 from guidectl.loop.engine import LOG_COLUMNS, GuideLoop, LoopConfig
 from guidectl.loop.timing import RealtimeClock
 from guidectl.protocol.messages import (
@@ -364,6 +364,10 @@ class Runner:
     link_factory : callable, optional
         Opens a new link to the rig; lets ``run_loop`` reconnect after a link loss (the
         runner then continues on the new link, :attr:`link`).
+    stepper : Stepper, optional
+        The rig's own lockstep step (an in-process rig's
+        ``firmware_sim.inproc.InprocStepper``, ``rig.clock.stepper``) instead of
+        ``SimControl advance`` over the link; ``run_loop`` steps it too.
 
     Examples
     --------
@@ -382,6 +386,7 @@ class Runner:
         progress: ProgressCallback | None = None,
         timeout_s: float = 5.0,
         link_factory: Callable[[], RigLink] | None = None,
+        stepper: Stepper | None = None,
     ) -> None:
         try:
             clock = ClockKind(clock)
@@ -399,7 +404,10 @@ class Runner:
         self.timeout_s = float(timeout_s)
         self.lockstep = clock == ClockKind.LOCKSTEP
         self._sim_us = 0
-        self._stepper = LockstepStepper(link, timeout=timeout_s)
+        self._own_stepper = stepper is not None
+        self._stepper: Stepper = (
+            stepper if stepper is not None else LockstepStepper(link, timeout=timeout_s)
+        )
         self._sampler = _Sampler()
         self._held: dict[str, _Held] = {}
         self._run_open = False
@@ -562,7 +570,7 @@ class Runner:
             # a missed acknowledgement inside the loop is a link fault the loop handles:
             # wait up to 1 s (a loaded machine can delay an acknowledgement by a few
             # hundred ms without any fault), not the runner's full timeout
-            LockstepClock(LockstepStepper(self.link, timeout=min(self.timeout_s, 1.0)))
+            LockstepClock(self._loop_stepper())
             if self.lockstep
             else RealtimeClock(spec.config.rate_hz)
         )
@@ -584,13 +592,23 @@ class Runner:
         self._drain()
         if self.lockstep:
             status = self.link.latest("SimStatus")
-            if status is not None:
+            if self._own_stepper:  # the rig's own stepper sends no SimStatus
+                self._sim_us = self._stepper.sim_time_us
+            elif status is not None:
                 self._sim_us = int(status.signals["SimTimeUs"])
             self._sampler.anchor = (self._sampler.cycle, self._sim_us * 1e-6)
         # the loop sent ActuatorCommand off at its end; held commands resume now
         for held in self._held.values():
             held.last_sent = -math.inf
         return rec.record([e.to_dict() for e in loop.events])
+
+    def _loop_stepper(self) -> Stepper:
+        """The guide loop's lockstep step: the rig's own stepper if the runner was given
+        one (an in-process rig), else ``SimControl advance`` over the link."""
+        if self._own_stepper:
+            self._stepper.timeout = min(self.timeout_s, 1.0)  # as below (reset per _step)
+            return self._stepper
+        return LockstepStepper(self.link, timeout=min(self.timeout_s, 1.0))
 
     def _do_inject_fault(self, fault: Any, channel: int = 0, duration_ms: int = 0) -> None:
         self._send("SimControl", SimControl.inject(fault, 0, channel, duration_ms))

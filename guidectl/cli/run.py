@@ -65,10 +65,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--url", help="pyserial URL for --link serial (/dev/ttyUSB0, socket://...)")
     p.add_argument(
         "--virtual-link",
-        choices=["inproc", "socketcand", "slcan", "serial"],
-        help="link to the virtual rig: inproc (in this process, lockstep only; the default "
-        "with --lockstep) or a firmware-sim subprocess on socketcand (the default in real "
-        "time), slcan or serial",
+        choices=["inproc", "inproc-codec", "socketcand", "slcan", "serial"],
+        help="link to the virtual rig: inproc (in this process, lockstep only, codec-free: "
+        "values quantised to the DBC, no frame packed; the default with --lockstep), "
+        "inproc-codec (in this process, every frame packed and unpacked by cantools) or a "
+        "firmware-sim subprocess on socketcand (the default in real time), slcan or serial",
     )
     p.add_argument(
         "--lockstep",
@@ -196,10 +197,12 @@ def _rig_links(
         yield _factory(cfg), {"rig": "real", "link": args.link, "bus": cfg}, None
         return
     seed = 0 if args.seed is None else args.seed
-    if args.virtual_link == "inproc":
+    if args.virtual_link in ("inproc", "inproc-codec"):
         from firmware_sim.inproc import open_inproc_rig  # the CLI starts the virtual rig
 
-        with open_inproc_rig(profile, seed=seed, fidelity=args.fidelity) as ip:
+        with open_inproc_rig(
+            profile, seed=seed, fidelity=args.fidelity, kind=args.virtual_link
+        ) as ip:
             yield (lambda: ip.link), {"rig": "virtual", **ip.info}, ip.clock
         return
     extra = ["--seed", str(seed)]
@@ -300,8 +303,10 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
         raise ConfigError(f"--rate must lie in (0, {MAX_LOOP_RATE:g}] Hz (got {rate!r})")
     if args.virtual_link is None:
         args.virtual_link = "inproc" if args.lockstep else "socketcand"
-    if args.virtual_link == "inproc" and not args.lockstep:
-        raise ConfigError("--virtual-link inproc runs in lockstep only: add --lockstep")
+    if args.virtual_link in ("inproc", "inproc-codec") and not args.lockstep:
+        raise ConfigError(
+            f"--virtual-link {args.virtual_link} runs in lockstep only: add --lockstep"
+        )
     if args.actuator == "cia402":
         if args.lockstep:
             raise ConfigError("--actuator cia402 runs in real time (SYNC-driven), not --lockstep")

@@ -321,16 +321,21 @@ class RigLink(abc.ABC):
                 return
             self._accept_locked(name, signals, t_rx)
 
-    def _on_decoded(self, name: str, signals: dict[str, SignalValue], t_rx: float) -> None:
+    def _on_decoded(
+        self, name: str, signals: dict[str, SignalValue], t_rx: float, notify: bool = True
+    ) -> None:
         """Hand up one good message in decoded form, as :meth:`_on_frame` does after
         decoding (a peer in this process that quantises instead of packing,
-        ``firmware_sim.inproc``, which taps the frame itself if a tap wants it)."""
+        ``firmware_sim.inproc``, which taps the frame itself if a tap wants it).
+        ``notify=False``: no thread can be waiting (the peer runs in the caller's)."""
         with self._cond:
             self._rx_frames += 1
             self._rx_errors_in_row = 0
-            self._accept_locked(name, signals, t_rx)
+            self._accept_locked(name, signals, t_rx, notify)
 
-    def _accept_locked(self, name: str, signals: dict[str, SignalValue], t_rx: float) -> None:
+    def _accept_locked(
+        self, name: str, signals: dict[str, SignalValue], t_rx: float, notify: bool = True
+    ) -> None:
         # caller holds self._cond
         self._rx_messages += 1
         check = self._counters.get(name)
@@ -348,7 +353,8 @@ class RigLink(abc.ABC):
             self._rxq.popleft()
             self._rx_overflow += 1
         self._rxq.append(Received(name, frozen, t_rx))
-        self._cond.notify_all()
+        if notify:
+            self._cond.notify_all()
 
     def _on_rx_error(self, exc: BaseException) -> bool:
         """Record a transport error (receive thread); ``True`` once the link has failed."""

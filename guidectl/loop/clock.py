@@ -84,6 +84,7 @@ class Stepper(Protocol):
     link: RigLink
     steps: int
     sim_time_us: int
+    timeout: float
 
     def step(self, advance_us: int, on_message: Callable[[Received], None] | None = None) -> int:
         """Advance ``advance_us`` µs and wait until the rig has; its sim time, µs."""

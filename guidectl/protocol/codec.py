@@ -29,6 +29,7 @@ from typing import Any
 
 import cantools
 from cantools.database import Database, Message
+from cantools.database.conversion import IdentityConversion
 from cantools.database.errors import DecodeError, EncodeError
 from cantools.database.namedsignalvalue import NamedSignalValue
 
@@ -214,9 +215,22 @@ class _Entry:
         self.checks = tuple(
             (s.name, *self.limits[s.name], self.choice_names.get(s.name)) for s in message.signals
         )
-        # (name, cantools conversion or None for a choice signal), for quantise
-        self.conversions = tuple(
-            (s.name, None if s.choices else s.conversion) for s in message.signals
+        # quantise's table: (name, low, high, choice names, rule, conversion) per signal;
+        # rule 0 a choice (the name is kept), 1 an integer identity (round, as cantools'
+        # IdentityConversion), 2 any other integer conversion (cantools' own methods).
+        # A float signal (packed as IEEE bits) leaves the table None: the round trip.
+        def rule(s: Any) -> int:
+            if s.choices:
+                return 0
+            return 1 if type(s.conversion) is IdentityConversion else 2
+
+        self.conversions = (
+            None
+            if any(s.conversion.is_float for s in message.signals)
+            else tuple(
+                (s.name, *self.limits[s.name], self.choice_names.get(s.name), rule(s), s.conversion)
+                for s in message.signals
+            )
         )
 
 
@@ -387,18 +401,33 @@ class Codec:
         entry = self._by_name.get(name)
         if entry is None:
             raise ProtocolError(f"no message named {name!r}", "unknown_message")
-        if entry.plain_keys is None or not self._checked(entry, signals):
-            return self.decode(*self._encode_strict(entry, signals), is_extended_id=None)[1]
+        table = entry.conversions
+        if entry.plain_keys is None or table is None or len(signals) != len(table):
+            return self._round_trip(entry, signals)
         out: dict[str, SignalValue] = {}
-        for key, conversion in entry.conversions:
-            value = signals[key]
-            if conversion is None or type(value) is str:
+        for key, low, high, choices, rule, conversion in table:  # _checked's checks, inline
+            value = signals.get(key, _MISSING)
+            vt = type(value)
+            if vt is str:
+                if choices is None or value not in choices:
+                    return self._round_trip(entry, signals)
                 out[key] = value
+            elif vt is float or vt is int or (vt is not bool and isinstance(value, _REAL)):
+                if choices is not None or not low <= value <= high:  # NaN fails too
+                    return self._round_trip(entry, signals)
+                if rule == 1:
+                    out[key] = round(value)
+                else:
+                    out[key] = conversion.raw_to_scaled(
+                        conversion.numeric_scaled_to_raw(value), decode_choices=False
+                    )
             else:
-                out[key] = conversion.raw_to_scaled(
-                    conversion.numeric_scaled_to_raw(value), decode_choices=False
-                )
+                return self._round_trip(entry, signals)
         return out
+
+    def _round_trip(self, entry: _Entry, signals: Mapping[str, Any]) -> dict[str, SignalValue]:
+        """quantise's general path: encode (raising its errors), then decode."""
+        return self.decode(*self.encode(entry.info.name, signals), is_extended_id=None)[1]
 
     # -- decode --------------------------------------------------------------------
     def decode(
