@@ -416,7 +416,7 @@ def open_inproc_rig(
     fidelity: str = DEFAULT_FIDELITY,
     noise: bool = True,
     disturbances: bool | Iterable[str] = True,
-    dt: float = 5e-4,
+    dt: float | None = None,
     cycle_us: int | None = None,
     codec: Codec | None = None,
     step_timeout: float = 0.5,
@@ -441,8 +441,9 @@ def open_inproc_rig(
     disturbances : bool or iterable of str
         ``True`` (the profile's program), ``False`` (``--no-disturbance``) or the parts
         (``--disturbances steps,sine``).
-    dt : float
-        Plant step, s (``--dt``).
+    dt : float, optional
+        Plant step, s (``--dt``; default the plant's own: 1 ms for ``machine``, 0.5 ms
+        for the ideal fidelities).
     cycle_us : int, optional
         The clock's default advance; one loop period of the profile's rate by default.
     codec : Codec, optional
