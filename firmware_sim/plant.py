@@ -120,12 +120,19 @@ class PlantOutputs(NamedTuple):
 class _Filter2:
     """A proper SISO transfer function of order <= 2, realised as ``a x'' + b x' + c x = u``,
     ``y = d u + e1 x' + e0 x`` so that ``(x, x')`` keeps its meaning when the coefficients
-    change; ZOH-discretised at ``dt``."""
+    change; ZOH-discretised at ``dt``. The state and the discrete coefficients are plain
+    floats (computed once per :meth:`set`): a step is a handful of float operations."""
 
     def __init__(self, num: NDArray[np.float64], den: NDArray[np.float64], dt: float) -> None:
         self.dt = dt
-        self.x = np.zeros(2)
+        self.x0 = 0.0
+        self.x1 = 0.0
         self.set(num, den)
+
+    @property
+    def x(self) -> tuple[float, float]:
+        """The state ``(x, x')`` (first order: ``(x, 0)``)."""
+        return self.x0, self.x1
 
     def set(self, num: NDArray[np.float64], den: NDArray[np.float64]) -> None:
         num = np.atleast_1d(np.asarray(num, dtype=float))
@@ -133,20 +140,19 @@ class _Filter2:
         if den.size == 2:  # first order: b x' + c x = u
             den = np.concatenate([[0.0], den])
         num = np.concatenate([np.zeros(3 - num.size), num])
-        a, b, c = den
+        a, b, c = (float(v) for v in den)
+        n0, n1, n2 = (float(v) for v in num)
         if a == 0.0:  # first order
             self._order = 1
-            d = num[1] / b
-            e0 = num[2] - d * c
-            self.d, self.e1, self.e0 = d, 0.0, e0
+            self.d = n1 / b
+            self.e1, self.e0 = 0.0, n2 - self.d * c
             A = np.array([[-c / b]])
             B = np.array([[1.0 / b]])
         else:
             self._order = 2
-            d = num[0] / a
-            self.d = d
-            self.e1 = num[1] - d * b
-            self.e0 = num[2] - d * c
+            self.d = n0 / a
+            self.e1 = n1 - self.d * b
+            self.e0 = n2 - self.d * c
             A = np.array([[0.0, 1.0], [-c / a, -b / a]])
             B = np.array([[0.0], [1.0 / a]])
         n = A.shape[0]
@@ -154,23 +160,29 @@ class _Filter2:
         M[:n, :n] = A * self.dt
         M[:n, n:] = B * self.dt
         E = expm(M)
-        self._Ad = E[:n, :n]
-        self._Bd = E[:n, n]
+        if n == 1:
+            self._a = (float(E[0, 0]), 0.0, 0.0, 0.0)
+            self._b = (float(E[0, 1]), 0.0)
+        else:
+            self._a = (float(E[0, 0]), float(E[0, 1]), float(E[1, 0]), float(E[1, 1]))
+            self._b = (float(E[0, 2]), float(E[1, 2]))
 
     def step(self, u: float) -> float:
         """Advance one step with ``u`` held; return the output at the end of the step."""
+        a00, a01, a10, a11 = self._a
+        b0, b1 = self._b
+        x0, x1 = self.x0, self.x1
         if self._order == 1:
-            x = self._Ad[0, 0] * self.x[0] + self._Bd[0] * u
-            self.x[0] = x
-            return self.d * u + self.e0 * x
-        x0, x1 = self.x
-        n0 = self._Ad[0, 0] * x0 + self._Ad[0, 1] * x1 + self._Bd[0] * u
-        n1 = self._Ad[1, 0] * x0 + self._Ad[1, 1] * x1 + self._Bd[1] * u
-        self.x[0], self.x[1] = n0, n1
+            x0 = a00 * x0 + b0 * u
+            self.x0 = x0
+            return self.d * u + self.e0 * x0
+        n0 = a00 * x0 + a01 * x1 + b0 * u
+        n1 = a10 * x0 + a11 * x1 + b1 * u
+        self.x0, self.x1 = n0, n1
         return self.d * u + self.e1 * n1 + self.e0 * n0
 
     def reset(self) -> None:
-        self.x[:] = 0.0
+        self.x0 = self.x1 = 0.0
 
 
 @dataclass
@@ -256,6 +268,7 @@ class Plant:
         self._belt_start = phases.uniform(0.0, profile.web_belt_length) if self.machine else 0.0
         self.guide = tp.guide()
         self._servo_tau = tp.servo_tau
+        self._servo_alpha = math.exp(-self.dt / self._servo_tau)  # the ideal servo's lag, per step
         self._error_guide_tau = profile.servo_tau  # the error-input guide's hydraulic servo
         self._error_guide_alpha = math.exp(-self.dt / self._error_guide_tau)
         self.reset()
@@ -556,7 +569,7 @@ class Plant:
         if self.faults.slider_stall:
             self.stroke_rate = 0.0
             return
-        a = math.exp(-dt / self._servo_tau)
+        a = self._servo_alpha if dt == self.dt else math.exp(-dt / self._servo_tau)
         new = target + (self.stroke - target) * a
         max_step = self.profile.servo_max_rate * dt
         new = min(max(new, self.stroke - max_step), self.stroke + max_step)
@@ -687,12 +700,13 @@ class Plant:
         sigma = self.profile.sensors_noise if self.noise else 0.0
         readings = []
         gauss = self._gauss
+        broken, stuck = self.faults.sensor_fault, self.faults.sensor_stuck
         for ch, true in enumerate(self._head_values(), start=1):
-            if ch in self.faults.sensor_fault:
+            if broken and ch in broken:
                 readings.append(SensorReading(0.0, EdgeStatus.FAULT))
                 continue
-            value = self.faults.sensor_stuck.get(ch, true)
-            if sigma > 0 and ch not in self.faults.sensor_stuck:
+            value = stuck.get(ch, true) if stuck else true
+            if sigma > 0 and (not stuck or ch not in stuck):
                 value += gauss(0.0, sigma)
             if abs(value) >= half_band:
                 readings.append(

@@ -156,20 +156,8 @@ def _connect(
         "seed": int(seed),
     }
     if virtual_link in ("inproc", "inproc-codec"):  # the virtual rig in this process
-        if clock != "lockstep":
-            raise ConfigError(f"--virtual-link {virtual_link} runs in lockstep only")
-        from firmware_sim.inproc import open_inproc_rig
-
-        with open_inproc_rig(
-            profile,
-            seed=int(seed),
-            fidelity=fidelity,
-            noise=noise,
-            disturbances=disturbance,
-            kind=virtual_link,
-        ) as ip:
-            truth: dict[str, Any] = ip.plant.truth()
-            yield ip.link, clock, {"name": profile.rig_name, **virtual, **truth}
+        with _inproc(profile, virtual) as lk:
+            yield lk, clock, virtual
         return
     extra = ["--seed", str(int(seed))]
     if not noise:
@@ -190,6 +178,27 @@ def _connect(
             yield lk, clock, info
         finally:
             lk.shutdown()
+
+
+@contextlib.contextmanager
+def _inproc(profile: RigProfile, virtual: dict[str, Any]) -> Iterator[RigLink]:
+    """The virtual rig in this process (``virtual``: the header's block, completed with
+    the rig's name and true values)."""
+    if virtual["clock"] != "lockstep":
+        raise ConfigError(f"--virtual-link {virtual['link']} runs in lockstep only")
+    from firmware_sim.inproc import open_inproc_rig
+
+    with open_inproc_rig(
+        profile,
+        seed=virtual["seed"],
+        fidelity=virtual["fidelity"],
+        noise=virtual["noise"],
+        disturbances=virtual["disturbance"],
+        kind=virtual["link"],
+    ) as ip:
+        virtual.update(name=profile.rig_name, **ip.plant.truth())
+        virtual["values"] = "true values the virtual rig ran with"
+        yield ip.link
 
 
 def virtual_rig_info(rig: VirtualRig, *, noise: bool, fidelity: str) -> dict[str, Any]:

@@ -21,7 +21,7 @@ All lengths in metres, angles in radians.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -59,6 +59,8 @@ class DoubleSlider:
     pivot_spacing: float
     ramp_angle: float
     max_stroke: float | None = None
+    _trig: tuple[float, float, float] = field(init=False, repr=False, compare=False)
+    """``sin(phi), cos(phi), sin(2 phi)``, computed once for :meth:`pose`."""
 
     def __post_init__(self) -> None:
         L = float(self.pivot_spacing)
@@ -71,6 +73,7 @@ class DoubleSlider:
             )
         object.__setattr__(self, "pivot_spacing", L)
         object.__setattr__(self, "ramp_angle", phi)
+        object.__setattr__(self, "_trig", (math.sin(phi), math.cos(phi), math.sin(2.0 * phi)))
         lo, hi = self._geometric_reach()
         if self.max_stroke is not None:
             m = float(self.max_stroke)
@@ -301,11 +304,10 @@ class DoubleSlider:
             stroke (rad/m, dimensionless).
         """
         L, phi = self.pivot_spacing, self.ramp_angle
-        sp, cp = math.sin(phi), math.cos(phi)
+        sp, cp, s2p = self._trig
         arg = sp * (1.0 - 2.0 * stroke / L * cp)
         theta = phi - math.asin(arg)
         dth = 2.0 * sp * cp / (L * math.sqrt(1.0 - arg * arg))
-        s2p = math.sin(2.0 * phi)
         r1 = L / (2.0 * cp) - stroke
         r2 = L * math.sin(phi + theta) / s2p
         z = 0.5 * (r2 - r1) * cp
