@@ -1,29 +1,38 @@
 """The virtual rig in the controller's own process: lockstep without socket, thread or subprocess.
 
-The cross-process lockstep (``guidectl run --lockstep``, ``hil``) sends every 1 ms
-``SimControl advance`` over a socket to the rig process and waits for its
-acknowledgement: a round trip per cycle, slower than real time. Here the very same
-:class:`~firmware_sim.node.RigNode` and :class:`~firmware_sim.plant.Plant` are driven
-directly, and every frame still goes through the one codec (``rig.dbc`` via cantools),
-strictly, in both directions:
+The cross-process lockstep (``guidectl run --lockstep --virtual-link socketcand``,
+``firmware-sim``) sends every 1 ms ``SimControl advance`` over a socket to the rig process
+and waits for its acknowledgement: a round trip per cycle, slower than real time. Here
+the very same :class:`~firmware_sim.node.RigNode` (the firmware: counter checks, drive
+guard with its heartbeat watchdog, command latch and watchdog, faults, the DBC's
+publishing schedule) and :class:`~firmware_sim.plant.Plant` are driven directly, in one
+of two kinds:
 
-* :class:`InprocLink` -- a :class:`~guidectl.link.base.RigLink` whose :meth:`send`
-  encodes the frame and hands it at once (synchronously, no transmit thread) to
-  :meth:`RigNode.handle <firmware_sim.node.RigNode.handle>`;
-* :class:`NodeBus` -- the python-can bus the node is given: its :meth:`NodeBus.send`
-  delivers the node's frames straight into the link's decode path
-  (:meth:`RigLink._on_frame`), so ``latest()``, ``recv()``, counters and statistics
-  behave as on any link;
-* :class:`InprocStepper` -- the lockstep step behind
-  :class:`~guidectl.loop.clock.LockstepClock` (``step(advance_us)``, ``steps``,
-  ``sim_time``, as :class:`guidectl.loop.clock.LockstepStepper`) advancing the
-  node directly (:meth:`RigNode.advance_us <firmware_sim.node.RigNode.advance_us>`)
-  instead of round-tripping ``SimControl`` / ``SimStatus``.
+* ``inproc`` (the default) -- **codec-free**: :class:`DirectLink` and
+  :class:`DirectNode` hand each message over as the values the receiver would decode,
+  quantised by :meth:`Codec.quantise <guidectl.protocol.codec.Codec.quantise>` (each
+  signal's own cantools conversion, the DBC's scale and range, the strict checks of
+  encoding) without packing a frame. The link's bookkeeping (rolling counters, the rig
+  port's per-frame checks, ``latest()``, ``recv()``, statistics) is that of any link, so
+  :class:`~guidectl.link.port.LinkPort` -- the :class:`~guidectl.port.RigPort` the loop
+  reads -- and the hil runner work unchanged. While ``corrupt_frames`` is active, and for
+  a frame tap (CAN log), the frames are packed as on a wire;
+* ``inproc-codec`` -- every frame packed and unpacked by cantools, both directions
+  (:class:`InprocLink`: its :meth:`send` encodes and hands the frame at once to
+  :meth:`RigNode.handle <firmware_sim.node.RigNode.handle>`; :class:`NodeBus`, the node's
+  python-can bus, delivers the node's frames into the link's decode path).
+
+:class:`InprocStepper` is the lockstep step behind
+:class:`~guidectl.loop.clock.LockstepClock` (the :class:`guidectl.loop.clock.Stepper`
+contract) advancing the node directly
+(:meth:`RigNode.advance_us <firmware_sim.node.RigNode.advance_us>`) instead of
+round-tripping ``SimControl`` / ``SimStatus``.
 
 Order of events per cycle is the cross-process one (the command sent in a cycle reaches
-the rig before the advance that follows it; the rig's frames of that step are decoded
-before ``step`` returns), so for one seed the cycle log equals the socketcand lockstep
-run's to the last bit (``tests/firmware_sim/test_inproc.py``).
+the rig before the advance that follows it; the rig's messages of that step are received
+before ``step`` returns), so for one seed the cycle log of either kind equals the
+socketcand lockstep run's to the last bit -- tolerance zero
+(``tests/firmware_sim/test_inproc.py``, fidelities second, numeric and machine).
 
 One difference is kept on purpose and stated: the rig's wall-time silences in lockstep
 (``link_drop`` and ``rig_restart`` faults, which a silent rig cannot measure in sim
