@@ -215,6 +215,7 @@ class _Entry:
         self.checks = tuple(
             (s.name, *self.limits[s.name], self.choice_names.get(s.name)) for s in message.signals
         )
+
         # quantise's table: (name, low, high, choice names, rule, conversion) per signal;
         # rule 0 a choice (the name is kept), 1 an integer identity (round, as cantools'
         # IdentityConversion), 2 any other integer conversion (cantools' own methods).
@@ -418,9 +419,9 @@ class Codec:
                 if rule == 1:
                     out[key] = round(value)
                 else:
-                    out[key] = conversion.raw_to_scaled(
+                    out[key] = conversion.raw_to_scaled(  # type: ignore[assignment]
                         conversion.numeric_scaled_to_raw(value), decode_choices=False
-                    )
+                    )  # a number: without choices, never a NamedSignalValue
             else:
                 return self._round_trip(entry, signals)
         return out

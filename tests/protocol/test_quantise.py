@@ -57,6 +57,7 @@ def test_multiplexed_message_takes_the_round_trip() -> None:
     from guidectl.protocol.messages import SimControl
 
     signals = SimControl.advance(5000, 3).to_signals()
-    assert CODEC.quantise("SimControl", signals) == CODEC.decode(
-        *CODEC.encode("SimControl", signals)
-    )[1]
+    assert (
+        CODEC.quantise("SimControl", signals)
+        == CODEC.decode(*CODEC.encode("SimControl", signals))[1]
+    )
