@@ -197,17 +197,26 @@ def _trace(res: ScenarioResult, sc: Scenario, path: Path, opener: Opener = open)
 BenchPlan = Generator[Msg, Any, LoopRecord]
 
 
-def _run_inproc(sc: Scenario, profile: RigProfile, plan: BenchPlan) -> tuple[LoopRecord, int]:
-    """The scenario on the virtual rig in this process (lockstep; the default)."""
+def _run_inproc(
+    sc: Scenario, profile: RigProfile, plan: BenchPlan, kind: str = "inproc"
+) -> tuple[LoopRecord, int]:
+    """The scenario on the virtual rig in this process (lockstep; ``inproc``, codec-free,
+    the default, or ``inproc-codec``)."""
     from firmware_sim.inproc import open_inproc_rig  # the virtual rig, as the CLI starts it
 
     disturbances: bool | list[str] = (
         sc.disturbance if isinstance(sc.disturbance, bool) else list(sc.disturbance)
     )
     with open_inproc_rig(
-        profile, seed=1, fidelity=sc.fidelity, noise=sc.noise, disturbances=disturbances
+        profile,
+        seed=1,
+        fidelity=sc.fidelity,
+        noise=sc.noise,
+        disturbances=disturbances,
+        kind=kind,
     ) as ip:
-        rec: LoopRecord = Runner(ip.link, profile, clock="lockstep").run(plan)
+        runner = Runner(ip.link, profile, clock="lockstep", stepper=ip.clock.stepper)
+        rec: LoopRecord = runner.run(plan)
         return rec, sum(ip.link.stats.rx_rejected.values())
 
 
@@ -274,7 +283,7 @@ def run_scenario(
     trace_path = output_path(out, sc.name, ".png")
     if link is None:  # in lockstep the virtual rig runs in this process by default
         link = "socketcand" if realtime else "inproc"
-    if link == "inproc" and realtime:
+    if link in ("inproc", "inproc-codec") and realtime:
         raise ConfigError("the in-process virtual rig runs in lockstep only")
     profile = load_profile(profile_override or sc.profile)
     controller = design_for_profile(profile).controller()
@@ -283,8 +292,8 @@ def run_scenario(
         sc, cfg, controller, speed=profile.machine_speed, tension=profile.machine_tension
     )
     try:
-        if link == "inproc":
-            rec, rejected = _run_inproc(sc, profile, plan)
+        if link in ("inproc", "inproc-codec"):
+            rec, rejected = _run_inproc(sc, profile, plan, link)
         else:
             rec, rejected = _run_subprocess(sc, profile, plan, link, realtime, profile_override)
     except (GuidectlError, OSError) as exc:

@@ -724,7 +724,7 @@ def _run_scenario(
                     )
                 result = yield msg
 
-        runner = Runner(rig.link, known, clock="lockstep")
+        runner = Runner(rig.link, known, clock="lockstep", stepper=rig.clock.stepper)
         plan = scenario_plan(
             sc, cfg, controller, speed=truth.machine_speed, tension=truth.machine_tension
         )

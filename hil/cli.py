@@ -79,7 +79,13 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="end with one JSON line on stdout")
     p.add_argument("--resume", action="store_true", help="continue the sweep stored in --out")
     p.add_argument("--realtime", action="store_true", help="virtual rig in real time")
-    p.add_argument("--fidelity", choices=["first", "second", "numeric"], default="second")
+    p.add_argument(
+        "--fidelity",
+        choices=["machine", "first", "second", "numeric"],
+        default="second",
+        help="the virtual rig's plant: the thesis' ideal models (second, the default) or "
+        "machine (its truth drawn off the nominal profile with --seed, as `hil fit` meets it)",
+    )
     p.add_argument(
         "--noise",
         action=argparse.BooleanOptionalAction,
@@ -91,7 +97,11 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=seed_value, default=0, help="the virtual rig's noise seed")
     p.add_argument(
-        "--virtual-link", choices=["socketcand", "slcan", "serial"], default="socketcand"
+        "--virtual-link",
+        choices=["inproc", "inproc-codec", "socketcand", "slcan", "serial"],
+        help="the virtual rig in this process (inproc: codec-free, the default in lockstep; "
+        "inproc-codec: every frame through cantools) or a firmware-sim subprocess on "
+        "socketcand (the default with --realtime), slcan or serial",
     )
     _add_measurement_options(p)
     _add_real_rig_options(p)
@@ -403,8 +413,8 @@ def bench_command(args: argparse.Namespace) -> int:
             )
         else:
             load_scenario(p)
-    if args.link == "inproc" and args.realtime:
-        raise ConfigError("--link inproc runs in lockstep only (drop --realtime)")
+    if args.link in ("inproc", "inproc-codec") and args.realtime:
+        raise ConfigError(f"--link {args.link} runs in lockstep only (drop --realtime)")
 
     def row(res: Any) -> None:
         if args.json:
@@ -475,9 +485,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--rig", help="rig profile overriding the scenarios' own")
     b.add_argument(
         "--link",
-        choices=["inproc", "socketcand", "slcan", "serial"],
-        help="the virtual rig in this process (inproc, the default in lockstep) or a "
-        "firmware-sim subprocess on socketcand (the default with --realtime), slcan or serial",
+        choices=["inproc", "inproc-codec", "socketcand", "slcan", "serial"],
+        help="the virtual rig in this process (inproc: codec-free, the default in lockstep; "
+        "inproc-codec: every frame through cantools) or a firmware-sim subprocess on "
+        "socketcand (the default with --realtime), slcan or serial",
     )
     b.add_argument("--realtime", action="store_true", help="timing-true run (default lockstep)")
     b.add_argument("--out", type=Path, default=Path("bench-out"), help="report directory")

@@ -152,6 +152,20 @@ def _connect(
         finally:
             lk.shutdown()
         return
+    virtual = {
+        "virtual": True,
+        "link": virtual_link,
+        "clock": clock,
+        "fidelity": fidelity,
+        "noise": noise,
+        "noise_sigma_m": profile.sensors_noise if noise else 0.0,
+        "disturbance": disturbance,
+        "seed": int(seed),
+    }
+    if virtual_link in ("inproc", "inproc-codec"):  # the virtual rig in this process
+        with _inproc(profile, virtual) as lk:
+            yield lk, clock, virtual
+        return
     extra = ["--seed", str(int(seed))]
     if not noise:
         extra.append("--no-noise")
@@ -160,15 +174,8 @@ def _connect(
     vr = VirtualRig(virtual_link, rig=rig_arg, clock=clock, fidelity=fidelity, extra_args=extra)
     with vr:
         info = {
-            "virtual": True,
             "name": vr.info.get("rig", profile.rig_name),
-            "link": virtual_link,
-            "clock": clock,
-            "fidelity": fidelity,
-            "noise": noise,
-            "noise_sigma_m": profile.sensors_noise if noise else 0.0,
-            "disturbance": disturbance,
-            "seed": int(seed),
+            **virtual,
             **vr.info.get("truth", {}),
             "values": "true values the virtual rig ran with",
         }
@@ -178,6 +185,27 @@ def _connect(
             yield lk, clock, info
         finally:
             lk.shutdown()
+
+
+@contextlib.contextmanager
+def _inproc(profile: RigProfile, virtual: dict[str, Any]) -> Iterator[RigLink]:
+    """The virtual rig in this process (``virtual``: the header's block, completed with
+    the rig's name and true values)."""
+    if virtual["clock"] != "lockstep":
+        raise ConfigError(f"--virtual-link {virtual['link']} runs in lockstep only")
+    from firmware_sim.inproc import open_inproc_rig
+
+    with open_inproc_rig(
+        profile,
+        seed=virtual["seed"],
+        fidelity=virtual["fidelity"],
+        noise=virtual["noise"],
+        disturbances=virtual["disturbance"],
+        kind=virtual["link"],
+    ) as ip:
+        virtual.update(name=profile.rig_name, **ip.plant.truth())
+        virtual["values"] = "true values the virtual rig ran with"
+        yield ip.link
 
 
 def virtual_rig_info(rig: VirtualRig, *, noise: bool, fidelity: str) -> dict[str, Any]:
@@ -223,7 +251,7 @@ def sweep(
     noise: bool = True,
     disturbance: bool = False,
     seed: int = 0,
-    virtual_link: str = "socketcand",
+    virtual_link: str | None = None,
     resume: bool = False,
     progress: ProgressCallback | None = None,
     plot: bool = True,
@@ -240,8 +268,7 @@ def sweep(
     rig : str or Path, optional
         Rig profile (name or TOML); default :data:`DEFAULT_PROFILES` of the experiment.
     points, freqs : sequence of float, optional
-        ``omega T1`` points (default the thesis' 0.25 ... 8, a factor of two apart), or
-        frequencies in Hz instead.
+        ``omega T1`` points (default the thesis' 0.25 ... 8, factors of 2), or Hz instead.
     settings : SweepSettings, optional
         How each point is measured.
     link : mapping or RigLink, optional
@@ -253,15 +280,16 @@ def sweep(
         default the profile's nominal values.
     clock : {"lockstep", "realtime"}
         The virtual rig's (or the caller's link's) clock; a configured real rig: real time.
-    fidelity, noise, disturbance, seed, virtual_link
-        The virtual rig's web model (``first``, ``second``, ``numeric``), sensor noise
-        (default on), disturbance program (default off), noise seed and link
-        (``socketcand``, ``slcan``, ``serial``).
-    resume : bool
-        Continue the sweep stored in ``out`` (its frequency list and settings), measuring
-        only the points it lacks.
-    progress, plot
-        A progress bar (:class:`~hil.runner.ProgressCallback`); draw ``bode.png``.
+    fidelity, noise, disturbance, seed
+        The virtual rig's plant (``machine``: a truth drawn off the profile with ``seed``;
+        ``first``, ``second``, ``numeric``: the thesis' ideal models), sensor noise (on),
+        disturbance program (off) and seed of its noise and draw.
+    virtual_link : {"inproc", "inproc-codec", "socketcand", "slcan", "serial"}, optional
+        Default ``inproc`` in lockstep (this process, codec-free; ``inproc-codec`` packs
+        every frame), ``socketcand`` (a firmware-sim subprocess) in real time.
+    resume, progress, plot : bool, ProgressCallback, bool
+        Continue the sweep stored in ``out`` (measure only the points it lacks); a
+        progress bar (:class:`~hil.runner.ProgressCallback`); draw ``bode.png``.
     opener : callable
         Opens the temporary file of every atomic write (tests: one that fails like a full disk).
 
@@ -277,13 +305,13 @@ def sweep(
         If the rig does not respond or a point cannot be measured.
     """
     exp = _check_arguments(experiment, clock, seed)
+    vlink = virtual_link or ("inproc" if clock == "lockstep" else "socketcand")
     fl, settings, rig_arg, done = _plan_inputs(out, resume, exp, points, freqs, settings, rig)
     profile = load_profile(rig_arg)
     plan_spec = _plan_spec(exp, rig_arg, fl, settings, fidelity if link is None else None, noise)
     writer = ResultWriter(out, resume=resume, opener=opener)
-    with _connect(
-        profile, rig_arg, link, rig_info, clock, fidelity, noise, disturbance, seed, virtual_link
-    ) as (lk, run_clock, info):
+    virtual = (fidelity, noise, disturbance, seed, vlink)
+    with _connect(profile, rig_arg, link, rig_info, clock, *virtual) as (lk, run_clock, info):
         header = _header(exp, profile, plan_spec, info, lk, run_clock)
         runner = Runner(lk, profile, clock=run_clock, subscribers=[writer], progress=progress)
         runner.run(_plan(exp, profile, fl, settings, header, done))

@@ -157,9 +157,15 @@ class SyncClock:
         """One more SYNC: the drive applies the last RPDO."""
         self.drive.send_sync()
 
+    def finish(self) -> None:
+        """The run is over: the loop's thread gets its scheduling (and the collector its
+        frozen objects) back, as from :meth:`RealtimeClock.finish`."""
+        self._sched.finish()
+
     def close(self) -> None:
         """Restore the switch interval (SYNC and the bus go back with the drive's
-        shutdown)."""
+        shutdown); a clock closed without :meth:`finish` finishes here."""
+        self.finish()
         if self._old_interval is not None:
             sys.setswitchinterval(self._old_interval)
             self._old_interval = None

@@ -643,36 +643,10 @@ class NumericSpan:
             float(y0), float(dy0), float(z), float(dz), float(ddz), float(theta_r), float(dtheta_r)
         )
         if end is None:
-            s = 0.5 * h
-            mid = SpanInput(
-                a.y0 + a.dy0 * s,
-                a.dy0,
-                a.z + (a.dz + 0.5 * a.ddz * s) * s,
-                a.dz + a.ddz * s,
-                a.ddz,
-                a.theta_r + a.dtheta_r * s,
-                a.dtheta_r,
-            )
-            b = SpanInput(
-                a.y0 + a.dy0 * h,
-                a.dy0,
-                a.z + (a.dz + 0.5 * a.ddz * h) * h,
-                a.dz + a.ddz * h,
-                a.ddz,
-                a.theta_r + a.dtheta_r * h,
-                a.dtheta_r,
-            )
+            mid, b = _taylor(a, 0.5 * h), _taylor(a, h)
         else:
             b = SpanInput(*end)
-            mid = SpanInput(
-                0.5 * (a.y0 + b.y0) + 0.125 * h * (a.dy0 - b.dy0),
-                1.5 * (b.y0 - a.y0) / h - 0.25 * (a.dy0 + b.dy0),
-                0.5 * (a.z + b.z) + 0.125 * h * (a.dz - b.dz),
-                0.5 * (a.dz + b.dz) + 0.125 * h * (a.ddz - b.ddz),
-                1.5 * (b.dz - a.dz) / h - 0.25 * (a.ddz + b.ddz),
-                0.5 * (a.theta_r + b.theta_r) + 0.125 * h * (a.dtheta_r - b.dtheta_r),
-                1.5 * (b.theta_r - a.theta_r) / h - 0.25 * (a.dtheta_r + b.dtheta_r),
-            )
+            mid = _hermite_mid(a, b, h)
         self.advance_stages(h, a, mid, b)
         return self._yL
 
@@ -823,3 +797,32 @@ def _one_frequency(
     Y = 2.0 / y.size * np.sum(y * np.exp(-1j * phase))
     # The input is sin(w t) = Re(-j exp(j w t)).
     return complex(Y / (-1j))
+
+
+def _taylor(a: SpanInput, s: float) -> SpanInput:
+    """The inputs ``s`` seconds after ``a`` by their Taylor polynomials (constant ``dy0``,
+    ``ddz`` and ``dtheta_r``: exact for an actuator with constant acceleration)."""
+    return SpanInput(
+        a.y0 + a.dy0 * s,
+        a.dy0,
+        a.z + (a.dz + 0.5 * a.ddz * s) * s,
+        a.dz + a.ddz * s,
+        a.ddz,
+        a.theta_r + a.dtheta_r * s,
+        a.dtheta_r,
+    )
+
+
+def _hermite_mid(a: SpanInput, b: SpanInput, h: float) -> SpanInput:
+    """The inputs half-way between the ends ``a`` and ``b`` of a step ``h`` long, by cubic
+    Hermite interpolation of ``(y0, dy0)``, ``(z, dz)``, ``(dz, ddz)`` and
+    ``(theta_r, dtheta_r)``."""
+    return SpanInput(
+        0.5 * (a.y0 + b.y0) + 0.125 * h * (a.dy0 - b.dy0),
+        1.5 * (b.y0 - a.y0) / h - 0.25 * (a.dy0 + b.dy0),
+        0.5 * (a.z + b.z) + 0.125 * h * (a.dz - b.dz),
+        0.5 * (a.dz + b.dz) + 0.125 * h * (a.ddz - b.ddz),
+        1.5 * (b.dz - a.dz) / h - 0.25 * (a.ddz + b.ddz),
+        0.5 * (a.theta_r + b.theta_r) + 0.125 * h * (a.dtheta_r - b.dtheta_r),
+        1.5 * (b.theta_r - a.theta_r) / h - 0.25 * (a.dtheta_r + b.dtheta_r),
+    )

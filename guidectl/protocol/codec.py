@@ -29,6 +29,7 @@ from typing import Any
 
 import cantools
 from cantools.database import Database, Message
+from cantools.database.conversion import IdentityConversion
 from cantools.database.errors import DecodeError, EncodeError
 from cantools.database.namedsignalvalue import NamedSignalValue
 
@@ -177,6 +178,7 @@ class _Entry:
         "plain_keys",
         "choice_by_raw",
         "checks",
+        "conversions",
     )
 
     def __init__(self, message: Message) -> None:
@@ -212,6 +214,24 @@ class _Entry:
         # (name, low, high, choice names or None) per signal, for the encode fast path
         self.checks = tuple(
             (s.name, *self.limits[s.name], self.choice_names.get(s.name)) for s in message.signals
+        )
+
+        # quantise's table: (name, low, high, choice names, rule, conversion) per signal;
+        # rule 0 a choice (the name is kept), 1 an integer identity (round, as cantools'
+        # IdentityConversion), 2 any other integer conversion (cantools' own methods).
+        # A float signal (packed as IEEE bits) leaves the table None: the round trip.
+        def rule(s: Any) -> int:
+            if s.choices:
+                return 0
+            return 1 if type(s.conversion) is IdentityConversion else 2
+
+        self.conversions = (
+            None
+            if any(s.conversion.is_float for s in message.signals)
+            else tuple(
+                (s.name, *self.limits[s.name], self.choice_names.get(s.name), rule(s), s.conversion)
+                for s in message.signals
+            )
         )
 
 
@@ -367,6 +387,48 @@ class Codec:
         if set(values) - set(used):
             return "unknown_signal"
         return "out_of_range"
+
+    # -- quantise (encode + decode without the bits) -----------------------------------
+    def quantise(self, name: str, signals: Mapping[str, Any]) -> dict[str, SignalValue]:
+        """What ``decode(*encode(name, signals))`` returns, without packing the frame.
+
+        Every signal goes through its own cantools conversion (the DBC's scale and
+        offset: ``raw_to_scaled(numeric_scaled_to_raw(v))``), so the values are those a
+        receiver decodes, to the last bit; choice names stay names. For an in-process
+        peer that shares this codec (``firmware_sim.inproc``). The checks are
+        :meth:`encode`'s: an invalid message raises the :class:`ProtocolError` that
+        :meth:`encode` raises; a multiplexed message takes the encode/decode path.
+        """
+        entry = self._by_name.get(name)
+        if entry is None:
+            raise ProtocolError(f"no message named {name!r}", "unknown_message")
+        table = entry.conversions
+        if entry.plain_keys is None or table is None or len(signals) != len(table):
+            return self._round_trip(entry, signals)
+        out: dict[str, SignalValue] = {}
+        for key, low, high, choices, rule, conversion in table:  # _checked's checks, inline
+            value = signals.get(key, _MISSING)
+            vt = type(value)
+            if vt is str:
+                if choices is None or value not in choices:
+                    return self._round_trip(entry, signals)
+                out[key] = value
+            elif vt is float or vt is int or (vt is not bool and isinstance(value, _REAL)):
+                if choices is not None or not low <= value <= high:  # NaN fails too
+                    return self._round_trip(entry, signals)
+                if rule == 1:
+                    out[key] = round(value)
+                else:
+                    out[key] = conversion.raw_to_scaled(  # type: ignore[assignment]
+                        conversion.numeric_scaled_to_raw(value), decode_choices=False
+                    )  # a number: without choices, never a NamedSignalValue
+            else:
+                return self._round_trip(entry, signals)
+        return out
+
+    def _round_trip(self, entry: _Entry, signals: Mapping[str, Any]) -> dict[str, SignalValue]:
+        """quantise's general path: encode (raising its errors), then decode."""
+        return self.decode(*self.encode(entry.info.name, signals), is_extended_id=None)[1]
 
     # -- decode --------------------------------------------------------------------
     def decode(
