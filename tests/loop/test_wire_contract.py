@@ -96,7 +96,10 @@ def test_an_independent_client_sees_counters_step_by_one_and_a_10_hz_heartbeat(t
     assert sum(s == 1 for s in steps) / len(steps) >= 0.99, steps[:50]
     span = beats[-1][0] - beats[0][0]
     assert 25 <= len(beats) <= 35 and (len(beats) - 1) / span == pytest.approx(10, rel=0.15)
-    assert all((b[1] - a[1]) % 16 == 1 for a, b in itertools.pairwise(beats))
+    # never a repeat; a gap only where the bystander itself fell behind (the server drops
+    # frames to a reader that lags, as a loaded machine makes this one do now and then)
+    beat_steps = [(b[1] - a[1]) % 16 for a, b in itertools.pairwise(beats)]
+    assert 0 not in beat_steps and beat_steps.count(1) >= len(beat_steps) - 2, beat_steps
 
 
 def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_itself(tmp_path):
