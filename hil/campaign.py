@@ -940,7 +940,8 @@ def _cluster(scheduler: str | None, workers: int | None) -> tuple[Any, Any, int]
         n_workers=n,
         threads_per_worker=1,
         processes=True,
-        dashboard_address=None,
+        host="127.0.0.1",  # loopback only; the scheduler's HTTP server too, on a free port
+        dashboard_address="127.0.0.1:0",  # (None still binds 0.0.0.0:8787, and warns if taken)
         silence_logs=logging.ERROR,
     )
     return Client(cluster), cluster, n

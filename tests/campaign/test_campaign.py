@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -131,14 +133,25 @@ def test_two_worker_cluster_equals_an_existing_one_worker_cluster_and_records_fa
     tmp_path: Path,
 ) -> None:
     spec = _spec(tmp_path)
-    t0 = time.monotonic()
-    two = run_campaign(spec, tmp_path / "two", workers=2)
-    wall_two = time.monotonic() - t0
+    # Dask's customary dashboard port taken (another cluster, a notebook): the campaign's
+    # own cluster binds loopback on free ports and neither fails nor warns
+    with contextlib.ExitStack() as stack:
+        taken = stack.enter_context(socket.socket())
+        with contextlib.suppress(OSError):
+            taken.bind(("127.0.0.1", 8787))
+            taken.listen()
+        t0 = time.monotonic()
+        two = run_campaign(spec, tmp_path / "two", workers=2)
+        wall_two = time.monotonic() - t0
     # the same campaign on an existing one-worker cluster, reached by its address
     from dask.distributed import LocalCluster
 
     with LocalCluster(
-        n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
+        n_workers=1,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address="127.0.0.1:0",
     ) as cluster:
         one = run_campaign(spec, tmp_path / "one", scheduler=cluster.scheduler_address)
     assert (two.runs, two.ran, two.skipped, two.errors) == (8, 8, 0, 4)
