@@ -95,7 +95,7 @@ def run_case(actuator: str, seed: int, seconds: float, args: argparse.Namespace)
     rig = VirtualRig("socketcand", rig=args.rig, fidelity="machine", extra_args=extra)
     with rig, tempfile.TemporaryDirectory() as tmp:
         if args.rig_fifo:
-            _fifo_process(rig.proc.pid, args.rig_fifo)
+            rig.run_in_fifo(args.rig_fifo)
         cfg = rig.link_config()
 
         def factory() -> Any:

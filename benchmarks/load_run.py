@@ -133,10 +133,18 @@ def _stalls(frames: list[tuple[float, float, int]], timeout: float) -> list[floa
     ]
 
 
-def _run(seconds: float, busy: bool, tmp: Path) -> tuple[dict[str, Any], Path, int | None]:
-    """Rig, logger, busy core, ``guidectl run``; everything started is stopped by its PID."""
+def _run(
+    seconds: float, busy: bool, tmp: Path, rt: int | None = None, rig_fifo: int | None = None
+) -> tuple[dict[str, Any], Path, int | None]:
+    """Rig, logger, busy core, ``guidectl run``; everything started is stopped by its PID.
+
+    ``rt``: ``guidectl run --rt-priority rt --receive-in-loop``; ``rig_fifo``: the rig's
+    process in SCHED_FIFO (a real rig's firmware has its own controller)."""
     log_path = tmp / "frames.txt"
+    loop_args = [] if rt is None else ["--rt-priority", str(rt), "--receive-in-loop"]
     with VirtualRig("socketcand", clock="realtime", fidelity="machine") as rig:
+        if rig_fifo is not None:
+            rig.run_in_fifo(rig_fifo)
         cfg = rig.link_config()
         logger = subprocess.Popen(
             [sys.executable, __file__, "--log-frames", cfg["host"], str(cfg["port"]),
@@ -154,7 +162,7 @@ def _run(seconds: float, busy: bool, tmp: Path) -> tuple[dict[str, Any], Path, i
                 [sys.executable, "-m", "guidectl.cli.main", "run", "--link", "can",
                  "--interface", "socketcand", "--host", cfg["host"], "--port", str(cfg["port"]),
                  "--channel", cfg["channel"], "--duration", str(seconds), "--json",
-                 "--can-log", "blf", "--log-dir", str(tmp)],
+                 "--can-log", "blf", "--log-dir", str(tmp), *loop_args],
                 capture_output=True, text=True, timeout=seconds + 300,
             )  # fmt: skip
         finally:
@@ -218,6 +226,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--no-busy", action="store_true", help="without the busy core (baseline)")
+    ap.add_argument("--rt-priority", type=int, help="run --rt-priority N --receive-in-loop")
+    ap.add_argument("--rig-fifo", type=int, help="the rig's process in SCHED_FIFO at this priority")
     ap.add_argument("--log-frames", nargs=4, metavar=("HOST", "PORT", "CHANNEL", "OUT"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args()
@@ -226,7 +236,9 @@ def main() -> None:
         log_frames(host, int(port), channel, out)
         return
     with tempfile.TemporaryDirectory() as tmp:
-        summary, log_path, pid = _run(args.seconds, not args.no_busy, Path(tmp))
+        summary, log_path, pid = _run(
+            args.seconds, not args.no_busy, Path(tmp), args.rt_priority, args.rig_fifo
+        )
         _report(summary, log_path, args.seconds, pid)
 
 

@@ -173,6 +173,27 @@ class VirtualRig:
         cfg.update(overrides)
         return cfg
 
+    def run_in_fifo(self, priority: int) -> None:
+        """Put every thread of the rig's process in ``SCHED_FIFO`` at ``priority``.
+
+        A real rig's firmware runs on its own controller, which the host's other load
+        cannot slow down; this lets the virtual rig stand for it on a shared machine, so
+        that what a benchmark measures is the host's loop, not a starved rig.
+
+        Raises
+        ------
+        LinkError
+            If the rig is not running, or the OS refuses (needs root or CAP_SYS_NICE).
+        """
+        if self.proc is None or self.proc.poll() is not None:
+            raise LinkError("the virtual rig is not running")
+        try:
+            for tid in os.listdir(f"/proc/{self.proc.pid}/task"):
+                with contextlib.suppress(ProcessLookupError):  # a thread that ended meanwhile
+                    os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+        except (OSError, ValueError) as exc:
+            raise LinkError(f"cannot run the virtual rig in SCHED_FIFO {priority}: {exc}") from exc
+
     def running(self) -> bool:
         """Whether the process is alive."""
         return self.proc is not None and self.proc.poll() is None
