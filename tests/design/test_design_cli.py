@@ -97,10 +97,16 @@ def test_parse_speed() -> None:
     assert parse_speed("1500 ft/min") == pytest.approx(7.62)
 
 
-@pytest.mark.parametrize("speed", [-1.0, 0.0, 7.7, float("inf")])
+@pytest.mark.parametrize("speed", [-1.0, 0.0, 7.8, float("inf")])
 def test_design_for_profile_bad_speed_names_the_field(speed: float) -> None:
+    # 7.8 m/s: beyond max_speed (7.62 m/s) and its 2 % speed tolerance (7.77 m/s)
     with pytest.raises(ConfigError, match="^speed:"):
         design_for_profile("shelton1968", speed)
+
+
+def test_a_measured_speed_within_the_speed_tolerance_above_max_speed_is_designed_for() -> None:
+    """A sweep on a rig whose drive runs 1 % fast at top speed measures 7.7 m/s."""
+    assert design_for_profile("shelton1968", 7.7).to_dict()["speed"] == 7.7
 
 
 def test_design_object(tmp_path: Path) -> None:
