@@ -154,7 +154,8 @@ def run_once(
         base = f"http://127.0.0.1:{ready['port']}"
 
         def loop_t() -> float:
-            return float(httpx.get(base + "/api/state", timeout=30).json()["t"])
+            # no "t" yet before the loop's first cycle
+            return float(httpx.get(base + "/api/state", timeout=30).json().get("t", 0.0))
 
         stop = threading.Event()
         counts = [0]
