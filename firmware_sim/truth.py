@@ -118,7 +118,7 @@ class Truth:
             "modulus_Pa": p.web_modulus,
             "thickness_m": p.web_thickness,
             "width_m": p.web_width,
-            "L_over_L1": p.spans_entering / p.guide().L1,
+            "L_over_L1": p.L_over_L1,
             "servo_corner_hz": p.servo_corner_frequency,
             "servo_tau_s": p.servo_tau,
             "servo_max_acceleration_m_s2": p.servo_max_acceleration,

@@ -129,7 +129,7 @@ def _connect(
             "name": profile.rig_name,
             "KL": span.KeL,
             "T1_s": span.T1,
-            "L_over_L1": profile.spans_entering / profile.guide().L1,
+            "L_over_L1": profile.L_over_L1,
             "speed_m_s": profile.machine_speed,
             "tension_N": profile.machine_tension,
             "values": "nominal (rig profile)",

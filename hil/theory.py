@@ -67,7 +67,7 @@ class WebParameters:
         return cls(
             KL=span.KeL,
             T1=span.T1,
-            L_over_L1=profile.spans_entering / profile.guide().L1,
+            L_over_L1=profile.L_over_L1,
             shear=span.shear_parameter,
         )
 

@@ -93,3 +93,11 @@ def test_any_bad_value_gives_an_error_naming_the_key(key: str, value: str) -> No
     except RigProfileError as exc:
         msg = str(exc)
         assert key in msg or "TOML" in msg or "must" in msg or "exceeds" in msg, msg
+
+
+def test_steering_ratio_is_a_property_of_the_profile_and_names_the_rig() -> None:
+    """``L / L1`` has one home; the oversteering rig has it above 1, the understeering one
+    below, and the result-file header reports that same value."""
+    over, under = load_profile("shelton1968-oversteer"), load_profile("shelton1968-understeer")
+    assert over.L_over_L1 > 1.0 > under.L_over_L1
+    assert over.header()["L_over_L1"] == over.L_over_L1

@@ -249,6 +249,12 @@ class RigProfile:
         return 1.0 / (2.0 * math.pi * self.servo_corner_frequency)
 
     @property
+    def L_over_L1(self) -> float:
+        """The test guide's steering ratio ``L / L1`` (entering span over the distance to
+        the guide's instant centre, App. A); > 1 oversteers."""
+        return self.spans_entering / self.guide().L1
+
+    @property
     def exit_sensor_fraction(self) -> float:
         """``x_2 / L2`` of the exiting-span sensing head."""
         return self.spans_exit_sensor / self.spans_exiting
@@ -264,7 +270,7 @@ class RigProfile:
                 "shear_parameter": span.shear_parameter,
                 "T1_s": span.T1,
                 "L1_m": self.guide().L1,
-                "L_over_L1": self.spans_entering / self.guide().L1,
+                "L_over_L1": self.L_over_L1,
             }
         )
         return d
