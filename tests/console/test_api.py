@@ -195,8 +195,9 @@ def test_bad_values_get_422_with_the_reason(
     r = console.post(path, body)
     assert r.status_code == 422, r.text
     assert reason in r.json()["error"]
-    after = console.state()
-    assert after["t"] > before["t"]  # the loop kept running
+    # the loop kept running: its state advances (the page's state is published at a rate,
+    # so two reads straight after one another may see the same cycle)
+    after = console.wait_state(lambda s: s["t"] > before["t"], timeout=10.0)
     for key in ("mode", "guide_point_mm", "jog_mm_s", "deadband_mm", "controller"):
         assert after[key] == before[key], key
 
