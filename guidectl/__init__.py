@@ -11,6 +11,7 @@ from guidectl.errors import (
     LinkTimeoutError,
     ProtocolError,
     RigProfileError,
+    SchedulingError,
     StrokeRangeError,
 )
 
@@ -21,6 +22,7 @@ __all__ = [
     "LinkTimeoutError",
     "ProtocolError",
     "RigProfileError",
+    "SchedulingError",
     "StrokeRangeError",
 ]
 

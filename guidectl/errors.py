@@ -12,7 +12,8 @@ catch either::
     ├── ProtocolError       (ValueError)   undecodable frame (names the reason)
     ├── LinkError           (OSError)      the rig link failed
     │   └── LinkTimeoutError (TimeoutError) nothing arrived in time
-    └── ExperimentError     (RuntimeError) a sweep / bench plan could not run
+    ├── ExperimentError     (RuntimeError) a sweep / bench plan could not run
+    └── SchedulingError     (PermissionError) the OS refused the real-time scheduling
 """
 
 from __future__ import annotations
@@ -56,3 +57,8 @@ class LinkTimeoutError(LinkError, TimeoutError):
 
 class ExperimentError(GuidectlError, RuntimeError):
     """An experiment plan could not be executed."""
+
+
+class SchedulingError(GuidectlError, PermissionError):
+    """The OS refused the real-time scheduling asked for (names the policy, priority
+    and the OS's reason)."""

@@ -40,9 +40,16 @@ from dataclasses import dataclass, field
 from types import MappingProxyType, TracebackType
 from typing import Any, ClassVar, NamedTuple, Self
 
-from guidectl.errors import ConfigError, LinkError, LinkTimeoutError, ProtocolError
+from guidectl.errors import (
+    ConfigError,
+    LinkError,
+    LinkTimeoutError,
+    ProtocolError,
+    SchedulingError,
+)
 from guidectl.protocol.codec import COUNTER_SIGNAL, Codec, SignalValue, get_codec
 from guidectl.protocol.counters import CounterCheck, CounterGen
+from guidectl.scheduling import ThreadScheduling
 
 log = logging.getLogger(__name__)
 
@@ -242,6 +249,7 @@ class RigLink(abc.ABC):
         self._tx_dropped = 0
         self._tx_errors = 0
         self._tx_thread: threading.Thread | None = None
+        self._worker_priority: int | None = None  # SCHED_FIFO wanted for the workers
 
         self._closed = False
         self._shutdown_lock = threading.Lock()
@@ -274,6 +282,49 @@ class RigLink(abc.ABC):
                 tap(arbitration_id, bytes(data), now, is_rx)
             except Exception:  # a logging tap must never take the link down
                 log.exception("frame tap failed")
+
+    # -- worker threads' scheduling ---------------------------------------------------
+    @property
+    def worker_priority(self) -> int | None:
+        """``SCHED_FIFO`` priority the link's own threads run at (``None``: normal)."""
+        return self._worker_priority
+
+    def set_worker_priority(self, priority: int | None) -> None:
+        """Run the link's own threads -- transmit, and receive where the link has a
+        receive thread -- in ``SCHED_FIFO`` at ``priority`` (``None``: back to normal).
+
+        A real-time loop hands its command to the transmit thread and takes its samples
+        from the receive thread; at normal priority either waits behind every other
+        process on a busy machine, so a loop in ``SCHED_FIFO`` gives them a priority
+        just below its own (:class:`~guidectl.loop.engine.GuideLoop`). Each thread
+        changes its own scheduling (:class:`~guidectl.scheduling.ThreadScheduling`) when
+        it next handles a frame; a thread the OS refuses logs it once and stays normal.
+        Raises :class:`~guidectl.errors.ConfigError` for a priority outside 1..99.
+        """
+        if priority is not None:
+            ThreadScheduling(priority)  # validates
+        self._worker_priority = priority
+
+    def _follow_priority(
+        self, current: ThreadScheduling | None, what: str
+    ) -> ThreadScheduling | None:
+        """Called by a worker thread: match its scheduling to :attr:`worker_priority`;
+        returns the thread's scheduling now (the thread keeps it for the next call)."""
+        want = self._worker_priority
+        if want == (None if current is None else current.priority):
+            return current
+        if current is not None:
+            current.leave()
+        if want is None:
+            return None
+        sched = ThreadScheduling(want, f"{self} {what} thread")
+        try:
+            sched.enter()
+        except SchedulingError as exc:
+            log.warning("%s", exc)
+            self._worker_priority = None
+            return None
+        return sched
 
     # -- for subclasses ------------------------------------------------------------
     def _start(self) -> None:
@@ -630,7 +681,10 @@ class RigLink(abc.ABC):
         return True
 
     def _tx_loop(self) -> None:
+        sched: ThreadScheduling | None = None
         while True:
+            if self._worker_priority != (None if sched is None else sched.priority):
+                sched = self._follow_priority(sched, "transmit")
             with self._tx_cond:
                 while not self._txq and not self._tx_stop:
                     self._tx_cond.wait()

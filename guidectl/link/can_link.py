@@ -44,14 +44,19 @@ from can.interfaces.socketcand import SocketCanDaemonBus
 
 from guidectl.errors import ConfigError, LinkError
 from guidectl.link.base import ANY_FRAME, RigLink, _check_timeout
+from guidectl.scheduling import ThreadScheduling
 
 
 class _Listener(can.Listener):
     def __init__(self, link: CanLink) -> None:
         self._link = link
+        self._sched: ThreadScheduling | None = None  # the Notifier thread's, set there
 
     def on_message_received(self, msg: can.Message) -> None:
-        self._link._on_frame(
+        link = self._link
+        if link._worker_priority != (None if self._sched is None else self._sched.priority):
+            self._sched = link._follow_priority(self._sched, "receive")
+        link._on_frame(
             msg.arbitration_id,
             msg.data,
             time.monotonic(),

@@ -27,6 +27,7 @@ from guidectl.errors import ConfigError, LinkError
 from guidectl.link.base import RigLink, _check_timeout
 from guidectl.protocol.counters import CounterCheck
 from guidectl.protocol.framing import DELIMITER, FrameDecoder, encode_frame
+from guidectl.scheduling import ThreadScheduling
 
 
 class SerialLink(RigLink):
@@ -122,7 +123,10 @@ class SerialLink(RigLink):
     # -- receive -------------------------------------------------------------------
     def _read_loop(self) -> None:
         ser = self._ser
+        sched: ThreadScheduling | None = None
         while not self._stop.is_set():
+            if self._worker_priority != (None if sched is None else sched.priority):
+                sched = self._follow_priority(sched, "receive")
             try:
                 waiting = ser.in_waiting
                 chunk = ser.read(waiting if waiting > 0 else 1)

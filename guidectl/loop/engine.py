@@ -132,6 +132,8 @@ class GuideLoop:
         self.profile = profile
         self.guide = profile.guide()
         self.controller = controller
+        self._link_priority: int | None = None  # the link threads' SCHED_FIFO in a run
+        self._link_rt_asked: int | None = None
         if isinstance(port, RigLink):
             port = LinkPort(
                 port,
@@ -172,10 +174,25 @@ class GuideLoop:
         over too, and the real-time clock pumps it while it waits."""
         if self._receiving:
             link.receive_in_caller(True)
+        link.set_worker_priority(self._link_priority)
         if hasattr(self.clock, "link"):
             self.clock.link = link
         if isinstance(self.clock, RealtimeClock):
             self.clock.receiver = link.pump if link.caller_driven else None
+
+    def _link_threads_rt(self, on: bool) -> None:
+        """With the loop's thread in ``SCHED_FIFO`` at ``N`` (``--rt-priority N``), the
+        link's own threads -- which carry its command out and its samples in -- run at
+        ``N - 1`` (:meth:`RigLink.set_worker_priority
+        <guidectl.link.base.RigLink.set_worker_priority>`); back to normal after the run."""
+        rt = getattr(self.clock, "rt", None)
+        active = on and rt is not None and rt.active
+        self._link_priority = max(1, rt.priority - 1) if active and rt is not None else None
+        if on:
+            self._link_rt_asked = self._link_priority
+        link = getattr(self.port, "link", None)
+        if isinstance(link, RigLink):
+            link.set_worker_priority(self._link_priority)
 
     def _receive_here(self, on: bool) -> None:
         """Take the link's receiving into the loop's thread for the run (``on``), or
@@ -461,6 +478,7 @@ class GuideLoop:
         try:
             self._receive_here(True)
             clock.start()
+            self._link_threads_rt(True)
             lateness_ns = 0
             while not self._stop.is_set():
                 t = clock.now_s()
@@ -482,6 +500,7 @@ class GuideLoop:
                 self.shutdown()
             finally:
                 self._finish_clock()
+                self._link_threads_rt(False)
                 self._receive_here(False)
 
     def _finish_clock(self) -> None:
@@ -526,6 +545,8 @@ class GuideLoop:
     def summary(self, log_path: str | Path | None = None) -> dict[str, Any]:
         """The JSON summary of ``guidectl run``."""
         loop = dict(self.clock.summary())
+        if self._link_rt_asked is not None:
+            loop["link_rt_priority"] = self._link_rt_asked
         loop["sensor_to_command_p50_us"] = self.sensor_to_command.percentile_us(50)
         loop["sensor_to_command_p99_us"] = self.sensor_to_command.percentile_us(99)
         true = self.true_error_stats

@@ -25,7 +25,6 @@ from __future__ import annotations
 import gc
 import logging
 import os
-import threading
 import time
 from array import array
 from collections.abc import Callable
@@ -33,7 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from guidectl.errors import ConfigError, GuidectlError
+from guidectl.errors import ConfigError, SchedulingError
+from guidectl.scheduling import ThreadScheduling
 
 __all__ = [
     "MAX_LOOP_RATE",
@@ -88,68 +88,6 @@ class LatencyHistogram:
         self._bins = array("q", bytes(8 * (self._max_us + 1)))
         self.count = 0
         self.max_ns = 0
-
-
-class SchedulingError(GuidectlError, PermissionError):
-    """The OS refused the real-time scheduling asked for (names the policy, priority
-    and the OS's reason)."""
-
-
-class ThreadScheduling:
-    """``SCHED_FIFO`` for the calling thread, and back (Linux: pid 0 is the thread).
-
-    Parameters
-    ----------
-    priority : int
-        ``SCHED_FIFO`` priority, 1..99 (a lab gives the control loop e.g. 80, above the
-        kernel's IRQ threads at 50 and below the watchdog at 99).
-    """
-
-    def __init__(self, priority: int) -> None:
-        if isinstance(priority, bool) or not isinstance(priority, int):
-            raise ConfigError(f"real-time priority must be an int 1..99 (got {priority!r})")
-        lo = os.sched_get_priority_min(os.SCHED_FIFO) if hasattr(os, "SCHED_FIFO") else 1
-        hi = os.sched_get_priority_max(os.SCHED_FIFO) if hasattr(os, "SCHED_FIFO") else 99
-        if not lo <= priority <= hi:
-            raise ConfigError(f"real-time priority must lie in {lo}..{hi} (got {priority})")
-        self.priority = priority
-        self._saved: tuple[int, int, int] | None = None  # (thread ident, policy, priority)
-
-    @property
-    def active(self) -> bool:
-        return self._saved is not None
-
-    def enter(self) -> None:
-        """Put the calling thread in ``SCHED_FIFO``; :class:`SchedulingError` if refused."""
-        if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
-            raise SchedulingError("SCHED_FIFO is not available on this OS")
-        policy = os.sched_getscheduler(0)
-        prio = os.sched_getparam(0).sched_priority
-        flags = getattr(os, "SCHED_RESET_ON_FORK", 0)  # threads it starts stay normal
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO | flags, os.sched_param(self.priority))
-        except OSError as exc:
-            raise SchedulingError(
-                f"the OS refused SCHED_FIFO priority {self.priority} for the loop thread "
-                f"({exc.strerror or exc}); it needs root, CAP_SYS_NICE or an rtprio limit "
-                "(ulimit -r), and a cgroup with real-time budget"
-            ) from exc
-        self._saved = (threading.get_ident(), policy & ~flags, prio)
-        log.info("loop thread in SCHED_FIFO at priority %d", self.priority)
-
-    def leave(self) -> None:
-        """Restore the policy :meth:`enter` replaced (only from the same thread)."""
-        saved = self._saved
-        if saved is None:
-            return
-        ident, policy, prio = saved
-        if ident != threading.get_ident():
-            return  # only the loop's own thread can give its priority back
-        self._saved = None
-        try:
-            os.sched_setscheduler(0, policy, os.sched_param(prio))
-        except OSError as exc:  # lowering one's own priority is always allowed
-            log.warning("could not restore the loop thread's scheduling: %s", exc)
 
 
 @dataclass(frozen=True)

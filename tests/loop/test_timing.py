@@ -214,6 +214,63 @@ def test_receive_in_caller_stops_the_thread_and_pump_hands_frames_up(virtual_pai
     link.wait_for("EdgeSensor3", 2.0, lambda s: s["Counter"] == 4)
 
 
+def _thread_policy(thread: threading.Thread) -> tuple[int, int]:
+    tid = thread.native_id
+    assert tid is not None
+    return os.sched_getscheduler(tid) & ~RESET, os.sched_getparam(tid).sched_priority
+
+
+def _notifier_thread() -> threading.Thread:
+    (thread,) = [t for t in threading.enumerate() if t.name.startswith("Notifier for bus")]
+    return thread
+
+
+@needs_fifo
+def test_a_fifo_loop_runs_the_links_threads_one_priority_below_and_gives_it_back(virtual_pair):
+    """The command goes out on the link's transmit thread, the samples come in on its
+    receive thread: in a SCHED_FIFO run both run just below the loop thread, as a lab
+    controller's I/O threads do, and go back to normal scheduling after the run."""
+    link, peer = virtual_pair
+    port = LinkPort(link, Plausibility.for_profile(PROFILE, 1e-3))
+    design = design_for_profile(PROFILE)
+    loop = GuideLoop(port, PROFILE, design.controller(), LoopConfig(rt_priority=20))
+    seen: dict[str, set[tuple[int, int]]] = {"tx": set(), "rx": set()}
+    k = [0]
+
+    def each_cycle(_loop: GuideLoop, _t: float) -> None:
+        k[0] += 1
+        peer.send(_frame(k[0] % 16))  # the receive thread handles a frame every cycle
+        if k[0] > 20:  # both threads have handled frames since the run began
+            assert link._tx_thread is not None
+            seen["tx"].add(_thread_policy(link._tx_thread))
+            seen["rx"].add(_thread_policy(_notifier_thread()))
+
+    loop.run(0.1, on_cycle=each_cycle)
+    assert seen["tx"] == {(os.SCHED_FIFO, 19)}, seen
+    assert seen["rx"] == {(os.SCHED_FIFO, 19)}, seen
+    assert loop.summary()["loop"]["link_rt_priority"] == 19
+    # after the run the threads go back as soon as they next handle a frame
+    peer.send(_frame(1))
+    link.send("CtrlHeartbeat", {"State": "running", "UptimeMs": 0})
+    deadline = time.monotonic() + 5.0
+    while time.monotonic() < deadline:
+        if _thread_policy(link._tx_thread)[0] == _thread_policy(_notifier_thread())[0] == (
+            os.SCHED_OTHER
+        ):
+            break
+        time.sleep(0.01)
+    assert _thread_policy(link._tx_thread)[0] == os.SCHED_OTHER
+    assert _thread_policy(_notifier_thread())[0] == os.SCHED_OTHER
+    assert link.worker_priority is None
+
+
+def test_link_worker_priority_is_validated(virtual_pair):
+    link, _peer = virtual_pair
+    with pytest.raises(ConfigError, match="priority"):
+        link.set_worker_priority(0)
+    assert link.worker_priority is None
+
+
 def test_pump_blocks_for_its_timeout_when_nothing_arrives_even_on_a_dead_link(virtual_pair):
     link, _peer = virtual_pair
     link.receive_in_caller(True)
