@@ -35,6 +35,12 @@ class CounterResult:
     """Frames lost before this one (``gap`` only; modulo the counter's range)."""
 
 
+# the results that carry nothing but their event, made once (the check runs per frame)
+_FIRST = CounterResult(CounterEvent.FIRST)
+_OK = CounterResult(CounterEvent.OK)
+_REPEAT = CounterResult(CounterEvent.REPEAT)
+
+
 def _check_modulo(modulo: int) -> int:
     if not isinstance(modulo, int) or isinstance(modulo, bool) or modulo < 2:
         raise ConfigError(f"counter modulo must be an int >= 2, got {modulo!r}")
@@ -84,13 +90,13 @@ class CounterCheck:
         last, self.last = self.last, value
         self.received += 1
         if last is None:
-            return CounterResult(CounterEvent.FIRST)
+            return _FIRST
         step = (value - last) % self.modulo
         if step == 1:
-            return CounterResult(CounterEvent.OK)
+            return _OK
         if step == 0:
             self.repeats += 1
-            return CounterResult(CounterEvent.REPEAT)
+            return _REPEAT
         self.gaps += 1
         self.lost += step - 1
         return CounterResult(CounterEvent.GAP, lost=step - 1)
