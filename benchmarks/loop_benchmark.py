@@ -293,6 +293,17 @@ def null_port_cycle(design: Any, cycles: int = 5000) -> dict[str, float]:
     return _hist_dict(h)
 
 
+def null_port_paced(design: Any, seconds: float = 3.0) -> dict[str, float]:
+    """The same cycle against :class:`NullPort`, but paced by the loop's real clock at
+    1 kHz (it sleeps between cycles, as every variant does): the difference from
+    :func:`null_port_cycle` is what waking from a sleep costs on this machine (cold
+    caches, an idle virtual CPU), before any I/O."""
+    loop = GuideLoop(NullPort(), load_profile(), design.controller(), LoopConfig())
+    loop.run(seconds)
+    c = loop.clock.compute  # type: ignore[attr-defined]
+    return {"p50_us": c.percentile_us(50), "p99_us": c.percentile_us(99), "n": c.count}
+
+
 @contextlib.contextmanager
 def one_core_busy(on: bool) -> Iterator[int | None]:
     """A process spinning on one core (started here, killed by its PID)."""
@@ -362,6 +373,7 @@ def run_condition(args: argparse.Namespace, design: Any, busy: bool) -> dict[str
     with one_core_busy(busy) as pid:
         out["busy_pid"] = pid
         out["null_port_cycle"] = null_port_cycle(design)
+        out["null_port_paced"] = null_port_paced(design)
         for name, fn in todo.items():
             if args.only and name not in args.only:
                 continue
@@ -381,6 +393,12 @@ def print_condition(title: str, res: dict[str, Any]) -> None:
     print(f"== {title} ({res['uptime_before']} -> {res['uptime_after']})")
     n = res["null_port_cycle"]
     print(f"the cycle alone (no I/O): p50 {n['p50_us']:.0f} us p99 {n['p99_us']:.0f} us")
+    q = res.get("null_port_paced")
+    if q:
+        print(
+            f"the cycle alone, paced at 1 kHz (sleeping between cycles, no I/O): "
+            f"p50 {q['p50_us']:.0f} us p99 {q['p99_us']:.0f} us"
+        )
     head = (
         f"{'variant':16s} {'cycles':>11s} {'late p50':>8s} {'p99':>6s} {'max':>7s} "
         f"{'ovr/10k':>7s} {'cmp p50':>7s} {'p99':>5s} {'s->c p50':>8s} {'p99':>6s} "
