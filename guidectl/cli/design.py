@@ -8,7 +8,7 @@ from typing import Any
 
 from guidectl.cli.common import emit_json, finite_float
 from guidectl.errors import ConfigError
-from guidectl.rig.profile import DEFAULT_PROFILE, load_profile
+from guidectl.rig.profile import DEFAULT_PROFILE, RigProfile, load_profile
 from guidectl.units import parse_quantity
 
 __all__ = ["MAX_DELAY_CYCLES", "MAX_LOOP_RATE", "MIN_LOOP_RATE", "add_parser", "parse_speed"]
@@ -100,7 +100,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="DIR",
         help="design for the web a `hil sweep` result directory measured (fitted by "
-        "`hil fit`) instead of the profile's nominal web",
+        "`hil fit`) instead of the profile's nominal web, on the rig the sweep ran on "
+        "(its sweep.json header; a --rig that differs from it is refused)",
     )
     p.add_argument("--json", action="store_true", help="print the design as one JSON line")
     p.add_argument("--plot", default=None, help="write loop Bode + Nyquist to this PNG")
@@ -146,6 +147,52 @@ def _tolerances(text: str | None) -> Any:
     return Tolerances(**kw)
 
 
+# what a design depends on: a sweep on a rig that differs in any of these measured another loop
+_GEOMETRY = (
+    "spans_entering",
+    "spans_exiting",
+    "spans_exit_sensor",
+    "guide_pivot_spacing",
+    "guide_ramp_angle",
+    "guide_max_stroke",
+    "web_thickness",
+    "web_width",
+    "machine_tension",
+    "servo_corner_frequency",
+    "servo_max_rate",
+)
+
+
+def _sweep_profile(directory: str, rig: str | None) -> RigProfile:
+    """The rig a sweep ran on, from its ``sweep.json`` header; with ``--rig``, that
+    profile, once it is checked to be the sweep's rig (a design for one rig from a sweep
+    on another would be for neither)."""
+    import json
+    from pathlib import Path
+
+    path = Path(directory) / "sweep.json"
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"from-sweep: cannot read {path}: {exc}") from exc
+    header = doc.get("header") if isinstance(doc, dict) else None
+    swept = RigProfile.from_header(
+        header.get("profile") if isinstance(header, dict) else None, f"from-sweep: {path}"
+    )
+    if rig is None:
+        return swept
+    given = load_profile(rig)
+    differ = [
+        k for k in _GEOMETRY if not math.isclose(getattr(given, k), getattr(swept, k), rel_tol=1e-9)
+    ]
+    if differ:
+        raise ConfigError(
+            f"from-sweep: the sweep in {directory} ran on rig {swept.rig_name!r}; --rig {rig} "
+            f"differs in {', '.join(differ)} (leave out --rig to design for the sweep's rig)"
+        )
+    return given
+
+
 def _fit_sweep(directory: str) -> dict[str, Any]:
     """``hil fit DIR --json`` in its own process (guidectl does not import hil)."""
     import json
@@ -171,13 +218,15 @@ def _fit_sweep(directory: str) -> dict[str, Any]:
 def _design(args: argparse.Namespace) -> int:
     from guidectl.design.result import design_for_profile
 
-    profile = load_profile(args.rig)
     fit = None
     if args.from_sweep is not None:
         from guidectl.design.result import profile_from_fit
 
+        profile = _sweep_profile(args.from_sweep, args.rig)
         fit = _fit_sweep(args.from_sweep)
         profile = profile_from_fit(profile, fit)
+    else:
+        profile = load_profile(args.rig)
     speed = None if args.speed is None else parse_speed(args.speed)
     if not 0 <= args.delay_cycles <= MAX_DELAY_CYCLES:
         raise ConfigError(

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -258,6 +258,42 @@ class RigProfile:
     def exit_sensor_fraction(self) -> float:
         """``x_2 / L2`` of the exiting-span sensing head."""
         return self.spans_exit_sensor / self.spans_exiting
+
+    @classmethod
+    def from_header(cls, header: Any, what: str = "header") -> RigProfile:
+        """The profile a result file's header describes (the inverse of :meth:`header`).
+
+        Parameters
+        ----------
+        header : dict
+            :meth:`header`'s dictionary, e.g. ``sweep.json``'s ``header.profile``.
+        what : str
+            Where it comes from, as the error names it.
+
+        Raises
+        ------
+        RigProfileError
+            A field missing or of the wrong type (named), or a number that is not finite.
+        """
+        if not isinstance(header, dict):
+            raise RigProfileError(f"{what}: no rig profile in it")
+        kw: dict[str, Any] = {}
+        for f in fields(cls):
+            optional = f.default is not MISSING
+            if f.name not in header:
+                if optional:
+                    continue
+                raise RigProfileError(f"{what}: the rig profile has no {f.name!r}")
+            v = header[f.name]
+            if f.name in ("rig_name", "rig_description", "source"):
+                if not isinstance(v, str):
+                    raise RigProfileError(f"{what}: {f.name} must be text (got {v!r})")
+            elif v is None and "None" in str(f.type):
+                pass
+            elif isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise RigProfileError(f"{what}: {f.name} must be a finite number (got {v!r})")
+            kw[f.name] = v
+        return cls(**kw)
 
     def header(self) -> dict[str, Any]:
         """A flat, JSON-able description for result-file headers."""

@@ -58,3 +58,46 @@ def test_achieved_margins_match_python_control() -> None:
     got = achieved_margins(SweepResult({"experiment": "closed-loop"}, pts))
     assert got["crossover_hz"] == pytest.approx(fc, rel=0.01)
     assert got["phase_margin_deg"] == pytest.approx(pm, abs=0.5)
+
+
+# -- the rig the sweep ran on -------------------------------------------------------------
+def _sweep_dir(tmp_path, profile_name: str):
+    import json
+
+    d = tmp_path / "sweep"
+    d.mkdir()
+    header = {"experiment": "steering-guide", "profile": load_profile(profile_name).header()}
+    (d / "sweep.json").write_text(json.dumps({"header": header, "points": []}))
+    return d
+
+
+@pytest.mark.parametrize("name", ["shelton1968", "shelton1968-oversteer"])
+def test_a_profile_round_trips_through_its_header(name: str) -> None:
+    import json
+
+    from guidectl.rig.profile import RigProfile
+
+    p = load_profile(name)
+    assert RigProfile.from_header(json.loads(json.dumps(p.header()))) == p
+
+
+def test_design_from_sweep_takes_the_sweeps_rig_and_refuses_another(tmp_path) -> None:
+    from guidectl.cli.design import _sweep_profile
+    from guidectl.errors import RigProfileError
+
+    d = _sweep_dir(tmp_path, "shelton1968-oversteer")
+    swept = _sweep_profile(str(d), None)
+    assert swept.rig_name == "shelton1968-oversteer"
+    assert swept.L_over_L1 == pytest.approx(load_profile("shelton1968-oversteer").L_over_L1)
+    assert _sweep_profile(str(d), "shelton1968-oversteer") == swept
+    with pytest.raises(ConfigError, match=r"ran on rig 'shelton1968-oversteer'.*differs in"):
+        _sweep_profile(str(d), "shelton1968")
+    # a header without a profile, a broken one, no sweep.json: one clear error each
+    (d / "sweep.json").write_text('{"header": {"profile": {"rig_name": "x"}}}')
+    with pytest.raises(RigProfileError, match="has no 'rig_description'"):
+        _sweep_profile(str(d), None)
+    (d / "sweep.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="cannot read"):
+        _sweep_profile(str(d), None)
+    with pytest.raises(ConfigError, match="cannot read"):
+        _sweep_profile(str(tmp_path / "nowhere"), None)
