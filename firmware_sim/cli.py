@@ -91,7 +91,11 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
-        "--link", choices=["socketcand", "slcan", "serial", "virtual"], default="socketcand"
+        "--link",
+        choices=["socketcand", "slcan", "serial", "virtual"],
+        default="socketcand",
+        help="how the rig is reached: a socketcand server on 127.0.0.1 (default), an "
+        "slcan or serial-framing TCP port, or python-can's in-process virtual bus",
     )
     parser.add_argument(
         "--rig",
@@ -99,8 +103,20 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"rig profile: a shipped name ({', '.join(list_profiles())}) or a TOML path",
     )
     clock = parser.add_mutually_exclusive_group()
-    clock.add_argument("--realtime", dest="clock", action="store_const", const="realtime")
-    clock.add_argument("--lockstep", dest="clock", action="store_const", const="lockstep")
+    clock.add_argument(
+        "--realtime",
+        dest="clock",
+        action="store_const",
+        const="realtime",
+        help="the plant runs on the wall clock, 1 ms per ms (default)",
+    )
+    clock.add_argument(
+        "--lockstep",
+        dest="clock",
+        action="store_const",
+        const="lockstep",
+        help="the plant advances only when the controller sends SimControl advance",
+    )
     parser.set_defaults(clock="realtime")
     parser.add_argument(
         "--fidelity",

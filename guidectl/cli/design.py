@@ -1,4 +1,5 @@
-"""``guidectl design``: design the guide loop for a rig and compare it with Ziegler-Nichols."""
+"""``guidectl design``: design the guide loop for a rig and compare it with the baselines
+(Skogestad's SIMC PI and Ziegler-Nichols' PID)."""
 
 from __future__ import annotations
 
@@ -46,11 +47,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """Register ``guidectl design``."""
     p = sub.add_parser(
         "design",
-        help="design the guide loop (PI-lead, gain-scheduled) and compare with ZN PID",
+        help="design the guide loop (PI-lead, gain-scheduled) and compare with SIMC PI and ZN PID",
         description="Linearise the rig's guide loop (servo, double slider, web at the guide "
         "roller, exiting span to the sensing head, link delay), design a PI-with-lead "
         "compensator for PM >= 45 deg and GM >= 6 dB on the discrete loop, schedule it on "
-        "web speed, and compare with the Ziegler-Nichols ultimate-gain PID.",
+        "web speed, check it over the profile's tolerances, and compare with the baselines: "
+        "Skogestad's SIMC PI on a first-order-plus-delay fit and the Ziegler-Nichols "
+        "ultimate-gain PID.",
     )
     p.add_argument(
         "--rig", default=None, help=f"rig profile name or TOML (default {DEFAULT_PROFILE})"

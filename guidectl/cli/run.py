@@ -143,8 +143,21 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
         type=finite_float(0, 1e6, lo_open=True),
         help="seconds to run (default: until Ctrl-C)",
     )
-    p.add_argument("--mode", choices=[m.value for m in Mode], default="auto")
-    p.add_argument("--source", choices=[s.value for s in GuideSource], default="edge1")
+    p.add_argument(
+        "--mode",
+        choices=[m.value for m in Mode],
+        default="auto",
+        help="operating mode at start: auto guides on --source, manual holds the slider "
+        "where it is (the console jogs it), servo-centre drives it to the middle of its "
+        "stroke, off commands nothing (default auto)",
+    )
+    p.add_argument(
+        "--source",
+        choices=[s.value for s in GuideSource],
+        default="edge1",
+        help="what auto mode guides: edge1 (head 3, the exiting span's first edge), edge2 "
+        "(head 4) or centre (their mean; default edge1)",
+    )
     p.add_argument(
         "--guide-point",
         type=finite_float(-1e5, 1e5, why="beyond +-100 mm of centre is off the guide"),
@@ -155,7 +168,13 @@ def _add_loop_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--jog-speed", type=finite_float(-1000, 1000), default=0.0, help="manual jog speed, mm/s"
     )
-    p.add_argument("--stale-action", choices=["hold", "centre"], default="hold")
+    p.add_argument(
+        "--stale-action",
+        choices=["hold", "centre"],
+        default="hold",
+        help="when the guiding head's samples stop (sensor timeout): hold the slider where "
+        "it is, or drive it to the centre (default hold)",
+    )
     p.add_argument(
         "--rate",
         type=finite_float(MIN_LOOP_RATE, MAX_LOOP_RATE),
@@ -438,7 +457,7 @@ def _run(loop: GuideLoop, args: argparse.Namespace) -> None:
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        loop.run(args.duration, status=None if args.json else _status_line)
+        loop.run(args.duration, status=None if args.json else _StatusLine())
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -458,7 +477,7 @@ def _report(summary: dict[str, Any], args: argparse.Namespace, cfg: LoopConfig, 
             f"{summary['controller']}: {summary['duration_s']:.1f} s, error rms "
             f"{e['rms']:.4f} mm, p99 {e['p99']:.4f} mm, max {e['max']:.4f} mm{true}; "
             f"loop p99 lateness {summary['loop']['p99_us']:.0f} us, overruns "
-            f"{summary['loop']['overruns']}; faults {len(summary['faults'])}; log {out}"
+            f"{summary['loop']['overruns']}; {_events_text(summary['faults'])}; log {out}"
         )
     if no_data:
         print(
@@ -470,14 +489,43 @@ def _report(summary: dict[str, Any], args: argparse.Namespace, cfg: LoopConfig, 
     return 0
 
 
-def _status_line(status: dict[str, Any]) -> None:
-    y = status.get("y_mm")
-    ys = "  --   " if y is None else f"{y:+7.3f}"
-    print(
-        f"\rt={status['t']:7.2f} s  mode={status['mode']:<12} web={ys} mm  "
-        f"error={status['error_mm']:+7.3f} mm  stroke cmd={status['command_mm']:+7.3f} mm  "
-        f"{status['flags']:<20}",
-        end="",
-        file=sys.stderr,
-        flush=True,
-    )
+_NOT_FAULTS = ("_recovered", "_retry", "_off_limit")
+
+
+def _events_text(events: list[dict[str, Any]]) -> str:
+    """``"events 4 (faults 2: web_lost x2)"``: the events, and of them the faults (not
+    the recoveries, retries and leaving an end stop)."""
+    faults = [e["name"] for e in events if not str(e["name"]).endswith(_NOT_FAULTS)]
+    if not faults:
+        return f"events {len(events)} (no faults)"
+    counts = ", ".join(f"{n} x{faults.count(n)}" for n in sorted(set(faults)))
+    return f"events {len(events)} (faults {len(faults)}: {counts})"
+
+
+STATUS_EVERY_S = 5.0
+"""Loop time between status lines when stderr is not a terminal (a log file)."""
+
+
+class _StatusLine:
+    """The live status: rewritten in place on a terminal; a line every
+    :data:`STATUS_EVERY_S` of loop time otherwise (a redirected stderr stays readable)."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stderr.isatty()
+        self.next_t = 0.0
+
+    def __call__(self, status: dict[str, Any]) -> None:
+        y = status.get("y_mm")
+        ys = "  --   " if y is None else f"{y:+7.3f}"
+        text = (
+            f"t={status['t']:7.2f} s  mode={status['mode']:<12} web={ys} mm  "
+            f"error={status['error_mm']:+7.3f} mm  stroke cmd={status['command_mm']:+7.3f} mm  "
+            f"{status['flags']:<20}"
+        )
+        if self.tty:
+            print("\r" + text, end="", file=sys.stderr, flush=True)
+            return
+        t = float(status["t"])
+        if t >= self.next_t:
+            self.next_t = t + STATUS_EVERY_S
+            print(text.rstrip(), file=sys.stderr, flush=True)

@@ -272,10 +272,14 @@ class ActuatorMonitor:
         elif t - self._since >= self.fault_time:
             self.active = True
             self._stopped_at = t
-            self.emit(
-                "actuator_fault",
-                f"slider at {stroke * 1e3:.3f} mm, expected {self.expected * 1e3:.3f} mm",
+            where = f"slider at {stroke * 1e3:.3f} mm, expected {self.expected * 1e3:.3f} mm"
+            why = (
+                f"the drive reports fault ({where})"
+                if following
+                else f"{where}: off by more than {self.fault_error * 1e3:.3g} mm "
+                f"for {self.fault_time:g} s"
             )
+            self.emit("actuator_fault", why)
         return False
 
     def expect(self, command: float, enabled: bool, stroke: float, dt: float) -> None:
