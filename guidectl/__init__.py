@@ -4,6 +4,7 @@ The physics is J. J. Shelton, *Lateral Dynamics of a Moving Web*, PhD thesis,
 Oklahoma State University, 1968 (see :mod:`guidectl.physics`).
 """
 
+from guidectl import _threads  # noqa: F401  (first: before numpy loads OpenBLAS)
 from guidectl.errors import (
     ConfigError,
     GuidectlError,

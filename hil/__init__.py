@@ -18,6 +18,7 @@
 See docs/hil.md.
 """
 
+import guidectl  # noqa: F401  (first: one BLAS thread per process, see guidectl._threads)
 from hil.experiments import sweep, virtual_rig_info
 from hil.fit import FitParameter, FitResult, fit_sweep
 from hil.kinds import Experiment, Lock
