@@ -117,6 +117,7 @@ def run_case(actuator: str, seed: int, seconds: float, args: argparse.Namespace)
                     drive, rate, pump=not args.no_pump, sched_fifo=args.sched_fifo,
                     switch_interval_s=args.switch_interval_us * 1e-6
                     if args.switch_interval_us else None,
+                    sensors=None if args.sensor_thread else port.sensors,
                 )  # fmt: skip
         if args.host_fifo:  # this process's other threads (receive, heartbeats, logs)
             _fifo_process(os.getpid(), args.host_fifo)
@@ -166,6 +167,10 @@ def main() -> None:
     ap.add_argument("--actuators", default="native,cia402")
     ap.add_argument("--trigger", choices=["sync", "clock"], default="sync")
     ap.add_argument("--no-pump", action="store_true", help="SyncClock without pump")
+    ap.add_argument(
+        "--sensor-thread", action="store_true",
+        help="the sensors' link keeps its own receive thread (SyncClock reads only the drive)",
+    )  # fmt: skip
     ap.add_argument("--sched-fifo", type=int, help="SCHED_FIFO priority for the loop thread")
     ap.add_argument(
         "--rig-fifo", type=int, help="SCHED_FIFO priority for the rig subprocess (all threads)"

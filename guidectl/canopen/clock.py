@@ -9,8 +9,18 @@ producer: the actuator's own SYNC thread stops (:meth:`Cia402Actuator.take_sync`
 With ``pump`` (the default) this thread also reads the drive's bus
 (:meth:`Cia402Actuator.take_receive` / :meth:`~Cia402Actuator.pump`): the TPDO is
 received, decoded and answered on one thread, with no hand-off from canopen's notifier
-thread. Frames that arrive while the cycle computes or sleeps (heartbeats, EMCY) wait
-in the socket until the next :meth:`wait`, less than a period.
+thread. Frames that arrive while the cycle computes (heartbeats, EMCY) wait in the
+socket until the next :meth:`wait`, less than a period.
+
+Given the rig port's ``sensors`` (a :class:`~guidectl.link.port.LinkPort`), it reads the
+sensors' link too (:meth:`~guidectl.link.base.RigLink.receive_in_caller`, the link's
+receive thread stops; again after a reconnect): while it waits, one ``select`` on both
+connections hands each sensor frame to the link as it comes and each drive frame to
+canopen, so when the TPDO arrives no other Python thread is busy receiving and the
+cycle reads, computes and sends its RPDO without waiting for the interpreter. Sensor
+frames that arrive with or after the TPDO wait in their socket until the RPDO is out.
+Where either bus has no descriptor to wait on (python-can's ``virtual``), the link keeps
+its receive thread.
 
 Options for the tail of TPDO in → RPDO out: ``sched_fifo`` (SCHED_FIFO for this thread;
 needs root or CAP_SYS_NICE, a refusal is logged) and ``switch_interval_s``
@@ -22,17 +32,25 @@ Python thread may keep the interpreter before this one gets it; CPython's defaul
 from __future__ import annotations
 
 import logging
+import select
 import sys
 import time
 from typing import Any
 
 from guidectl.canopen.drive import Cia402Actuator
-from guidectl.errors import ConfigError
+from guidectl.canopen.wire import bus_fileno, bus_pending
+from guidectl.errors import ConfigError, LinkError
+from guidectl.link.base import RigLink
+from guidectl.link.port import LinkPort
 from guidectl.loop.timing import LatencyHistogram, RealtimeClock
 
 __all__ = ["SyncClock"]
 
 log = logging.getLogger(__name__)
+
+LINK_SLICE_S = 20e-6
+"""How long one turn of the wait hands the sensors' link its frames (it stops after the
+first frame that takes longer: a TPDO behind it waits at most one frame)."""
 
 
 class SyncClock:
@@ -52,6 +70,8 @@ class SyncClock:
         Pin the process to this CPU.
     switch_interval_s : float, optional
         :func:`sys.setswitchinterval` while the clock runs (restored by :meth:`close`).
+    sensors : LinkPort, optional
+        The rig's sensors: with ``pump``, their link is read in this thread as well.
     """
 
     def __init__(
@@ -63,6 +83,7 @@ class SyncClock:
         sched_fifo: int | None = None,
         cpu: int | None = None,
         switch_interval_s: float | None = None,
+        sensors: LinkPort | None = None,
     ) -> None:
         if switch_interval_s is not None and not 0 < switch_interval_s <= 0.1:
             raise ConfigError(
@@ -88,11 +109,27 @@ class SyncClock:
         self._cycle_start = 0
         self._k = 0
         self._seq = 0
+        self.sensors = sensors
+        self.link: RigLink | None = None
+        """The sensors' link this thread receives for (``None``: its own thread does)."""
+        self.link_frames = 0
+        self.sensors_in_thread = False
+        """The sensors' link was read in this thread (at some time of the run)."""
+        self._fds: list[int] = []
+        self._taken: RigLink | None = None
+        self._following = False
+        self._running = False
 
     def start(self) -> None:
         """Take SYNC (and the bus) from the drive's threads; the first SYNC goes now."""
         if self.pump:  # first: stopping the notifier takes up to its cycle (1 s)
             self.drive.take_receive()
+        self._running = True
+        if self.pump and self.sensors is not None:
+            self._take_link(self.sensors.link)
+            if not self._following:
+                self.sensors.on_swap(self._take_link)
+                self._following = True
         self.drive.take_sync()
         if self.switch_interval_s is not None:
             self._old_interval = sys.getswitchinterval()
@@ -106,6 +143,65 @@ class SyncClock:
 
     def now_s(self) -> float:
         return self._sched.now_s()
+
+    # -- the sensors' link ------------------------------------------------------------------
+    def _take_link(self, link: RigLink) -> None:
+        """Receive for ``link`` in this thread (a reconnect's new link too), if both it
+        and the drive's bus have a descriptor to wait on."""
+        self.link = None
+        if not self._running:
+            return
+        dfd = self.drive.receive_fileno()
+        lfd = bus_fileno(getattr(link, "bus", None))
+        if dfd is None or lfd is None or link.closed:
+            log.info("SyncClock: %s keeps its receive thread (no descriptor to wait on)", link)
+            return
+        if not link.caller_driven:
+            if not link.receive_in_caller(True):
+                return
+            self._taken = link
+        self.link = link
+        self._fds = [dfd, lfd]
+        self.sensors_in_thread = True
+
+    def _give_link(self) -> None:
+        taken, self._taken, self.link = self._taken, None, None
+        if taken is not None and not taken.closed:
+            taken.receive_in_caller(False)
+
+    def _receive_both(self, wait_s: float) -> Any:
+        """One turn of the wait on both buses: the TPDO's feedback, or ``None``."""
+        drive, link = self.drive, self.link
+        assert link is not None
+        d_ready = drive.receive_pending()
+        l_ready = bus_pending(getattr(link, "bus", None))
+        if not (d_ready or l_ready):
+            try:
+                ready, _, _ = select.select(self._fds, [], [], wait_s)
+            except (OSError, ValueError) as exc:  # a connection closed under us
+                log.info("SyncClock: %s no longer waited on (%s)", link, exc)
+                self.link = None
+                return None
+            d_ready = self._fds[0] in ready
+            l_ready = self._fds[1] in ready
+            t_ready = time.perf_counter_ns()
+        else:
+            t_ready = None  # parsed already, by an earlier read: its arrival is not known
+        if d_ready:
+            fb = drive.drain(self._seq, t_ready)
+            if fb is not None:
+                return fb  # the sensor frames wait until the RPDO is out
+        if l_ready:
+            if link.closed or not link.healthy:
+                self.link = None  # the port reconnects; its new link comes by on_swap
+                return None
+            try:
+                link.pump(LINK_SLICE_S)
+            except LinkError as exc:
+                log.info("SyncClock: %s no longer pumped (%s)", link, exc)
+                self.link = None
+            self.link_frames += 1
+        return None
 
     def _sync_if_due(self, now: int) -> None:
         if now < self._next_sync:
@@ -123,6 +219,7 @@ class SyncClock:
         """Send each SYNC at its deadline and wait for the next TPDO; ns from its arrival
         to now (0 on a timeout)."""
         since = time.perf_counter_ns()
+        self.drive.flush_deferred()  # canopen sees the last TPDO (the RPDO is out)
         while True:
             now = time.perf_counter_ns()
             self._sync_if_due(now)
@@ -130,7 +227,9 @@ class SyncClock:
                 self.missed += 1
                 return 0
             wait_s = max(0, min(self._next_sync, since + self._timeout_ns) - now) * 1e-9
-            if self.pump:
+            if self.link is not None:
+                fb = self._receive_both(wait_s)
+            elif self.pump:
                 fb = self.drive.pump(wait_s, self._seq)
             else:
                 fb = self.drive.wait_feedback(wait_s, self._seq)
@@ -159,7 +258,10 @@ class SyncClock:
 
     def finish(self) -> None:
         """The run is over: the loop's thread gets its scheduling (and the collector its
-        frozen objects) back, as from :meth:`RealtimeClock.finish`."""
+        frozen objects) back, as from :meth:`RealtimeClock.finish`; the sensors' link
+        gets its receive thread back."""
+        self._running = False
+        self._give_link()
         self._sched.finish()
 
     def close(self) -> None:
@@ -195,5 +297,7 @@ class SyncClock:
             "sync_to_tpdo_p50_us": pct(self.sync_to_tpdo, 50),
             "sync_to_tpdo_p99_us": pct(self.sync_to_tpdo, 99),
             "pump": self.pump,
+            "sensors_in_thread": self.sensors_in_thread,
+            "sensor_pumps": self.link_frames,
             "switch_interval_s": self.switch_interval_s or sys.getswitchinterval(),
         }
