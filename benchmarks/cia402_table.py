@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from controller_table import _read_log, _seeds  # noqa: E402
 
 from guidectl.canopen import Cia402Config, open_cia402_actuator  # noqa: E402
-from guidectl.canopen.clock import SyncClock  # noqa: E402
+from guidectl.canopen.clock import TPDO_TO_RPDO_TARGET_US, SyncClock  # noqa: E402
 from guidectl.canopen.port import Cia402Port  # noqa: E402
 from guidectl.design import design_for_profile  # noqa: E402
 from guidectl.link import open_link  # noqa: E402
@@ -206,6 +206,15 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for name in args.actuators.split(","):
         print(_row(name, [r for r in rows if r["actuator"] == name]))
+    drive = [r for r in rows if r.get("tpdo_to_rpdo")]
+    if drive:
+        p99s = [r["tpdo_to_rpdo"]["p99_us"] for r in drive]
+        med = float(np.median(p99s))
+        verdict = "met" if med <= TPDO_TO_RPDO_TARGET_US else "NOT met"
+        print(
+            f"TPDO in -> RPDO out p99 per run: {' / '.join(f'{v:.0f}' for v in p99s)} us; "
+            f"median {med:.0f} us against the target {TPDO_TO_RPDO_TARGET_US:.0f} us: {verdict}"
+        )
     if args.out:
         args.out.write_text(json.dumps(rows, indent=1, default=str))
     if any(math.isnan(r["true_p99_um"]) for r in rows):

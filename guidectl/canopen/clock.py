@@ -44,9 +44,12 @@ from guidectl.link.base import RigLink
 from guidectl.link.port import LinkPort
 from guidectl.loop.timing import LatencyHistogram, RealtimeClock
 
-__all__ = ["SyncClock"]
+__all__ = ["TPDO_TO_RPDO_TARGET_US", "SyncClock"]
 
 log = logging.getLogger(__name__)
+
+TPDO_TO_RPDO_TARGET_US = 300.0
+"""Issue 14's target for the drive's TPDO in → RPDO out, p99, µs."""
 
 LINK_SLICE_S = 20e-6
 """How long one turn of the wait hands the sensors' link its frames (it stops after the
@@ -275,11 +278,14 @@ class SyncClock:
     def summary(self) -> dict[str, Any]:
         """The ``loop`` object of the run summary: cycles (one per TPDO), the wake-up after
         the TPDO (``p50_us`` ...), compute, SYNC lateness against its deadline, SYNC →
-        TPDO (the drive's answer), TPDO waits that timed out (``overruns``)."""
+        TPDO (the drive's answer), TPDO waits that timed out (``overruns``), and the
+        drive's TPDO in → RPDO out (``tpdo_to_rpdo_p50_us`` / ``_p99_us``, against
+        :data:`TPDO_TO_RPDO_TARGET_US`; see :meth:`Cia402Actuator.timing`)."""
 
         def pct(h: LatencyHistogram, q: float) -> float:
             return h.percentile_us(q)
 
+        timing = self.drive.timing()
         return {
             "clock": "sync",
             "rate_hz": self.rate_hz,
@@ -297,6 +303,9 @@ class SyncClock:
             "sync_to_tpdo_p50_us": pct(self.sync_to_tpdo, 50),
             "sync_to_tpdo_p99_us": pct(self.sync_to_tpdo, 99),
             "pump": self.pump,
+            "tpdo_to_rpdo_p50_us": timing.p50_us,
+            "tpdo_to_rpdo_p99_us": timing.p99_us,
+            "tpdo_to_rpdo_target_p99_us": TPDO_TO_RPDO_TARGET_US,
             "sensors_in_thread": self.sensors_in_thread,
             "sensor_pumps": self.link_frames,
             "switch_interval_s": self.switch_interval_s or sys.getswitchinterval(),

@@ -34,6 +34,7 @@ Faults: an EMCY from the drive, or a statusword with the fault bit, is an
 
 from __future__ import annotations
 
+import functools
 import logging
 import struct
 import threading
@@ -71,6 +72,28 @@ RESET_PHASE = 10
 """Commands per phase of the non-blocking fault reset (0, then bit 7)."""
 MODE_CODES = {DriveMode.CSP: 8, DriveMode.PP: 1}
 SUPPORTED_BITS = {DriveMode.CSP: 0x0080, DriveMode.PP: 0x0001}
+
+
+@functools.lru_cache(maxsize=1024)
+def _state_of(sw: int) -> str:
+    """The CiA 402 state of a statusword (canopen's names)."""
+    return next(
+        (name for name, (mask, bits) in State402.SW_MASK.items() if sw & mask == bits),
+        "NOT READY TO SWITCH ON",
+    )
+
+
+@functools.lru_cache(maxsize=256)
+def _step(state: str, target: str) -> int:
+    """The controlword from ``state`` one step toward ``target`` (canopen's CiA 402
+    transition table; not for the fault states)."""
+    if state == target:
+        return int(State402.CW_COMMANDS_CODE[target])  # hold it: 0x0F or 0x06
+    if (state, target) in State402.TRANSITIONTABLE:
+        nxt = target
+    else:
+        nxt = State402.next_state_indirect(state)
+    return int(State402.TRANSITIONTABLE.get((state, nxt), State402.CW_SHUTDOWN))
 
 
 @dataclass(frozen=True)
@@ -538,7 +561,8 @@ class Cia402Actuator:
         started, link lost)."""
         if not self._started or not self.link_ok():
             return False
-        mode = ActuatorMode(mode)
+        if mode.__class__ is not ActuatorMode:
+            mode = ActuatorMode(mode)
         with self._lock:
             sw = self._statusword
             fb = self._feedback
@@ -595,10 +619,7 @@ class Cia402Actuator:
     def _controlword(self, sw: int, target: str) -> int:
         """The controlword that takes the drive one step toward ``target`` (non-blocking,
         from canopen's CiA 402 transition table); a fault is only reset on request."""
-        state = next(
-            (name for name, (mask, bits) in State402.SW_MASK.items() if sw & mask == bits),
-            "NOT READY TO SWITCH ON",
-        )
+        state = _state_of(sw)
         if state in ("FAULT", "FAULT REACTION ACTIVE"):
             if not self._reset_pending:
                 return 0
@@ -607,13 +628,7 @@ class Cia402Actuator:
             # only the last RPDO before each SYNC, so a one-command pulse may be lost)
             self._reset_count += 1
             return CW_FAULT_RESET if (self._reset_count // RESET_PHASE) % 2 else 0
-        if state == target:
-            return State402.CW_COMMANDS_CODE[target]  # hold it: 0x0F or 0x06
-        if (state, target) in State402.TRANSITIONTABLE:
-            nxt = target
-        else:
-            nxt = State402.next_state_indirect(state)
-        return State402.TRANSITIONTABLE.get((state, nxt), State402.CW_SHUTDOWN)
+        return _step(state, target)
 
     def feedback(self) -> Timed[SliderFeedback] | None:
         """The stroke of the drive's last TPDO (``status`` FAULT while it is faulted)."""

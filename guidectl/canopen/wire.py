@@ -41,6 +41,7 @@ _FRAME = b"< frame "
 READ_SIZE = 65536
 """Bytes read from the connection at once (whatever has arrived, up to this)."""
 
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
 Frame = tuple[int, bytearray, float]
 """An 11-bit data frame: (CAN ID, data, the server's time stamp)."""
 
@@ -112,10 +113,16 @@ class SocketcandWire:
         server has closed the connection."""
         if self._frames:
             return self._frames.popleft()
-        ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout))
-        if not ready:
-            return None
-        chunk = self._sock.recv(READ_SIZE)
+        if timeout <= 0 and _DONTWAIT:  # what has arrived, in one call
+            try:
+                chunk = self._sock.recv(READ_SIZE, _DONTWAIT)
+            except BlockingIOError:
+                return None
+        else:
+            ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout))
+            if not ready:
+                return None
+            chunk = self._sock.recv(READ_SIZE)
         if not chunk:
             raise OSError("socketcand server closed the connection")
         self._feed(chunk)
