@@ -17,6 +17,9 @@ faults.
 ``--trigger sync`` (default for the drive, as ``guidectl run --actuator cia402``): the
 loop sends SYNC and runs on the drive's TPDO (:class:`guidectl.canopen.clock.SyncClock`);
 ``clock``: the loop's free-running clock and the actuator's own SYNC thread.
+``--sensor-thread``: the sensors' link keeps its receive thread (SyncClock reads only the
+drive's bus), for comparison with the default, where the loop's thread reads both. The
+last line gives the TPDO in -> RPDO out p99 of each run against the 300 µs target.
 """
 
 from __future__ import annotations
