@@ -14,13 +14,17 @@ socket until the next :meth:`wait`, less than a period.
 
 Given the rig port's ``sensors`` (a :class:`~guidectl.link.port.LinkPort`), it reads the
 sensors' link too (:meth:`~guidectl.link.base.RigLink.receive_in_caller`, the link's
-receive thread stops; again after a reconnect): while it waits, one ``select`` on both
-connections hands each sensor frame to the link as it comes and each drive frame to
-canopen, so when the TPDO arrives no other Python thread is busy receiving and the
-cycle reads, computes and sends its RPDO without waiting for the interpreter. Sensor
-frames that arrive with or after the TPDO wait in their socket until the RPDO is out.
-Where either bus has no descriptor to wait on (python-can's ``virtual``), the link keeps
-its receive thread.
+receive thread stops; again after a reconnect), so when the TPDO arrives no other Python
+thread is busy receiving and the cycle reads, computes and sends its RPDO without
+waiting for the interpreter. It waits in slices, through python-can's public ``recv``
+only: it blocks on the drive's bus for at most :data:`WAIT_SLICE_S` (python-can waits on
+its own socket inside, so a TPDO is taken at once), and between slices it hands the
+sensors' link what has arrived (:meth:`~guidectl.link.base.RigLink.pump`,
+:data:`LINK_POLL_S` at a time, while frames keep coming, for at most
+:data:`LINK_BUDGET_S`). A sensor frame waits at most a slice; a TPDO that arrives while
+the link is pumped waits for that pump. Sensor frames that arrive with or after the TPDO
+wait until the RPDO is out. A link kind with its own receive thread only (serial) keeps
+it.
 
 Options for the tail of TPDO in → RPDO out: ``sched_fifo`` (SCHED_FIFO for this thread;
 needs root or CAP_SYS_NICE, a refusal is logged) and ``switch_interval_s``
@@ -32,13 +36,11 @@ Python thread may keep the interpreter before this one gets it; CPython's defaul
 from __future__ import annotations
 
 import logging
-import select
 import sys
 import time
 from typing import Any
 
 from guidectl.canopen.drive import Cia402Actuator
-from guidectl.canopen.wire import bus_fileno, bus_pending
 from guidectl.errors import ConfigError, LinkError
 from guidectl.link.base import RigLink
 from guidectl.link.port import LinkPort
@@ -51,9 +53,15 @@ log = logging.getLogger(__name__)
 TPDO_TO_RPDO_TARGET_US = 300.0
 """Issue 14's target for the drive's TPDO in → RPDO out, p99, µs."""
 
-LINK_SLICE_S = 20e-6
-"""How long one turn of the wait hands the sensors' link its frames (it stops after the
-first frame that takes longer: a TPDO behind it waits at most one frame)."""
+WAIT_SLICE_S = 150e-6
+"""Longest block on the drive's bus before the sensors' link is served (s)."""
+
+LINK_POLL_S = 10e-6
+"""One :meth:`~guidectl.link.base.RigLink.pump` of the sensors' link between slices (s;
+it blocks this long when nothing has come: with 0 it would not read at all)."""
+
+LINK_BUDGET_S = 60e-6
+"""The sensors' link is pumped again while frames come, up to this long per slice (s)."""
 
 
 class SyncClock:
@@ -116,9 +124,11 @@ class SyncClock:
         self.link: RigLink | None = None
         """The sensors' link this thread receives for (``None``: its own thread does)."""
         self.link_frames = 0
+        """Frames the sensors' link received while this thread read it."""
+        self.link_pumps = 0
         self.sensors_in_thread = False
         """The sensors' link was read in this thread (at some time of the run)."""
-        self._fds: list[int] = []
+        self._tapped: RigLink | None = None
         self._taken: RigLink | None = None
         self._following = False
         self._running = False
@@ -149,62 +159,49 @@ class SyncClock:
 
     # -- the sensors' link ------------------------------------------------------------------
     def _take_link(self, link: RigLink) -> None:
-        """Receive for ``link`` in this thread (a reconnect's new link too), if both it
-        and the drive's bus have a descriptor to wait on."""
+        """Receive for ``link`` in this thread (a reconnect's new link too)."""
         self.link = None
-        if not self._running:
-            return
-        dfd = self.drive.receive_fileno()
-        lfd = bus_fileno(getattr(link, "bus", None))
-        if dfd is None or lfd is None or link.closed:
-            log.info("SyncClock: %s keeps its receive thread (no descriptor to wait on)", link)
+        if not self._running or link.closed:
             return
         if not link.caller_driven:
             if not link.receive_in_caller(True):
+                log.info("SyncClock: %s keeps its receive thread (it has no other)", link)
                 return
             self._taken = link
+        if self._tapped is not link:  # counts its frames: pump again while they come
+            link.add_frame_tap(self._count_frame)
+            self._tapped = link
         self.link = link
-        self._fds = [dfd, lfd]
         self.sensors_in_thread = True
+
+    def _count_frame(self, arbitration_id: int, data: bytes, stamp: float, is_rx: bool) -> None:
+        if is_rx and self.link is not None:  # not the receive thread's, after finish()
+            self.link_frames += 1
 
     def _give_link(self) -> None:
         taken, self._taken, self.link = self._taken, None, None
         if taken is not None and not taken.closed:
             taken.receive_in_caller(False)
 
-    def _receive_both(self, wait_s: float) -> Any:
-        """One turn of the wait on both buses: the TPDO's feedback, or ``None``."""
-        drive, link = self.drive, self.link
+    def _serve_link(self) -> None:
+        """Between two slices: hand the sensors' link the frames that have come, pumping
+        again while they keep coming (at most :data:`LINK_BUDGET_S`)."""
+        link = self.link
         assert link is not None
-        d_ready = drive.receive_pending()
-        l_ready = bus_pending(getattr(link, "bus", None))
-        if not (d_ready or l_ready):
-            try:
-                ready, _, _ = select.select(self._fds, [], [], wait_s)
-            except (OSError, ValueError) as exc:  # a connection closed under us
-                log.info("SyncClock: %s no longer waited on (%s)", link, exc)
-                self.link = None
-                return None
-            d_ready = self._fds[0] in ready
-            l_ready = self._fds[1] in ready
-            t_ready = time.perf_counter_ns()
-        else:
-            t_ready = None  # parsed already, by an earlier read: its arrival is not known
-        if d_ready:
-            fb = drive.drain(self._seq, t_ready)
-            if fb is not None:
-                return fb  # the sensor frames wait until the RPDO is out
-        if l_ready:
-            if link.closed or not link.healthy:
-                self.link = None  # the port reconnects; its new link comes by on_swap
-                return None
-            try:
-                link.pump(LINK_SLICE_S)
-            except LinkError as exc:
-                log.info("SyncClock: %s no longer pumped (%s)", link, exc)
-                self.link = None
-            self.link_frames += 1
-        return None
+        if link.closed or not link.healthy:
+            self.link = None  # the port reconnects; its new link comes by on_swap
+            return
+        end = time.perf_counter_ns() + int(LINK_BUDGET_S * 1e9)
+        try:
+            while True:
+                seen = self.link_frames
+                link.pump(LINK_POLL_S)
+                self.link_pumps += 1
+                if self.link_frames == seen or time.perf_counter_ns() >= end:
+                    return
+        except LinkError as exc:
+            log.info("SyncClock: %s no longer pumped (%s)", link, exc)
+            self.link = None
 
     def _sync_if_due(self, now: int) -> None:
         if now < self._next_sync:
@@ -231,7 +228,9 @@ class SyncClock:
                 return 0
             wait_s = max(0, min(self._next_sync, since + self._timeout_ns) - now) * 1e-9
             if self.link is not None:
-                fb = self._receive_both(wait_s)
+                fb = self.drive.pump(min(wait_s, WAIT_SLICE_S), self._seq)
+                if fb is None and self.link is not None:
+                    self._serve_link()
             elif self.pump:
                 fb = self.drive.pump(wait_s, self._seq)
             else:
@@ -307,6 +306,7 @@ class SyncClock:
             "tpdo_to_rpdo_p99_us": timing.p99_us,
             "tpdo_to_rpdo_target_p99_us": TPDO_TO_RPDO_TARGET_US,
             "sensors_in_thread": self.sensors_in_thread,
-            "sensor_pumps": self.link_frames,
+            "sensor_frames_in_thread": self.link_frames,
+            "sensor_pumps": self.link_pumps,
             "switch_interval_s": self.switch_interval_s or sys.getswitchinterval(),
         }

@@ -50,7 +50,6 @@ from canopen.emcy import EmcyError
 from canopen.profiles.p402 import BaseNode402, State402
 
 from guidectl.canopen.config import Cia402Config, DriveMode
-from guidectl.canopen.wire import SocketcandWire, bus_fileno, bus_pending
 from guidectl.errors import ConfigError, LinkError
 from guidectl.link.contracts import Timed
 from guidectl.protocol.messages import ActuatorMode, SliderFeedback, SliderStatus
@@ -109,10 +108,10 @@ class DriveFault:
 class DriveTiming:
     """TPDO received → RPDO sent, in a loop that answers each TPDO (µs): until the send
     returned (``p50_us`` ...; includes taking the interpreter back after the socket write),
-    and until the send was called (``issue_p50_us`` ...). "Received" is when the TPDO was
-    decoded, or, when the loop's thread waits on the bus with ``select``
-    (:class:`~guidectl.canopen.clock.SyncClock`), when ``select`` saw its bytes: python-can's
-    parsing of the frame counts too."""
+    and until the send was called (``issue_p50_us`` ...). "Received" is when python-can
+    handed the TPDO over: canopen's callback, or, when the loop's thread reads the bus
+    (:meth:`Cia402Actuator.pump`, :class:`~guidectl.canopen.clock.SyncClock`), the return
+    of python-can's ``recv``."""
 
     samples: int
     p50_us: float
@@ -207,7 +206,6 @@ class Cia402Actuator:
         self._rpdo_cob_id = 0x200 + config.node_id
         self._tpdo_cob_id = 0x180 + config.node_id
         self._deferred: list[tuple[int, bytearray, float]] = []
-        self._wire = SocketcandWire.of(network.bus)
         self._fb_callbacks: list[Callable[[Timed[SliderFeedback]], None]] = []
 
     # -- bring-up ---------------------------------------------------------------------------
@@ -332,42 +330,26 @@ class Cia402Actuator:
     def send_sync(self) -> None:
         """Send one SYNC now (after :meth:`take_sync`) and check the drive's heartbeat."""
         try:
-            self._send(self.network.sync.cob_id, b"")
+            self.network.sync.transmit()
             self.syncs_sent += 1
-        except (can.CanError, OSError) as exc:
+        except can.CanError as exc:
             log.debug("SYNC send failed: %s", exc)
         self._check_heartbeat()
-
-    def _send(self, cob_id: int, data: bytes) -> None:
-        """One frame out: on the socketcand wire when there is one (see
-        :mod:`guidectl.canopen.wire`), else through canopen / python-can."""
-        wire = self._wire
-        if wire is not None:
-            wire.send(cob_id, data)
-        else:
-            self.network.send_message(cob_id, data)
 
     def take_receive(self) -> None:
         """The caller reads the drive's bus from now on (:meth:`pump`): canopen's
         notifier thread stops, so a TPDO reaches the loop without a thread hand-off.
         Blocking SDO transfers then need the caller to pump (or
-        :meth:`release_receive` first). On socketcand the connection is then read by
-        :class:`~guidectl.canopen.wire.SocketcandWire` (11-bit frames only)."""
+        :meth:`release_receive` first)."""
         notifier = self.network.notifier
         if notifier is not None and not self._pumping:
             notifier.stop(self.network.NOTIFIER_SHUTDOWN_TIMEOUT)
             self._pumping = True
-            if self._wire is not None:
-                for msg in self._wire.take():
-                    self._dispatch(msg.arbitration_id, msg.data, msg.timestamp, 0)
 
     def release_receive(self) -> None:
         """Give the bus back to a notifier thread of canopen's (undo :meth:`take_receive`)."""
         if self._pumping:
             self.flush_deferred()
-            if self._wire is not None and self._wire.reading:
-                for can_id, data, stamp in self._wire.give_back():
-                    self.network.notify(can_id, data, stamp)
             if self.network.bus is not None:
                 self.network.notifier = can.Notifier(
                     self.network.bus, self.network.listeners, self.network.NOTIFIER_CYCLE
@@ -375,23 +357,17 @@ class Cia402Actuator:
         self._pumping = False
 
     def _read(self, timeout: float) -> tuple[int, bytearray, float] | None:
-        """One frame of the drive's bus for :meth:`pump` / :meth:`drain` (``None``:
-        nothing within ``timeout``, or only frames that are not for canopen)."""
-        wire = self._wire
-        if wire is not None and wire.reading:
-            try:
-                return wire.read(timeout)
-            except (OSError, ValueError) as exc:  # ValueError: the socket is closed
-                log.debug("drive bus: %s", exc)
-                time.sleep(max(0.0, timeout))  # a closed connection: never spin
-                return None
+        """One data frame of the drive's bus for :meth:`pump`, through python-can's
+        ``recv`` (``None``: nothing within ``timeout``, or a frame not for canopen)."""
         bus = self.network.bus
         if bus is None:
+            time.sleep(max(0.0, timeout))  # disconnected: never spin
             return None
         try:
             msg = bus.recv(timeout)
-        except can.CanError as exc:
+        except (can.CanError, OSError) as exc:
             log.debug("drive bus: %s", exc)
+            time.sleep(max(0.0, timeout))  # a closed connection raises at once: never spin
             return None
         if msg is None or msg.is_error_frame or msg.is_remote_frame:
             return None
@@ -404,7 +380,7 @@ class Cia402Actuator:
         :meth:`take_receive`.
 
         TPDO1 is decoded here (its mapping is :data:`TPDO1_LAYOUT`) and handed to canopen
-        (``BaseNode402``'s statusword) only by the next :meth:`pump` / :meth:`drain` /
+        (``BaseNode402``'s statusword) only by the next :meth:`pump` or
         :meth:`flush_deferred`: after the caller has answered it."""
         self.flush_deferred()
         seq = self._fb_seq if after is None else after
@@ -415,30 +391,16 @@ class Cia402Actuator:
                 return None
             frame = self._read(left)
             if frame is not None:
-                self._dispatch(*frame, time.perf_counter_ns())
+                self._dispatch(*frame)
         return self._feedback
 
-    def drain(
-        self, after: int | None = None, t_ready: int | None = None
-    ) -> Timed[SliderFeedback] | None:
-        """As :meth:`pump`, without blocking: the frames received already, up to the
-        next TPDO1 (the rest stay for the next call). ``t_ready``: when the caller saw
-        the bus readable (:func:`time.perf_counter_ns`), the TPDO's arrival time."""
-        self.flush_deferred()
-        seq = self._fb_seq if after is None else after
-        while self._fb_seq == seq:
-            frame = self._read(0.0)
-            if frame is None:
-                return None
-            self._dispatch(*frame, t_ready or time.perf_counter_ns())
-        return self._feedback
-
-    def _dispatch(self, can_id: int, data: bytearray, stamp: float, t_in: int) -> None:
+    def _dispatch(self, can_id: int, data: bytearray, stamp: float) -> None:
         """One received data frame: TPDO1 decoded here (canopen gets it deferred), every
         other frame to canopen at once."""
         if can_id == self._tpdo_cob_id and len(data) == TPDO1_LAYOUT.size:
+            t_in = time.perf_counter_ns()  # TPDO in: python-can has handed it over
             sw, counts = TPDO1_LAYOUT.unpack(data)
-            self._take_feedback(sw, counts, t_in or time.perf_counter_ns())
+            self._take_feedback(sw, counts, t_in)
             self._deferred.append((can_id, data, stamp))
             return
         self.network.notify(can_id, data, stamp)
@@ -451,18 +413,6 @@ class Cia402Actuator:
         for can_id, data, stamp in frames:
             self.network.notify(can_id, data, stamp)
 
-    def receive_fileno(self) -> int | None:
-        """The drive bus's descriptor to wait on with ``select`` (``None``: none)."""
-        if self._wire is not None:
-            return self._wire.fileno()
-        return bus_fileno(self.network.bus)
-
-    def receive_pending(self) -> bool:
-        """Frames received and parsed already: :meth:`drain` returns at once."""
-        if self._wire is not None and self._wire.reading:
-            return self._wire.pending()
-        return bus_pending(self.network.bus)
-
     def _sync_loop(self) -> None:
         period = self.sync_period_s
         next_t = time.monotonic()
@@ -474,9 +424,9 @@ class Cia402Actuator:
             elif left < -50 * period:  # fell far behind (suspended): resynchronise
                 next_t = time.monotonic()
             try:
-                self._send(self.network.sync.cob_id, b"")
+                self.network.sync.transmit()
                 self.syncs_sent += 1
-            except (can.CanError, OSError) as exc:
+            except can.CanError as exc:
                 log.debug("SYNC send failed: %s", exc)
             self._check_heartbeat()
 
@@ -597,8 +547,8 @@ class Cia402Actuator:
         data = RPDO1_LAYOUT.pack(cw, target)
         t_issue = time.perf_counter_ns()
         try:
-            self._send(self._rpdo_cob_id, data)
-        except (can.CanError, OSError) as exc:
+            self.network.send_message(self._rpdo_cob_id, data)
+        except can.CanError as exc:
             log.debug("RPDO send failed: %s", exc)
             return False
         t_sent = time.perf_counter_ns()
