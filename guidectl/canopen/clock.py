@@ -60,8 +60,14 @@ LINK_POLL_S = 10e-6
 """One :meth:`~guidectl.link.base.RigLink.pump` of the sensors' link between slices (s;
 it blocks this long when nothing has come: with 0 it would not read at all)."""
 
-LINK_BUDGET_S = 60e-6
-"""The sensors' link is pumped again while frames come, up to this long per slice (s)."""
+LINK_BUDGET_S = 30e-6
+"""After a SYNC (its TPDO is due), the sensors' link is pumped again while frames come
+for up to this long per slice (s); before the SYNC, until it is due."""
+LINK_BUDGET_NS = round(LINK_BUDGET_S * 1e9)
+
+CATCH_UP_S = 1.0
+"""At :meth:`SyncClock.start`, at most how long the frames queued on both connections
+are read before the first SYNC (s)."""
 
 
 class SyncClock:
@@ -117,6 +123,7 @@ class SyncClock:
         self._old_interval: float | None = None
         self._next_sync = 0
         self._last_sync = 0
+        self._last_tpdo = 0
         self._cycle_start = 0
         self._k = 0
         self._seq = 0
@@ -143,6 +150,8 @@ class SyncClock:
             if not self._following:
                 self.sensors.on_swap(self._take_link)
                 self._following = True
+            if self.link is not None:
+                self._catch_up()
         self.drive.take_sync()
         if self.switch_interval_s is not None:
             self._old_interval = sys.getswitchinterval()
@@ -183,15 +192,32 @@ class SyncClock:
         if taken is not None and not taken.closed:
             taken.receive_in_caller(False)
 
-    def _serve_link(self) -> None:
+    def _catch_up(self) -> None:
+        """Before the first SYNC of this thread (the drive's SYNC thread still runs): read
+        what both connections queued meanwhile (python-can parses slower than the
+        frames come while another thread reads too), until both have nothing left, at most
+        :data:`CATCH_UP_S`, so the first cycles do not start behind."""
+        end = time.monotonic() + CATCH_UP_S
+        while self.link is not None and time.monotonic() < end:
+            done = self.drive.catch_up(1e-3)
+            seen = self.link_frames
+            self._serve_link(time.perf_counter_ns() + 1_000_000)
+            if done and self.link_frames - seen <= 1:
+                break
+        else:
+            if self.link is not None:
+                log.warning("SyncClock: still behind after %.1f s of catching up", CATCH_UP_S)
+        self.drive.flush_deferred()
+
+    def _serve_link(self, until_ns: int) -> None:
         """Between two slices: hand the sensors' link the frames that have come, pumping
-        again while they keep coming (at most :data:`LINK_BUDGET_S`)."""
+        again while they keep coming, up to ``until_ns`` (:func:`time.perf_counter_ns`)."""
         link = self.link
         assert link is not None
         if link.closed or not link.healthy:
             self.link = None  # the port reconnects; its new link comes by on_swap
             return
-        end = time.perf_counter_ns() + int(LINK_BUDGET_S * 1e9)
+        end = until_ns
         try:
             while True:
                 seen = self.link_frames
@@ -230,7 +256,11 @@ class SyncClock:
             if self.link is not None:
                 fb = self.drive.pump(min(wait_s, WAIT_SLICE_S), self._seq)
                 if fb is None and self.link is not None:
-                    self._serve_link()
+                    # a TPDO is due only after a SYNC: until then the link gets the time
+                    # it needs (no backlog builds up), afterwards a short turn
+                    awaiting = self._last_sync > self._last_tpdo
+                    budget = time.perf_counter_ns() + LINK_BUDGET_NS
+                    self._serve_link(budget if awaiting else max(budget, self._next_sync))
             elif self.pump:
                 fb = self.drive.pump(wait_s, self._seq)
             else:
@@ -239,6 +269,7 @@ class SyncClock:
                 self._seq = self.drive.feedback_seq
                 t_in = self.drive.tpdo_perf_ns
                 self.sync_to_tpdo.add(t_in - self._last_sync)
+                self._last_tpdo = t_in
                 late = max(0, time.perf_counter_ns() - t_in)
                 self.lateness.add(late)
                 return late

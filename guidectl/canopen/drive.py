@@ -394,6 +394,18 @@ class Cia402Actuator:
                 self._dispatch(*frame)
         return self._feedback
 
+    def catch_up(self, timeout: float) -> bool:
+        """Without blocking, read what the drive's bus has received already (each frame as
+        :meth:`pump` does), for at most ``timeout`` s; whether it is all read (python-can's
+        ``recv(0)`` returned nothing). Needs :meth:`take_receive`."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            frame = self._read(0.0)
+            if frame is None:
+                return True
+            self._dispatch(*frame)
+        return False
+
     def _dispatch(self, can_id: int, data: bytearray, stamp: float) -> None:
         """One received data frame: TPDO1 decoded here (canopen gets it deferred), every
         other frame to canopen at once."""
