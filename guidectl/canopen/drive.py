@@ -645,8 +645,9 @@ class Cia402Actuator:
 
     @property
     def state(self) -> str:
-        """The CiA 402 state of the last statusword (canopen's names)."""
-        return self.node.state
+        """The CiA 402 state of the last statusword (canopen's names; canopen's own
+        ``BaseNode402`` sees a TPDO that :meth:`pump` decoded only after it is answered)."""
+        return _state_of(self.statusword)
 
     def events(self) -> list[tuple[str, str]]:
         """Events since the last call, oldest first: ``("actuator_fault", detail)``,

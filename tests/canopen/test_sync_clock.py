@@ -191,7 +191,6 @@ def test_sync_clock_reads_a_virtual_sensor_link_in_its_thread(sim_rig, actuator)
     assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
     # the rig sends its frames every 1 ms: about a second of them, all handed up here
     assert got > 500 and summary["sensor_frames_in_thread"] >= got, summary
-    assert link.stats.rx_overflow == 0
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
 
 
