@@ -5,8 +5,8 @@ TPDO1 (statusword + position actual); the loop wakes on that TPDO
 (:meth:`Cia402Actuator.wait_feedback`), computes the next set point (a sine trajectory
 and a proportional correction on the feedback, standing in for the guide controller) and
 sends RPDO1 (controlword + target position). The latency is measured inside the
-actuator from the TPDO's arrival (canopen's callback; with ``--sync-clock`` on
-socketcand, when ``select`` saw its bytes) to the return of the RPDO send, and printed
+actuator from the TPDO's arrival (canopen's callback; with ``--sync-clock``, the return
+of python-can's ``recv`` in the loop's thread) to the return of the RPDO send, and printed
 against issue 14's target (p99 <= 300 us).
 
     python benchmarks/canopen_benchmark.py                       # virtual bus, in process
