@@ -53,14 +53,16 @@ log = logging.getLogger(__name__)
 TPDO_TO_RPDO_TARGET_US = 300.0
 """Issue 14's target for the drive's TPDO in → RPDO out, p99, µs."""
 
-WAIT_SLICE_S = 150e-6
-"""Longest block on the drive's bus before the sensors' link is served (s)."""
+WAIT_SLICE_S = 100e-6
+"""Longest block on the drive's bus before the sensors' link is served (s). Measured
+(cia402_table, 3 seeds x 20 s, SCHED_FIFO, load 6-9): 100 µs with a 60 µs budget gave
+TPDO -> RPDO p99 214 µs and true error p99 129 µm, 150 µs with 30 µs 223 µs and 192 µm."""
 
 LINK_POLL_S = 10e-6
 """One :meth:`~guidectl.link.base.RigLink.pump` of the sensors' link between slices (s;
 it blocks this long when nothing has come: with 0 it would not read at all)."""
 
-LINK_BUDGET_S = 30e-6
+LINK_BUDGET_S = 60e-6
 """After a SYNC (its TPDO is due), the sensors' link is pumped again while frames come
 for up to this long per slice (s); before the SYNC, until it is due."""
 LINK_BUDGET_NS = round(LINK_BUDGET_S * 1e9)
