@@ -10,9 +10,12 @@ position, events), and returns the verdicts.
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import logging
-from collections.abc import Callable, Generator, Iterable
+import multiprocessing
+import os
+from collections.abc import Callable, Generator, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +26,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from guidectl.atomicio import Opener, atomic_write_text  # noqa: E402
-from guidectl.design import design_for_profile  # noqa: E402
+from guidectl.design import Design, design_for_profile  # noqa: E402
 from guidectl.design.controller import Controller  # noqa: E402
 from guidectl.errors import ConfigError, GuidectlError  # noqa: E402
 from guidectl.link import open_link  # noqa: E402
@@ -49,6 +52,8 @@ __all__ = [
     "CheckResult",
     "Scenario",
     "ScenarioResult",
+    "default_jobs",
+    "design_of",
     "evaluate",
     "load_scenario",
     "run_bench",
@@ -286,7 +291,7 @@ def run_scenario(
     if link in ("inproc", "inproc-codec") and realtime:
         raise ConfigError("the in-process virtual rig runs in lockstep only")
     profile = load_profile(profile_override or sc.profile)
-    controller = design_for_profile(profile).controller()
+    controller = design_of(profile).controller()
     cfg = LoopConfig(**{"sensor_timeout": profile.sensors_timeout, **sc.loop})
     plan = scenario_plan(
         sc, cfg, controller, speed=profile.machine_speed, tension=profile.machine_tension
@@ -307,6 +312,87 @@ def run_scenario(
     return res
 
 
+_DESIGNS: dict[RigProfile, Design] = {}
+"""The designs made in this process, per profile (a bench run designs each rig once)."""
+
+
+def design_of(profile: RigProfile) -> Design:
+    """The controller design of ``profile``, made once per process and profile.
+
+    Every scenario takes a fresh :meth:`~guidectl.design.Design.controller` from it, so
+    no controller state carries from one scenario to the next.
+    """
+    design = _DESIGNS.get(profile)
+    if design is None:
+        design = _DESIGNS[profile] = design_for_profile(profile)
+    return design
+
+
+def _scenario_files(scenarios: Iterable[str | Path]) -> list[Scenario]:
+    """Parse every scenario (all errors before anything runs); refuse a name used twice."""
+    paths: list[Path] = []
+    for s in scenarios:
+        p = Path(s)
+        paths.extend(sorted(p.glob("*.toml")) if p.is_dir() else [p])
+    parsed = [load_scenario(p) for p in paths]
+    seen: dict[str, str] = {}
+    for sc in parsed:
+        if sc.name in seen:
+            raise ConfigError(
+                f"{sc.source}: scenario name {sc.name!r} is also used by {seen[sc.name]}"
+            )
+        seen[sc.name] = sc.source
+    return parsed
+
+
+def default_jobs(count: int, realtime: bool) -> int:
+    """Processes a bench run uses by default: one per core (at most one per scenario) in
+    lockstep, one in real time (parallel timing-true runs would disturb each other's
+    timing), one where processes cannot be forked."""
+    if realtime or "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    return max(1, min(count, os.cpu_count() or 1))
+
+
+_POOL_JOBS: Sequence[tuple[Scenario, dict[str, Any]]] = ()
+"""The scenarios of the running parallel bench (inherited by the forked workers)."""
+
+
+def _pool_run(index: int) -> ScenarioResult:
+    sc, kwargs = _POOL_JOBS[index]
+    return run_scenario(sc, **kwargs)
+
+
+def _run_parallel(
+    parsed: Sequence[Scenario], kwargs: dict[str, Any], jobs: int
+) -> Iterable[tuple[int, ScenarioResult]]:
+    """``(index, result)`` of every scenario as it finishes, on ``jobs`` forked processes.
+
+    The designs are made here first (once per profile) and inherited by the workers with
+    the scenarios, so nothing but the results is pickled; the longest scenarios start
+    first. Each scenario runs exactly as :func:`run_scenario` runs it serially (its own
+    rig, seed 1, a fresh controller from the same design), so the results are the same.
+    """
+    global _POOL_JOBS
+    override = kwargs.get("profile_override")
+    for sc in parsed:  # designing takes seconds: once, before the workers fork
+        design_of(load_profile(override or sc.profile))
+    _POOL_JOBS = [(sc, kwargs) for sc in parsed]
+    order = sorted(range(len(parsed)), key=lambda i: -parsed[i].duration)
+    ctx = multiprocessing.get_context("fork")
+    try:
+        with concurrent.futures.ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+            futures = {pool.submit(_pool_run, i): i for i in order}
+            try:
+                for fut in concurrent.futures.as_completed(futures):
+                    yield futures[fut], fut.result()
+            finally:
+                for fut in futures:
+                    fut.cancel()
+    finally:
+        _POOL_JOBS = ()
+
+
 def run_bench(
     scenarios: Iterable[str | Path],
     out: str | Path,
@@ -316,38 +402,54 @@ def run_bench(
     profile: str | None = None,
     on_result: Callable[[ScenarioResult], None] | None = None,
     opener: Opener = open,
+    jobs: int | None = None,
 ) -> list[ScenarioResult]:
     """Run scenario files (or directories of them); write ``report.json`` as it goes.
 
     Every file is written atomically (complete or absent); ``opener`` opens the
     temporary files (default :func:`open`; tests pass one that fails like a full disk).
     Two scenarios with the same name are refused (their traces would collide).
+
+    ``jobs`` scenarios run at a time, each in a forked process (default
+    :func:`default_jobs`: one per core in lockstep, one in real time); the results are
+    those of a serial run (``jobs=1``), returned in the order of ``scenarios``, and
+    ``report.json`` lists the finished ones in that order. ``on_result`` is called in
+    this process as each scenario finishes.
+
+    Raises
+    ------
+    ConfigError
+        A bad scenario file, a name used twice, or ``jobs`` < 1.
     """
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths: list[Path] = []
-    for s in scenarios:
-        p = Path(s)
-        paths.extend(sorted(p.glob("*.toml")) if p.is_dir() else [p])
-    parsed = [load_scenario(p) for p in paths]  # all errors before anything runs
-    seen: dict[str, str] = {}
+    parsed = _scenario_files(scenarios)
     for sc in parsed:
-        if sc.name in seen:
-            raise ConfigError(
-                f"{sc.source}: scenario name {sc.name!r} is also used by {seen[sc.name]}"
-            )
-        seen[sc.name] = sc.source
         output_path(out_dir, sc.name, ".png")
-    results: list[ScenarioResult] = []
-    for sc in parsed:
-        res = run_scenario(
-            sc, out_dir, link=link, realtime=realtime, profile_override=profile, opener=opener
-        )
-        results.append(res)
-        report = {"scenarios": [r.to_dict() for r in results], "out": str(out_dir)}
+    if jobs is None:
+        jobs = default_jobs(len(parsed), realtime)
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise ConfigError(f"jobs must be an integer >= 1 (got {jobs!r})")
+    kwargs: dict[str, Any] = {
+        "out": out_dir,
+        "link": link,
+        "realtime": realtime,
+        "profile_override": profile,
+        "opener": opener,
+    }
+    finished: dict[int, ScenarioResult] = {}
+    stream: Iterable[tuple[int, ScenarioResult]] = (
+        _run_parallel(parsed, kwargs, min(jobs, len(parsed)))
+        if jobs > 1 and len(parsed) > 1
+        else ((i, run_scenario(sc, **kwargs)) for i, sc in enumerate(parsed))
+    )
+    for i, res in stream:
+        finished[i] = res
+        done = [finished[k] for k in sorted(finished)]
+        report = {"scenarios": [r.to_dict() for r in done], "out": str(out_dir)}
         atomic_write_text(
             out_dir / "report.json", json.dumps(report, indent=2, default=str), opener=opener
         )
         if on_result is not None:
             on_result(res)
-    return results
+    return [finished[i] for i in range(len(parsed))]

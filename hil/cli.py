@@ -415,6 +415,8 @@ def bench_command(args: argparse.Namespace) -> int:
             load_scenario(p)
     if args.link in ("inproc", "inproc-codec") and args.realtime:
         raise ConfigError(f"--link {args.link} runs in lockstep only (drop --realtime)")
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1 (got {args.jobs})")
 
     def row(res: Any) -> None:
         if args.json:
@@ -433,6 +435,7 @@ def bench_command(args: argparse.Namespace) -> int:
         realtime=args.realtime,
         profile=args.rig,
         on_result=row,
+        jobs=args.jobs,
     )
     passed = sum(r.passed for r in results)
     if args.json:
@@ -492,6 +495,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--realtime", action="store_true", help="timing-true run (default lockstep)")
     b.add_argument("--out", type=Path, default=Path("bench-out"), help="report directory")
+    b.add_argument(
+        "--jobs",
+        type=int,
+        help="scenarios run at a time, each in its own process (default: one per core in "
+        "lockstep, 1 with --realtime); the results are those of --jobs 1",
+    )
     b.add_argument("--json", action="store_true", help="end with one JSON line")
     add_common_options(b)
     b.set_defaults(func=bench_command)

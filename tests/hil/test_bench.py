@@ -88,3 +88,50 @@ def test_bad_fault_channel_names_the_key(tmp_path: Path, channel: str) -> None:
     f.write_text(text.replace("channel = 3", f"channel = {channel}"))
     with pytest.raises(ConfigError, match=r"events\[\d+\]\.channel"):
         load_scenario(f)
+
+
+def _same_record(a: object, b: object) -> bool:
+    import dataclasses
+
+    import numpy as np
+
+    for f in dataclasses.fields(a):  # type: ignore[arg-type]
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            if not np.array_equal(x, y, equal_nan=True):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def test_parallel_bench_equals_serial(tmp_path: Path) -> None:
+    """Scenarios on two forked processes give the serial run's results to the last bit
+    (records, checks, report), in the order given, whichever finishes first."""
+    lib = {p.stem: p for p in shipped_scenarios()}
+    # link-drop: the rig's wall-time silence; tension-change: a SimWeb change mid-run
+    names = ["guide-point-step", "link-drop", "tension-change", "upstream-step"]
+    files = [lib[n] for n in names]
+    serial = run_bench(files, tmp_path / "serial", jobs=1)
+    seen: list[str] = []
+    parallel = run_bench(
+        files, tmp_path / "parallel", jobs=2, on_result=lambda r: seen.append(r.name)
+    )
+    assert [r.name for r in parallel] == names and sorted(seen) == sorted(names)
+    for s, p in zip(serial, parallel, strict=True):
+        assert s.record is not None and p.record is not None
+        assert _same_record(s.record, p.record), s.name
+        assert [c.to_dict() for c in s.checks] == [c.to_dict() for c in p.checks]
+        assert (s.passed, s.error, s.link_rejected) == (p.passed, p.error, p.link_rejected)
+        assert p.trace == str((tmp_path / "parallel" / f"{p.name}.png").resolve())
+        assert Path(p.trace).stat().st_size > 10_000
+    reports = [json.loads((tmp_path / d / "report.json").read_text()) for d in ("serial", "parallel")]
+    strip = [[{k: v for k, v in s.items() if k != "trace"} for s in r["scenarios"]] for r in reports]
+    assert strip[0] == strip[1] and [s["name"] for s in reports[1]["scenarios"]] == names
+
+
+def test_bad_jobs_refused(tmp_path: Path) -> None:
+    scen = Path(__file__).parents[2] / "hil/scenarios/guide-point-step.toml"
+    with pytest.raises(ConfigError, match="jobs"):
+        run_bench([scen], tmp_path, jobs=0)
+    assert main(["bench", str(scen), "--out", str(tmp_path), "--jobs", "0"]) == 2
