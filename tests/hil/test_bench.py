@@ -125,8 +125,12 @@ def test_parallel_bench_equals_serial(tmp_path: Path) -> None:
         assert (s.passed, s.error, s.link_rejected) == (p.passed, p.error, p.link_rejected)
         assert p.trace == str((tmp_path / "parallel" / f"{p.name}.png").resolve())
         assert Path(p.trace).stat().st_size > 10_000
-    reports = [json.loads((tmp_path / d / "report.json").read_text()) for d in ("serial", "parallel")]
-    strip = [[{k: v for k, v in s.items() if k != "trace"} for s in r["scenarios"]] for r in reports]
+    reports = [
+        json.loads((tmp_path / d / "report.json").read_text()) for d in ("serial", "parallel")
+    ]
+    strip = [
+        [{k: v for k, v in e.items() if k != "trace"} for e in r["scenarios"]] for r in reports
+    ]
     assert strip[0] == strip[1] and [s["name"] for s in reports[1]["scenarios"]] == names
 
 
