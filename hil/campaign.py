@@ -947,47 +947,125 @@ def _cluster(scheduler: str | None, workers: int | None) -> tuple[Any, Any, int]
     return Client(cluster), cluster, n
 
 
+def execute_batch(tasks: Sequence[RunTask], design: Any = None) -> list[dict[str, Any]]:
+    """:func:`execute` each task (one Dask task for several runs: less scheduling per run)."""
+    return [execute(t, design) for t in tasks]
+
+
+def _import_run_modules() -> None:
+    import firmware_sim.inproc  # noqa: F401
+    import guidectl.design  # noqa: F401
+    import guidectl.loop.engine  # noqa: F401
+
+
+async def _warm() -> None:
+    """Import what a run needs, on a worker while the client makes the first design (in a
+    thread: the worker's event loop keeps serving)."""
+    import asyncio
+
+    await asyncio.to_thread(_import_run_modules)
+
+
+def _cluster_warm(scheduler: str | None, workers: int | None) -> tuple[Any, Any, int]:
+    """:func:`_cluster`, then the workers start importing (not waited for)."""
+    client, cluster, n = _cluster(scheduler, workers)
+    try:
+        client.run(_warm, wait=False)
+    except Exception as exc:  # only an optimisation: the runs import what they need anyway
+        log.info("could not warm the workers: %s", exc)
+    return client, cluster, n
+
+
+def batch_size(runs: int, workers: int) -> int:
+    """Runs per Dask task: about 20 tasks per worker (the last task of a worker is the
+    only one that can leave the other idle), at most 25 runs."""
+    return max(1, min(25, runs // (20 * max(workers, 1))))
+
+
+def _by_design(tasks: Sequence[RunTask]) -> tuple[dict[RigProfile, list[RunTask]], list[RunTask]]:
+    """The tasks grouped by their design profile, and those whose profile is bad (the run
+    itself records the error)."""
+    groups: dict[RigProfile, list[RunTask]] = {}
+    bad: list[RunTask] = []
+    for t in tasks:
+        try:
+            key = design_key(t)
+        except Exception:
+            bad.append(t)
+        else:
+            groups.setdefault(key, []).append(t)
+    return groups, bad
+
+
+def _start(
+    scheduler: str | None, workers: int | None, first: RigProfile | None
+) -> tuple[Any, Any, int, Any]:
+    """Start (or reach) the cluster and, meanwhile, make the first design here: the
+    workers would otherwise wait for it. ``(client, cluster, workers, design or None)``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1, thread_name_prefix="cluster-start") as pool:
+        starting = pool.submit(_cluster_warm, scheduler, workers)
+        design = None
+        if first is not None:
+            try:
+                design = _design(first)
+            except Exception as exc:  # made again on the cluster: its runs record the error
+                log.info("design failed here (%s); its runs will record it", exc)
+        client, cluster, n = starting.result()
+    return client, cluster, n, design
+
+
 def _results(
     tasks: Sequence[RunTask], scheduler: str | None, workers: int | None
 ) -> Iterator[tuple[dict[str, Any], int]]:
-    """Rows as they finish (``workers=0``: in this process, no cluster), with the worker count."""
+    """Rows as they finish (``workers=0``: in this process, no cluster), with the worker count.
+
+    One design per distinct design profile: the first made here while the cluster starts
+    (and the workers import), the others on the cluster; runs go in batches
+    (:func:`batch_size`) of one design each.
+    """
     if workers == 0 and scheduler is None:
         for t in tasks:
             yield execute(t), 1
         return
     from dask.distributed import as_completed
 
-    client, cluster, n = _cluster(scheduler, workers)
+    groups, bad = _by_design(tasks)
+    first = next(iter(groups), None)
+    client, cluster, n, design = _start(scheduler, workers, first)
     try:
-        # one design per distinct design profile, made once on the cluster (designing
-        # takes seconds) and moved to the workers that need it
-        designs: dict[RigProfile, Any] = {}
+        size = batch_size(len(tasks), n)
         futures = {}
-        for t in tasks:
-            try:
-                key = design_key(t)
-            except Exception:  # a bad profile: the run itself records the error
-                fut = client.submit(execute, t, pure=False)
+        for key, group in groups.items():
+            if key is first and design is not None:
+                dfut = client.scatter(design, broadcast=True, hash=False)
             else:
-                if key not in designs:
-                    designs[key] = client.submit(_design, key, pure=False, priority=1)
-                fut = client.submit(execute, t, designs[key], pure=False)
-            futures[fut] = t
+                dfut = client.submit(_design, key, pure=False, priority=1)
+            for k in range(0, len(group), size):
+                batch = group[k : k + size]
+                futures[client.submit(execute_batch, batch, dfut, pure=False)] = batch
+        for k in range(0, len(bad), size):
+            futures[client.submit(execute_batch, bad[k : k + size], pure=False)] = bad[k : k + size]
         for fut in as_completed(futures):
-            task = futures[fut]
+            batch = futures[fut]
             try:
-                row = fut.result()
+                rows = fut.result()
             except Exception as exc:  # its design failed, or its worker died
-                row = {"run": task.index, "seed": task.seed, **task.parameters()}
-                row.update(
-                    status="error", error=_one_line(f"{type(exc).__name__}: {exc}"), passed=False
-                )
-            yield row, n
+                rows = [_failed_row(task, exc) for task in batch]
+            for row in rows:
+                yield row, n
             fut.release()
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _failed_row(task: RunTask, exc: BaseException) -> dict[str, Any]:
+    row: dict[str, Any] = {"run": task.index, "seed": task.seed, **task.parameters()}
+    row.update(status="error", error=_one_line(f"{type(exc).__name__}: {exc}"), passed=False)
+    return row
 
 
 def _claim(out_dir: Path, spec: CampaignSpec, columns: Sequence[str], runs: int) -> None:

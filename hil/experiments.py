@@ -16,13 +16,14 @@ import math
 from collections.abc import Iterator, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from guidectl.atomicio import Opener
 from guidectl.design import design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
 from guidectl.link.base import RigLink
+from guidectl.loop.clock import Stepper
 from guidectl.protocol.codec import get_codec
 from guidectl.rig.profile import RigProfile, load_profile
 from guidectl.rig.virtual import VirtualRig
@@ -37,6 +38,9 @@ from hil.plans import (
 )
 from hil.runner import ProgressCallback, Runner
 from hil.sweep_results import ResultWriter, SweepResult
+
+if TYPE_CHECKING:
+    from firmware_sim.inproc import InprocRig
 
 __all__ = ["DEFAULT_PROFILES", "TITLES", "sweep", "virtual_rig_info"]
 
@@ -120,8 +124,9 @@ def _connect(
     disturbance: bool,
     seed: int,
     virtual_link: str,
-) -> Iterator[tuple[RigLink, str, dict[str, Any]]]:
-    """Open the link (starting the virtual rig if no real one is given)."""
+) -> Iterator[tuple[RigLink, str, dict[str, Any], Stepper | None]]:
+    """Open the link (starting the virtual rig if no real one is given); with it the
+    in-process rig's own lockstep stepper (``None`` for any other rig)."""
     if link is not None:
         span = profile.entering_span()
         info: dict[str, Any] = {
@@ -137,7 +142,7 @@ def _connect(
         if isinstance(link, RigLink):  # the caller's open link: used, not closed
             info["link"] = link.kind
             info.update(rig_info or {})
-            yield link, clock, info
+            yield link, clock, info, None
             return
         cfg = dict(link)
         kind = cfg.pop("kind", None)
@@ -148,7 +153,7 @@ def _connect(
         info.update(rig_info or {})
         lk = open_link(kind, **cfg)
         try:
-            yield lk, "realtime", info
+            yield lk, "realtime", info, None
         finally:
             lk.shutdown()
         return
@@ -163,8 +168,8 @@ def _connect(
         "seed": int(seed),
     }
     if virtual_link in ("inproc", "inproc-codec"):  # the virtual rig in this process
-        with _inproc(profile, virtual) as lk:
-            yield lk, clock, virtual
+        with _inproc(profile, virtual) as ip:
+            yield ip.link, clock, virtual, ip.clock.stepper
         return
     extra = ["--seed", str(int(seed))]
     if not noise:
@@ -182,13 +187,13 @@ def _connect(
         cfg = vr.link_config(rx_buffer_size=RX_BUFFER)
         lk = open_link(cfg.pop("kind"), **cfg)
         try:
-            yield lk, clock, info
+            yield lk, clock, info, None
         finally:
             lk.shutdown()
 
 
 @contextlib.contextmanager
-def _inproc(profile: RigProfile, virtual: dict[str, Any]) -> Iterator[RigLink]:
+def _inproc(profile: RigProfile, virtual: dict[str, Any]) -> Iterator[InprocRig]:
     """The virtual rig in this process (``virtual``: the header's block, completed with
     the rig's name and true values)."""
     if virtual["clock"] != "lockstep":
@@ -205,7 +210,7 @@ def _inproc(profile: RigProfile, virtual: dict[str, Any]) -> Iterator[RigLink]:
     ) as ip:
         virtual.update(name=profile.rig_name, **ip.plant.truth())
         virtual["values"] = "true values the virtual rig ran with"
-        yield ip.link
+        yield ip
 
 
 def virtual_rig_info(rig: VirtualRig, *, noise: bool, fidelity: str) -> dict[str, Any]:
@@ -311,9 +316,21 @@ def sweep(
     plan_spec = _plan_spec(exp, rig_arg, fl, settings, fidelity if link is None else None, noise)
     writer = ResultWriter(out, resume=resume, opener=opener)
     virtual = (fidelity, noise, disturbance, seed, vlink)
-    with _connect(profile, rig_arg, link, rig_info, clock, *virtual) as (lk, run_clock, info):
+    with _connect(profile, rig_arg, link, rig_info, clock, *virtual) as (
+        lk,
+        run_clock,
+        info,
+        stepper,
+    ):
         header = _header(exp, profile, plan_spec, info, lk, run_clock)
-        runner = Runner(lk, profile, clock=run_clock, subscribers=[writer], progress=progress)
+        runner = Runner(
+            lk,
+            profile,
+            clock=run_clock,
+            subscribers=[writer],
+            progress=progress,
+            stepper=stepper,  # the in-process rig's own step, not SimControl over the link
+        )
         runner.run(_plan(exp, profile, fl, settings, header, done))
     return _result(writer, plot, opener)
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from hil.experiments import sweep
 from hil.plans import SweepSettings
 
@@ -30,3 +32,36 @@ def test_sweep_defaults_to_the_codec_free_in_process_rig(tmp_path: Path) -> None
         return [{k: v for k, v in p.items() if k not in skip} for p in points]
 
     assert measured(got) == measured(ref)  # bit for bit: the same values reach the runner
+
+
+def test_the_rigs_own_stepper_gives_the_simcontrol_points(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The default sweep steps the in-process rig directly (its ``InprocStepper``); the
+    same rig reached as a caller's link is stepped by ``SimControl advance`` over it. Both
+    give the same points to the last bit."""
+    from firmware_sim.inproc import InprocStepper, open_inproc_rig
+    from guidectl.loop.clock import LockstepStepper
+    from guidectl.rig import load_profile
+    from hil import runner as runner_module
+
+    used: list[type] = []
+    original = runner_module.Runner.__init__
+
+    def spy(self: runner_module.Runner, *args: object, **kwargs: object) -> None:
+        original(self, *args, **kwargs)  # type: ignore[arg-type]
+        used.append(type(self._stepper))
+
+    monkeypatch.setattr(runner_module.Runner, "__init__", spy)  # records, changes nothing
+    direct, _ = _points(tmp_path / "a")
+    with open_inproc_rig(
+        load_profile("shelton1968"), seed=4, fidelity="second", noise=True, disturbances=False
+    ) as ip:
+        over, _ = _points(tmp_path / "b", link=ip.link, clock="lockstep")
+    assert used == [InprocStepper, LockstepStepper]
+
+    def measured(points: list[dict[str, object]]) -> list[dict[str, object]]:
+        skip = {"wall_s", "created", "t_wall"}
+        return [{k: v for k, v in p.items() if k not in skip} for p in points]
+
+    assert len(direct) == 2 and measured(direct) == measured(over)
