@@ -27,9 +27,7 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
-from hil.experiments import sweep
+from hil.experiments import sweep  # first: hil sets one BLAS thread before numpy loads
 from hil.sweep_results import SweepResult
 from hil.theory import EXPERIMENTS
 
@@ -38,6 +36,8 @@ TARGET_S = 5.0
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; print the wall time."""
+    import numpy as np  # imported by hil first, with one BLAS thread (hil._threads)
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--experiment", choices=EXPERIMENTS[:2], default="steering-guide")
     p.add_argument("--points", type=int, default=12, help="number of omega T1 points")

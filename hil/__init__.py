@@ -16,8 +16,17 @@
   and running them.
 
 See docs/hil.md.
+
+Importing :mod:`hil` limits the BLAS / OpenMP thread pools to one thread (unless the
+environment already says otherwise), as Dask does for its workers: every matrix here is
+tiny (a 3x3 ``expm`` of the virtual rig's plant, the design's state-space models), and
+OpenBLAS's threads made such a call cost ~4 ms of wall and ~1 ms of CPU instead of
+0.02 ms on a shared 2-core machine (the design of a rig: 12 s wall, 8 s CPU instead of
+3.6 s, 2.8 s). It takes effect if :mod:`numpy` is not imported yet (the ``hil`` command,
+its forked bench workers, a campaign's client).
 """
 
+import hil._threads  # noqa: F401  (first: before anything imports numpy)
 from hil.experiments import sweep, virtual_rig_info
 from hil.fit import FitParameter, FitResult, fit_sweep
 from hil.kinds import Experiment, Lock
