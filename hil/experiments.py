@@ -123,10 +123,12 @@ def _connect(
     noise: bool,
     disturbance: bool,
     seed: int,
-    virtual_link: str,
+    virtual_link: str | None,
 ) -> Iterator[tuple[RigLink, str, dict[str, Any], Stepper | None]]:
     """Open the link (starting the virtual rig if no real one is given); with it the
-    in-process rig's own lockstep stepper (``None`` for any other rig)."""
+    in-process rig's own lockstep stepper (``None`` for any other rig). The virtual rig's
+    link is ``inproc`` in lockstep and ``socketcand`` in real time unless given."""
+    virtual_link = virtual_link or ("inproc" if clock == "lockstep" else "socketcand")
     if link is not None:
         span = profile.entering_span()
         info: dict[str, Any] = {
@@ -284,19 +286,17 @@ def sweep(
         With ``link``: the rig's values for the header (e.g. :func:`virtual_rig_info`);
         default the profile's nominal values.
     clock : {"lockstep", "realtime"}
-        The virtual rig's (or the caller's link's) clock; a configured real rig: real time.
+        The virtual rig's (or the caller's link's) clock; a configured real rig: realtime.
     fidelity, noise, disturbance, seed
         The virtual rig's plant (``machine``: a truth drawn off the profile with ``seed``;
         ``first``, ``second``, ``numeric``: the thesis' ideal models), sensor noise (on),
-        disturbance program (off) and seed of its noise and draw.
+        disturbance program (off), seed of its noise and draw.
     virtual_link : {"inproc", "inproc-codec", "socketcand", "slcan", "serial"}, optional
-        Default ``inproc`` in lockstep (this process, codec-free; ``inproc-codec`` packs
-        every frame), ``socketcand`` (a firmware-sim subprocess) in real time.
-    resume, progress, plot : bool, ProgressCallback, bool
-        Continue the sweep stored in ``out`` (measure only the points it lacks); a
-        progress bar (:class:`~hil.runner.ProgressCallback`); draw ``bode.png``.
-    opener : callable
-        Opens the temporary file of every atomic write (tests: one that fails like a full disk).
+        Default ``inproc`` in lockstep (this process, codec-free, stepped directly),
+        ``socketcand`` (a firmware-sim subprocess) in real time; ``inproc-codec`` packs frames.
+    resume, progress, plot, opener
+        Continue the sweep in ``out`` (only the points it lacks); a progress bar; draw
+        ``bode.png``; what opens each atomic write's temporary file (tests: a full disk).
 
     Returns
     -------
@@ -310,26 +310,16 @@ def sweep(
         If the rig does not respond or a point cannot be measured.
     """
     exp = _check_arguments(experiment, clock, seed)
-    vlink = virtual_link or ("inproc" if clock == "lockstep" else "socketcand")
     fl, settings, rig_arg, done = _plan_inputs(out, resume, exp, points, freqs, settings, rig)
     profile = load_profile(rig_arg)
     plan_spec = _plan_spec(exp, rig_arg, fl, settings, fidelity if link is None else None, noise)
     writer = ResultWriter(out, resume=resume, opener=opener)
-    virtual = (fidelity, noise, disturbance, seed, vlink)
-    with _connect(profile, rig_arg, link, rig_info, clock, *virtual) as (
-        lk,
-        run_clock,
-        info,
-        stepper,
-    ):
+    virtual = (fidelity, noise, disturbance, seed, virtual_link)
+    with _connect(profile, rig_arg, link, rig_info, clock, *virtual) as connection:
+        lk, run_clock, info, stepper = connection  # stepper: the in-process rig's own step
         header = _header(exp, profile, plan_spec, info, lk, run_clock)
         runner = Runner(
-            lk,
-            profile,
-            clock=run_clock,
-            subscribers=[writer],
-            progress=progress,
-            stepper=stepper,  # the in-process rig's own step, not SimControl over the link
+            lk, profile, clock=run_clock, subscribers=[writer], progress=progress, stepper=stepper
         )
         runner.run(_plan(exp, profile, fl, settings, header, done))
     return _result(writer, plot, opener)
