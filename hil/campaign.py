@@ -952,30 +952,6 @@ def execute_batch(tasks: Sequence[RunTask], design: Any = None) -> list[dict[str
     return [execute(t, design) for t in tasks]
 
 
-def _import_run_modules() -> None:
-    import firmware_sim.inproc  # noqa: F401
-    import guidectl.design  # noqa: F401
-    import guidectl.loop.engine  # noqa: F401
-
-
-async def _warm() -> None:
-    """Import what a run needs, on a worker while the client makes the first design (in a
-    thread: the worker's event loop keeps serving)."""
-    import asyncio
-
-    await asyncio.to_thread(_import_run_modules)
-
-
-def _cluster_warm(scheduler: str | None, workers: int | None) -> tuple[Any, Any, int]:
-    """:func:`_cluster`, then the workers start importing (not waited for)."""
-    client, cluster, n = _cluster(scheduler, workers)
-    try:
-        client.run(_warm, wait=False)
-    except Exception as exc:  # only an optimisation: the runs import what they need anyway
-        log.info("could not warm the workers: %s", exc)
-    return client, cluster, n
-
-
 def batch_size(runs: int, workers: int) -> int:
     """Runs per Dask task: about 20 tasks per worker (the last task of a worker is the
     only one that can leave the other idle), at most 25 runs."""
@@ -1005,7 +981,7 @@ def _start(
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(1, thread_name_prefix="cluster-start") as pool:
-        starting = pool.submit(_cluster_warm, scheduler, workers)
+        starting = pool.submit(_cluster, scheduler, workers)
         design = None
         if first is not None:
             try:
@@ -1021,8 +997,8 @@ def _results(
 ) -> Iterator[tuple[dict[str, Any], int]]:
     """Rows as they finish (``workers=0``: in this process, no cluster), with the worker count.
 
-    One design per distinct design profile: the first made here while the cluster starts
-    (and the workers import), the others on the cluster; runs go in batches
+    One design per distinct design profile: the first made here while the cluster starts,
+    the others on the cluster; runs go in batches
     (:func:`batch_size`) of one design each.
     """
     if workers == 0 and scheduler is None:
