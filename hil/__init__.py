@@ -16,6 +16,15 @@
   and running them.
 
 See docs/hil.md.
+
+Importing :mod:`hil` (through :mod:`guidectl`, :mod:`guidectl._threads`) limits the BLAS /
+OpenMP thread pools to one thread (unless the environment already says otherwise), as
+Dask does for its workers: every matrix here is
+tiny (a 3x3 ``expm`` of the virtual rig's plant, the design's state-space models), and
+OpenBLAS's threads made such a call cost ~4 ms of wall and ~1 ms of CPU instead of
+0.02 ms on a shared 2-core machine (the design of a rig: 12 s wall, 8 s CPU instead of
+3.6 s, 2.8 s). It takes effect if :mod:`numpy` is not imported yet (the ``hil`` command,
+its forked bench workers, a campaign's client).
 """
 
 import guidectl  # noqa: F401  (first: one BLAS thread per process, see guidectl._threads)
