@@ -10,11 +10,12 @@ is ``--can-port``). Prints one JSON line when the page is up::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
 import datetime as dt
+import logging
 import math
 import signal
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +30,9 @@ from guidectl.console.bridge import (
     log_columns,
     loop_config,
 )
-from guidectl.console.experiments import ExperimentManager
-from guidectl.console.server import ConsoleServer, check_bind
+from guidectl.console.net import check_bind, listen, new_token
+from guidectl.console.process import ServerProcess
+from guidectl.console.rules import ConsoleRules
 from guidectl.design import design_for_profile
 from guidectl.errors import ConfigError
 from guidectl.loop.recorder import CycleLog, FrameRecorder
@@ -39,8 +41,7 @@ from guidectl.rig import RigProfile, load_profile
 
 __all__ = ["add_parser", "console_command"]
 
-SWITCH_INTERVAL = 0.0005
-"""Interpreter thread switch interval while the console serves, s."""
+log = logging.getLogger(__name__)
 
 CONTROLLERS = {"pi-lead": "design", "simc-pi": "simc-pi", "zn-pid": "zn-pid"}
 """Controller names offered on the page -> the design's name for them."""
@@ -122,44 +123,60 @@ def _settings(args: argparse.Namespace, rate: float, first: str) -> LoopSettings
     )
 
 
-def _serve(bridge: ConsoleBridge, server: ConsoleServer, out: Path, duration: float) -> None:
-    """Serve the page while the loop runs in this thread; stop both on a signal."""
+def _serve(
+    bridge: ConsoleBridge, server: ServerProcess, ready: dict[str, Any], duration: float
+) -> None:
+    """Run the loop in this thread once the web server's process serves; stop both on
+    a signal, and end the server's process with the loop."""
 
     def _stop(_signum: int, _frame: object) -> None:
         bridge.stop()
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    # the web server's thread hands the interpreter back within 0.5 ms (default 5 ms)
-    # when the loop's thread wakes for its next cycle
-    switch = sys.getswitchinterval()
-    sys.setswitchinterval(min(switch, SWITCH_INTERVAL))
     try:
-        server.start()
-        emit_json(
-            {
-                "ready": True,
-                "url": server.url,
-                "token": server.token,
-                "port": server.port,
-                "log_dir": str(out),
-                "experiments_dir": None
-                if server.experiments is None
-                else str(server.experiments.root),
-            }
-        )
+        server.wait_ready()
+        emit_json({**ready, "server_pid": server.pid})
         bridge.run(duration)
     finally:
-        server.stop()
-        if server.experiments is not None:
-            server.experiments.shutdown()
+        bridge.ended()  # idempotent: the server learns the loop has ended
+        rc = server.stop()
+        if rc:
+            log.warning("the console's web server ended with status %s", rc)
         for s, h in old.items():
             signal.signal(s, h)
-        sys.setswitchinterval(switch)
         bridge.loop.link.shutdown()
 
 
+def _server_spec(
+    args: argparse.Namespace,
+    rules: ConsoleRules,
+    margins: dict[str, Any],
+    info: dict[str, Any],
+    settings: LoopSettings,
+    cycle_log: GatedCycleLog,
+    token: str,
+) -> dict[str, Any]:
+    """What the web server's process is told (see :func:`guidectl.console.process.main`)."""
+    return {
+        "rules": rules.to_dict(),
+        "design": margins,
+        "info": info,
+        "sample_hz": min(args.sample_hz, settings.rate_hz),
+        "controller": settings.controller,
+        "recording": cycle_log.recording,
+        "cycle_log": str(cycle_log.path),
+        "guide_point_mm": settings.guide_point * 1e3,
+        "experiments_dir": str(args.experiments_dir or Path(args.log_dir) / "experiments"),
+        "host": args.bind,
+        "token": token,
+        "allow_remote": args.allow_remote,
+        "window_s": args.window,
+        "log_level": logging.getLevelName(logging.getLogger().getEffectiveLevel()),
+    }
+
+
 def console_command(args: argparse.Namespace) -> int:
-    """Run the guide loop with the console's web server."""
+    """Run the guide loop, with the console's web server in a process of its own."""
     profile = load_profile(args.rig)
     rate, first = _check(args, profile)
     design = design_for_profile(profile, loop_rate=rate)
@@ -173,12 +190,19 @@ def console_command(args: argparse.Namespace) -> int:
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
     out = Path(args.log_dir) / f"console-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
-    experiments = ExperimentManager(args.experiments_dir or Path(args.log_dir) / "experiments")
+    sock = listen(args.bind, args.port)  # a port in use is refused before the rig starts
     link_args = copy.copy(args)
     link_args.port = args.can_port  # the socketcand port of guidectl run's --link can
     if link_args.virtual_link is None:  # as guidectl run: in-process in lockstep
         link_args.virtual_link = "inproc" if args.lockstep else "socketcand"
-    with _rig_links(link_args, profile) as (factory, rig_info, rig_clock):
+    port = sock.getsockname()[1]
+    try:
+        server = ServerProcess(sock)  # imports its libraries while the rig starts
+    finally:
+        sock.close()  # the server's process has it
+    with contextlib.ExitStack() as stack:
+        stack.callback(server.stop)  # idempotent; ends it on an error before the loop runs
+        factory, rig_info, rig_clock = stack.enter_context(_rig_links(link_args, profile))
         header = log_header(
             profile,
             rig_info,
@@ -192,30 +216,30 @@ def console_command(args: argparse.Namespace) -> int:
         loop = build_loop(
             factory(), profile, controllers, settings, cycle_log, frame_log, factory, rig_clock
         )
+        rules = ConsoleRules.for_rig(profile, controllers, cycle_log=True)
+        token = new_token()
+        info = {"rig": profile.rig_name, **rig_info}
+        spec = _server_spec(args, rules, margins, info, settings, cycle_log, token)
+        server.configure(spec)
         bridge = ConsoleBridge(
-            loop,
-            profile,
-            controllers,
-            design=margins,
-            cycle_log=cycle_log,
-            sample_hz=args.sample_hz,
-            info={"rig": profile.rig_name, **rig_info},
+            loop, controllers, rules, server.outlet, server.inlet, cycle_log, args.sample_hz
         )
-        server = ConsoleServer(
-            bridge,
-            args.bind,
-            args.port,
-            allow_remote=args.allow_remote,
-            window_s=args.window,
-            experiments=experiments,
-            sched_fifo=args.sched_fifo,
-        )
+        host = f"[{args.bind}]" if ":" in args.bind else args.bind
+        ready = {
+            "ready": True,
+            "url": f"http://{host}:{port}/?token={token}",
+            "token": token,
+            "port": port,
+            "log_dir": str(out),
+            "experiments_dir": spec["experiments_dir"],
+        }
         duration = args.duration if args.duration is not None else float("inf")
-        _serve(bridge, server, out, duration)
+        _serve(bridge, server, ready, duration)
         summary = bridge.summary(out / "cycles.csv")
         summary["can_log"] = None if frame_log is None else str(frame_log.path)
         summary["rig"] = rig_info
         summary["cycle_log_rows_dropped"] = cycle_log.rows_dropped
+        summary["console"] = {"samples_dropped": server.outlet.dropped, "lost": server.outlet.lost}
     _report(summary, args.json, out)
     return 0
 

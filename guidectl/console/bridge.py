@@ -1,7 +1,8 @@
-"""The console's one adapter to the guide loop.
+"""The console's one adapter to the guide loop, in the loop's process.
 
 Everything the console knows about :class:`guidectl.loop.engine.GuideLoop` is in this
-module; the HTTP server and the page only see :class:`ConsoleBridge`. The loop API used:
+module; the web server runs in a process of its own (:mod:`guidectl.console.process`)
+and only sees what :class:`ConsoleBridge` sends it. The loop API used:
 
 * ``GuideLoop(link, profile, controller, config, clock=..., cycle_log=..., frame_log=...,
   link_factory=...)`` and ``LoopConfig(...)`` / ``Mode`` (in :func:`build_loop`);
@@ -21,28 +22,29 @@ module; the HTTP server and the page only see :class:`ConsoleBridge`. The loop A
   ``limit(*loop.limits)`` and ``manual(command)`` so that it engages bumpless; and
   ``loop.event(name, detail)`` records the swap.
 
-Threads: :meth:`ConsoleBridge.on_cycle` runs in the loop's thread, once per cycle. It
-never blocks: commands arrive through a :class:`queue.SimpleQueue` (``get_nowait``, at
-most :data:`COMMANDS_PER_CYCLE` a cycle), samples leave through a bounded
-:class:`collections.deque` (the oldest is dropped), and readers copy the deque without a
-lock (a copy that races an append is retried by the reader, never by the loop).
+:meth:`ConsoleBridge.on_cycle` runs in the loop's thread, once per cycle, and never
+waits (see :mod:`guidectl.console.channel`): it reads the commands that have arrived
+(at most :data:`COMMANDS_PER_CYCLE` applied a cycle, each checked with
+:meth:`ConsoleRules.validate <guidectl.console.rules.ConsoleRules.validate>` first),
+writes a sample every few cycles (dropped when the server's pipe is full) and the new
+events, settings and replies (kept, in order, in a bounded backlog until the pipe takes
+them). The loop's process runs no thread for the console.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
-import enum
 import itertools
 import logging
 import math
-import queue
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from guidectl.console.channel import Inlet, Outlet
+from guidectl.console.rules import MODES, BadValueError, Command, ConsoleRules
 from guidectl.design.controller import Controller
 from guidectl.errors import ConfigError, GuidectlError
 from guidectl.link.base import RigLink
@@ -64,6 +66,7 @@ __all__ = [
     "BadValueError",
     "Command",
     "ConsoleBridge",
+    "ConsoleRules",
     "GatedCycleLog",
     "LoopSettings",
     "build_loop",
@@ -72,29 +75,14 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-MODES = tuple(m.value for m in Mode)
-"""Mode names the console accepts (off, manual, servo-centre, auto)."""
-
 COMMANDS_PER_CYCLE = 4
 """Most operator commands one cycle applies (a flood of requests waits, the cycle not)."""
 
+MAX_WAITING = 64
+"""Most commands waiting in the loop's process; more are refused (503)."""
+
 HEADS = ("EdgeSensor1", "EdgeSensor2", "EdgeSensor3", "EdgeSensor4")
 """The four sensing heads: two at the entering span, two at the exiting span."""
-
-
-class BadValueError(ConfigError):
-    """A console request with a value the loop cannot take (the HTTP API's 422)."""
-
-
-class Command(enum.StrEnum):
-    """What a console request asks the loop to do."""
-
-    MODE = "mode"
-    GUIDE_POINT = "guide_point"
-    JOG = "jog"
-    DEADBAND = "deadband"
-    CONTROLLER = "controller"
-    RECORD = "record"
 
 
 class GatedCycleLog:
@@ -198,227 +186,146 @@ def log_columns() -> tuple[str, ...]:
     return tuple(LOG_COLUMNS)
 
 
-def _finite(value: Any, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise BadValueError(f"{what} must be a number (got {value!r})")
-    v = float(value)
-    if not math.isfinite(v):
-        raise BadValueError(f"{what} must be finite (got {value!r})")
-    return v
-
-
-@dataclasses.dataclass
-class _Pending:
-    command: Command
-    value: Any
-    future: concurrent.futures.Future[dict[str, Any]]
-
-
 class ConsoleBridge:
-    """Live samples out of, and operator commands into, a running :class:`GuideLoop`.
+    """The loop's side of the console: samples out to, commands in from, the web
+    server's process.
 
     Parameters
     ----------
     loop : GuideLoop
-        The loop (not yet running); pass :meth:`on_cycle` to its ``run``.
-    profile : RigProfile
-        The rig (ranges of the settings).
+        The loop (not yet running); :meth:`run` runs it with :meth:`on_cycle`.
     controllers : mapping of str to Controller
         The controllers the operator may choose from, by name.
-    design : mapping
-        Per controller name, its design's margins and compensator (shown on the page).
+    rules : ConsoleRules
+        The ranges and choices; every command is checked with it before it is applied.
+    outlet : Outlet
+        To the server: samples (dropped when it does not read), events, settings,
+        replies (kept, bounded, until it reads).
+    inlet : Inlet
+        From the server: commands (read without waiting).
     cycle_log : GatedCycleLog, optional
         The loop's cycle log, for start/stop.
     sample_hz : float
         Live-sample rate (decimated from the loop rate).
-    history_s : float
-        Seconds of samples kept (the page's longest trace window).
-    info : mapping
-        Rig and link description (shown on the page).
     """
 
     def __init__(
         self,
         loop: GuideLoop,
-        profile: RigProfile,
         controllers: Mapping[str, Controller],
-        design: Mapping[str, Any] | None = None,
+        rules: ConsoleRules,
+        outlet: Outlet,
+        inlet: Inlet,
         cycle_log: GatedCycleLog | None = None,
         sample_hz: float = 20.0,
-        history_s: float = 60.0,
-        info: Mapping[str, Any] | None = None,
     ) -> None:
         if not (math.isfinite(sample_hz) and sample_hz > 0):
             raise ConfigError(f"sample_hz must be > 0 (got {sample_hz!r})")
         self.loop = loop
-        self.profile = profile
         self.controllers = dict(controllers)
-        self.design = dict(design or {})
+        self.rules = rules
+        self.outlet = outlet
+        self.inlet = inlet
         self.cycle_log = cycle_log
-        self.info = dict(info or {})
         rate = float(loop.config.rate_hz)
         self.sample_hz = min(float(sample_hz), rate)
         self._every = max(1, round(rate / self.sample_hz))
-        self.samples: deque[dict[str, Any]] = deque(maxlen=round(history_s * self.sample_hz) + 1)
         self._seq = itertools.count(1)
         self._cycles = 0
-        self._commands: queue.SimpleQueue[_Pending] = queue.SimpleQueue()
+        self._commands: deque[dict[str, Any]] = deque()
         self._n_events = 0
-        self.events: deque[dict[str, Any]] = deque(maxlen=500)
-        self.latest: dict[str, Any] | None = None
         self.running = False
-        self.finished = False
         self.controller_name = next(
             (n for n, c in self.controllers.items() if c is loop.controller), loop.controller.name
         )
-        self.limits_ranges = {
-            "guide_point_mm": profile.sensors_proportional_band / 2 * 1e3,
-            "jog_mm_s": profile.servo_max_rate * 1e3,
-            "deadband_mm": profile.sensors_proportional_band / 4 * 1e3,
+        self._server_gone = False
+        self._ended = False
+
+    def meta(self) -> dict[str, Any]:
+        """The settings the samples do not carry (the ``m`` message)."""
+        return {
+            "k": "m",
+            "running": self.running,
+            "controller": self.controller_name,
+            "recording": None if self.cycle_log is None else self.cycle_log.recording,
         }
-
-    # -- from the server's thread ------------------------------------------------------
-    def validate(self, command: Command, value: Any) -> Any:
-        """Check a request's value; return it in SI units or raise :class:`BadValueError`."""
-        r = self.limits_ranges
-        if command == Command.MODE:
-            if value not in MODES:
-                raise BadValueError(f"mode must be one of {', '.join(MODES)} (got {value!r})")
-            return Mode(value)
-        if command == Command.GUIDE_POINT:
-            v = _finite(value, "guide point (mm)")
-            if abs(v) > r["guide_point_mm"]:
-                raise BadValueError(
-                    f"guide point must lie within ±{r['guide_point_mm']:.4g} mm, the sensors' "
-                    f"half proportional band (got {v:g} mm)"
-                )
-            return v * 1e-3
-        if command == Command.JOG:
-            v = _finite(value, "jog speed (mm/s)")
-            if abs(v) > r["jog_mm_s"]:
-                raise BadValueError(
-                    f"jog speed must lie within ±{r['jog_mm_s']:.4g} mm/s, the servo's rate "
-                    f"(got {v:g} mm/s)"
-                )
-            return v * 1e-3
-        if command == Command.DEADBAND:
-            v = _finite(value, "dead band (mm)")
-            if not 0 <= v <= r["deadband_mm"]:
-                raise BadValueError(
-                    f"dead band must lie in [0, {r['deadband_mm']:.4g}] mm (got {v:g} mm)"
-                )
-            return v * 1e-3
-        if command == Command.CONTROLLER:
-            if value not in self.controllers:
-                raise BadValueError(
-                    f"controller must be one of {', '.join(self.controllers)} (got {value!r})"
-                )
-            return value
-        if command == Command.RECORD:
-            if not isinstance(value, bool):
-                raise BadValueError(f"record must be true or false (got {value!r})")
-            if self.cycle_log is None:
-                raise BadValueError("this console runs without a cycle log")
-            return value
-        raise BadValueError(f"unknown command {command!r}")
-
-    def guide_point_mm(self) -> float:
-        """The loop's present guide point, mm."""
-        return float(self.loop.config.guide_point) * 1e3
-
-    def submit(self, command: Command, value: Any) -> concurrent.futures.Future[dict[str, Any]]:
-        """Queue a validated command for the loop's thread; the future ends with the
-        state after the loop applied it (or an exception)."""
-        fut: concurrent.futures.Future[dict[str, Any]] = concurrent.futures.Future()
-        if self.finished:
-            fut.set_exception(GuidectlError("the guide loop has ended"))
-            return fut
-        self._commands.put(_Pending(command, self.validate(command, value), fut))
-        return fut
-
-    def history(self, since: int = 0) -> list[dict[str, Any]]:
-        """Samples with ``seq > since`` (oldest first; their ``seq`` are consecutive)."""
-        latest = self.latest
-        if latest is None or latest["seq"] <= since:
-            return []
-        for _ in range(100):
-            try:
-                items = list(self.samples)
-                break
-            except RuntimeError:  # the loop appended during the copy
-                time.sleep(0)
-        else:  # pragma: no cover - a loop appending 100 times in a row
-            return []
-        if not items:
-            return []
-        n = items[-1]["seq"] - since
-        return items[-n:] if 0 < n < len(items) else (items if n > 0 else [])
-
-    def state(self) -> dict[str, Any]:
-        """The latest sample plus settings, limits, faults and the design (JSON-able)."""
-        latest = self.latest
-        out: dict[str, Any] = dict(latest) if latest is not None else {"seq": 0}
-        out.update(
-            running=self.running,
-            finished=self.finished,
-            controller=self.controller_name,
-            controllers=list(self.controllers),
-            modes=list(MODES),
-            design=self.design.get(self.controller_name, {}),
-            ranges=self.limits_ranges,
-            recording=None if self.cycle_log is None else self.cycle_log.recording,
-            cycle_log=None if self.cycle_log is None else str(self.cycle_log.path),
-            events=list(self.events),
-            sample_hz=self.sample_hz,
-            rig=self.info,
-        )
-        return out
 
     # -- in the loop's thread ----------------------------------------------------------
     def on_cycle(self, loop: GuideLoop, t: float) -> None:
-        """Apply queued commands and take a sample every few cycles (never blocks)."""
-        self.running = True
-        done: list[_Pending] = []
-        for _ in range(COMMANDS_PER_CYCLE):
-            try:
-                p = self._commands.get_nowait()
-            except queue.Empty:
-                break
-            try:
-                self._apply(loop, p.command, p.value)
-            except Exception as exc:  # the request fails, the loop goes on
-                log.warning("console command %s failed: %s", p.command, exc)
-                p.future.set_exception(exc)
-            else:
-                done.append(p)
+        """Apply arrived commands, pass on events, take a sample every few cycles
+        (never waits)."""
+        if not self.running:
+            self.running = True
+            self.outlet.send(self.meta())
+        self._receive()
+        replies = self._apply_waiting(loop) if self._commands else []
         if len(loop.events) != self._n_events:
             for ev in loop.events[self._n_events :]:
-                self.events.append(ev.to_dict())
+                self.outlet.send({"k": "e", "e": ev.to_dict()})
             self._n_events = len(loop.events)
-        if done:
-            self._cycles = 0  # sample now: the reply shows the change
-            s = self._sample(loop)
-            self.samples.append(s)
-            self.latest = s
-            for p in done:
-                p.future.set_result(self.latest)
+        if replies:
+            self._cycles = 0  # sample now, before the replies: they show the change
+            self.outlet.send({"k": "s", "s": self._sample(loop)})
+            self.outlet.send(self.meta())
+            for r in replies:
+                self.outlet.send(r)
         self._cycles += 1
         if self._cycles >= self._every:
             self._cycles = 0
-            s = self._sample(loop)
-            self.samples.append(s)
-            self.latest = s
+            self.outlet.offer({"k": "s", "s": self._sample(loop)})
+        elif self.outlet.backlog:
+            self.outlet.flush()
+
+    def _receive(self) -> None:
+        """Take the commands that have arrived (or notice that the server has gone)."""
+        for msg in self.inlet.read():
+            if msg.get("k") != "c":
+                continue
+            if len(self._commands) >= MAX_WAITING:
+                self.outlet.send(_refusal(msg, 503, "too many changes waiting for the loop"))
+            else:
+                self._commands.append(msg)
+        if self.inlet.eof and not self._server_gone:
+            self._server_gone = True
+            log.error("the console's web server has gone; the loop runs on (Ctrl-C stops it)")
+
+    def _apply_waiting(self, loop: GuideLoop) -> list[dict[str, Any]]:
+        """Check and apply up to :data:`COMMANDS_PER_CYCLE` commands; their replies."""
+        replies = []
+        for _ in range(min(COMMANDS_PER_CYCLE, len(self._commands))):
+            msg = self._commands.popleft()
+            try:
+                name = str(msg.get("c"))
+                value = self.rules.validate(name, msg.get("v"))  # unknown names too
+                self._apply(loop, Command(name), value)
+            except BadValueError as exc:
+                replies.append(_refusal(msg, 422, str(exc)))
+            except Exception as exc:  # noqa: BLE001 - the request fails, the loop goes on
+                log.warning("console command %s failed: %s", msg.get("c"), exc)
+                replies.append(_refusal(msg, 503, f"the loop refused it: {exc}"))
+            else:
+                replies.append({"k": "r", "id": msg.get("id"), "ok": True})
+        return replies
 
     def ended(self) -> None:
-        """Mark the loop as ended; pending requests fail."""
+        """The loop has ended: waiting commands fail, the server is told, the pipes
+        close (once)."""
+        if self._ended:
+            return
+        self._ended = True
         self.running = False
-        self.finished = True
-        while True:
-            try:
-                p = self._commands.get_nowait()
-            except queue.Empty:
-                break
-            p.future.set_exception(GuidectlError("the guide loop has ended"))
+        for msg in self._receive_rest():
+            self.outlet.send(_refusal(msg, 503, "the guide loop has ended"))
+        self.outlet.send({"k": "end"})
+        self.outlet.flush()
+        self.outlet.close()
+        self.inlet.close()
+
+    def _receive_rest(self) -> list[dict[str, Any]]:
+        rest = list(self._commands)
+        self._commands.clear()
+        rest += [m for m in self.inlet.read() if m.get("k") == "c"]
+        return rest
 
     def _apply(self, loop: GuideLoop, command: Command, value: Any) -> None:
         if command == Command.MODE:
@@ -535,3 +442,8 @@ class ConsoleBridge:
     def summary(self, log_path: str | Path | None = None) -> dict[str, Any]:
         """The loop's run summary."""
         return self.loop.summary(log_path)
+
+
+def _refusal(msg: Mapping[str, Any], status: int, reason: str) -> dict[str, Any]:
+    """The reply to a command that was not applied (the HTTP status it gets)."""
+    return {"k": "r", "id": msg.get("id"), "error": reason, "status": status}

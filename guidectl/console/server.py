@@ -1,6 +1,8 @@
 """The console's HTTP server: the page, the JSON API and the live stream.
 
-Starlette app served by uvicorn in its own thread (never the loop's). Routes:
+Starlette app served by uvicorn, in the console's web-server process (not the loop's:
+see :mod:`guidectl.console.process`); what it knows of the loop is a
+:class:`~guidectl.console.view.LoopView`. Routes:
 
 ========================  =====  ==========================================================
 ``GET /``                 page   the console (``?token=...`` lets its buttons act)
@@ -27,11 +29,13 @@ time, 409 when busy.)
 Without ``allow_remote`` only requests naming a loopback host (``Host:`` header) are
 served (no DNS rebinding). A state-changing request needs the session token
 (``Authorization: Bearer TOKEN`` or ``?token=TOKEN``): without it 401 and nothing
-changes. A bad value gets 422 with the reason. A change is answered after the loop
-applied it (the reply is the new state), or 503 if the loop did not take it within a
-second (it has ended or stalled).
+changes. A bad value gets 422 with the reason (checked here, before it is forwarded,
+and again by the loop's process before it applies it: one rule,
+:meth:`~guidectl.console.rules.ConsoleRules.validate`). A change is answered after the
+loop applied it (the reply is the new state), or 503 if the loop did not take it within
+a second (it has ended or stalled).
 
-The stream never queues per client: each client reads the bridge's bounded sample
+The stream never queues per client: each client reads the view's bounded sample
 buffer from its own position; a client that does not read only blocks its own
 coroutine (the socket's flow control), and one that falls more than the buffer behind
 skips ahead.
@@ -41,12 +45,8 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import ipaddress
 import json
 import logging
-import math
-import os
-import secrets
 import socket
 import threading
 from collections.abc import AsyncIterator
@@ -63,12 +63,15 @@ from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingR
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from guidectl.console.bridge import BadValueError, Command, ConsoleBridge
+from guidectl.console.channel import clean
 from guidectl.console.experiments import BusyError, ExperimentKind, ExperimentManager
+from guidectl.console.net import check_bind, listen, new_token
 from guidectl.console.plots import bode_plots, bokeh_version, bokehjs_dir, live_plots
+from guidectl.console.rules import BadValueError, Command
+from guidectl.console.view import LoopView
 from guidectl.errors import ConfigError, GuidectlError
 
-__all__ = ["ConsoleServer", "check_bind", "new_token"]
+__all__ = ["ConsoleServer", "check_bind", "listen", "new_token"]
 
 log = logging.getLogger(__name__)
 
@@ -76,43 +79,8 @@ APPLY_TIMEOUT = 1.0
 """Seconds a change request waits for the loop to apply it."""
 
 
-def new_token() -> str:
-    """A fresh session token (URL-safe, 128 bits)."""
-    return secrets.token_urlsafe(16)
-
-
-def check_bind(host: str, allow_remote: bool) -> None:
-    """Refuse a non-loopback address unless ``allow_remote``."""
-    if allow_remote:
-        return
-    if host == "localhost":
-        return
-    try:
-        loopback = ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        raise ConfigError(
-            f"--bind {host!r}: give an IP address (loopback unless --allow-remote)"
-        ) from None
-    if not loopback:
-        raise ConfigError(
-            f"--bind {host}: not a loopback address; add --allow-remote to serve the "
-            "console to other machines"
-        )
-
-
-def _clean(obj: Any) -> Any:
-    """JSON-able with non-finite floats as null."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_clean(v) for v in obj]
-    return obj
-
-
 def _json(obj: Any, status_code: int = 200, **headers: str) -> JSONResponse:
-    return JSONResponse(_clean(obj), status_code=status_code, headers=headers or None)
+    return JSONResponse(clean(obj), status_code=status_code, headers=headers or None)
 
 
 async def _body(request: Request) -> Any:
@@ -145,12 +113,12 @@ _FIELDS = {
 
 
 class ConsoleServer:
-    """The console's web server in a background thread.
+    """The console's web server in a background thread (of the web-server process).
 
     Parameters
     ----------
-    bridge : ConsoleBridge
-        The running loop's adapter.
+    bridge : LoopView
+        The running loop, as its process reports it.
     host : str
         Address to bind (loopback unless ``allow_remote``).
     port : int
@@ -164,21 +132,21 @@ class ConsoleServer:
     experiments : ExperimentManager, optional
         Runs the sweeps and bench scenarios started through the API (none: those
         requests get 404).
-    sched_fifo : int, optional
-        The loop thread's SCHED_FIFO priority, if it has one: the server's thread then
-        runs at SCHED_FIFO one below it.
+    sock : socket.socket, optional
+        A socket already bound to ``host``:``port`` (the loop's process binds it, so that
+        a port in use is refused before anything starts); owned by the server.
     """
 
     def __init__(
         self,
-        bridge: ConsoleBridge,
+        bridge: LoopView,
         host: str = "127.0.0.1",
         port: int = 0,
         token: str | None = None,
         allow_remote: bool = False,
         window_s: float = 30.0,
         experiments: ExperimentManager | None = None,
-        sched_fifo: int | None = None,
+        sock: socket.socket | None = None,
     ) -> None:
         check_bind(host, allow_remote)
         if not 0 <= port <= 65535:
@@ -199,11 +167,12 @@ class ConsoleServer:
             "window_s": window_s,
         }
         self.experiments = experiments
-        self.sched_fifo = sched_fifo
         self.app = self._make_app()
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
-        self._sock: socket.socket | None = None
+        self._sock: socket.socket | None = sock
+        if sock is not None:
+            self.port = sock.getsockname()[1]
 
     # -- lifecycle ---------------------------------------------------------------------
     @property
@@ -213,16 +182,9 @@ class ConsoleServer:
         return f"http://{host}:{self.port}/?token={self.token}"
 
     def start(self, timeout: float = 10.0) -> None:
-        """Bind, start serving in a thread and wait until it accepts connections."""
-        family = socket.AF_INET6 if ":" in self.host else socket.AF_INET
-        sock = socket.socket(family, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        try:
-            sock.bind((self.host, self.port))
-        except OSError as exc:
-            sock.close()
-            raise ConfigError(f"cannot listen on {self.host}:{self.port}: {exc.strerror}") from exc
-        sock.listen(64)
+        """Bind (unless given a socket), start serving in a thread and wait until it
+        accepts connections."""
+        sock = self._sock if self._sock is not None else listen(self.host, self.port)
         self._sock = sock
         self.port = sock.getsockname()[1]
         config = uvicorn.Config(
@@ -235,7 +197,10 @@ class ConsoleServer:
         )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(
-            target=self._serve, args=(self._server, sock), name="console-http", daemon=True
+            target=self._server.run,
+            kwargs={"sockets": [sock]},
+            name="console-http",
+            daemon=True,
         )
         self._thread.start()
         ready = threading.Event()
@@ -249,18 +214,6 @@ class ConsoleServer:
         if not ready.is_set():
             self.stop()
             raise GuidectlError("the console's web server did not start")
-
-    def _serve(self, server: uvicorn.Server, sock: socket.socket) -> None:
-        """The server thread: at SCHED_FIFO one below the loop when the loop has it."""
-        if self.sched_fifo is not None:
-            # a server thread the OS descheduled while it holds the interpreter's lock
-            # would keep a real-time loop thread waiting for it (priority inversion)
-            prio = max(1, self.sched_fifo - 1)
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            except (OSError, AttributeError) as exc:
-                log.warning("console server: SCHED_FIFO %d refused (%s)", prio, exc)
-        server.run(sockets=[sock])
 
     def stop(self) -> None:
         """Stop serving (idempotent)."""
@@ -331,7 +284,7 @@ class ConsoleServer:
                 new = bridge.history(since)
                 if new:
                     since = new[-1]["seq"]
-                    yield f"id: {since}\ndata: {json.dumps(_clean(new))}\n\n"
+                    yield f"id: {since}\ndata: {json.dumps(clean(new))}\n\n"
                 elif bridge.finished:
                     yield "event: end\ndata: {}\n\n"
                     return
@@ -369,7 +322,7 @@ class ConsoleServer:
                 return _json({"error": "the loop did not take the change in time"}, 503)
             except BadValueError as exc:
                 return _json({"error": str(exc)}, 422)
-            except GuidectlError as exc:
+            except GuidectlError as exc:  # the loop has ended or refused it
                 return _json({"error": str(exc)}, 503)
             return _json(bridge.state())
 
