@@ -3,7 +3,7 @@
 Runs ``guidectl console`` (virtual rig, real time, 1 kHz) several times and measures
 ``--seconds`` of each run, alternating three kinds of run:
 
-* ``none``   -- nobody looks (the web server idles in its thread);
+* ``none``   -- nobody looks (the web server's process idles);
 * ``stream`` -- four clients read the live stream and one polls ``/api/state`` at 5 Hz
   (from this process: the console's own cost of serving, without a browser's CPU);
 * ``page``   -- Debian's headless Chromium shows the page (live Bokeh traces) for the
@@ -14,9 +14,14 @@ Fairness on a noisy shared machine: the kinds are interleaved in ABBA order (rou
 ``none, stream, page``, round 2 ``page, stream, none``, ...), so a drift of the machine's
 load hits every kind alike; every run is the same command but for who looks. With
 ``--sched-fifo N`` the console's loop thread runs at SCHED_FIFO priority N (``guidectl
-run``'s option; the web server's thread stays at normal priority), which takes the
+run``'s option; the web server's process stays at normal priority), which takes the
 other jobs of the machine out of the loop's way -- the question left is the console's own
 cost.
+
+The web server runs in a process of its own (``guidectl.console.process``); each run also
+prints the CPU used over the window by the loop's process, the server's process, the
+virtual rig and the browser (all of Chromium's processes), in % of one core, and how many
+samples the loop dropped because the server's pipe was full.
 
 Each run's cycle log gives the loop's lateness (cycle start against the ideal schedule)
 over a window of ``--seconds`` that starts after ``--warmup`` seconds of loop time (the
@@ -103,6 +108,48 @@ def _clients(base: str, stop: threading.Event, counts: list[int]) -> list[thread
     return threads
 
 
+def _ticks(pid: int) -> tuple[int, int] | None:
+    """(parent pid, CPU ticks user+system) of a process, or ``None`` when it has gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return int(fields[1]), int(fields[11]) + int(fields[12])
+
+
+def _cpu_snapshot(roots: dict[str, int]) -> dict[str, int]:
+    """CPU ticks per group: each root pid with all its descendants (from /proc)."""
+    procs = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and (t := _ticks(int(entry))) is not None:
+            procs[int(entry)] = t
+    out = {}
+    for name, root in roots.items():
+        members, frontier = {root}, {root}
+        while frontier:
+            frontier = {p for p, (pp, _) in procs.items() if pp in frontier} - members
+            members |= frontier
+        out[name] = sum(procs[p][1] for p in members if p in procs)
+    return out
+
+
+def _cpu_groups(console_pid: int, server_pid: int, driver: Any) -> dict[str, int]:
+    """CPU ticks of the loop's process (itself only), its web server's process, the
+    virtual rig (the loop process's other children) and the browser."""
+    snap = _cpu_snapshot({"console": console_pid, "server": server_pid})
+    own = _ticks(console_pid)
+    loop_ticks = 0 if own is None else own[1]
+    out = {
+        "loop_process": loop_ticks,
+        "server": snap["server"],
+        "rig": snap["console"] - snap["server"] - loop_ticks,
+    }
+    if driver is not None:
+        out["browser"] = _cpu_snapshot({"b": driver.service.process.pid})["b"]
+    return out
+
+
 def _window(log: Path, start_s: float, end_s: float) -> dict[str, Any]:
     """Lateness of the cycles at loop time in ``[start_s, end_s]`` (from the cycle log)."""
     import numpy as np
@@ -169,8 +216,12 @@ def run_once(
             _clients(base, stop, counts)
         while (t_start := loop_t()) < warmup:
             time.sleep(0.2)
+        cpu0, wall0 = _cpu_groups(proc.pid, ready["server_pid"], driver), time.monotonic()
         time.sleep(seconds)
         t_end = loop_t()
+        cpu1, wall1 = _cpu_groups(proc.pid, ready["server_pid"], driver), time.monotonic()
+        hz = os.sysconf("SC_CLK_TCK")
+        cpu = {k: 100.0 * (cpu1[k] - cpu0[k]) / hz / (wall1 - wall0) for k in cpu1}
         stop.set()
         if driver is not None:
             drawn = driver.execute_script("return window.consoleLive && window.consoleLive.samples")
@@ -178,7 +229,7 @@ def run_once(
             drawn = counts[0]
         proc.send_signal(signal.SIGTERM)
         out, _ = proc.communicate(timeout=60)
-        json.loads(out.strip().splitlines()[-1])  # it ended cleanly, with its summary
+        summary = json.loads(out.strip().splitlines()[-1])  # it ended cleanly
     finally:
         errlog.close()
         if driver is not None:
@@ -200,6 +251,8 @@ def run_once(
         "missed_cycles": max(0, round((t_end - t_start) * 1000.0) - w["cycles"]),
         "samples_drawn": drawn,
         "load": load,
+        "cpu_pct": cpu,
+        "samples_dropped": summary.get("console", {}).get("samples_dropped"),
     }
 
 
@@ -281,6 +334,12 @@ def main() -> None:
                 f"{r['cycles']} cycles ({r['missed_cycles']} missed) in "
                 f"{r['window_s'][0]:.1f}..{r['window_s'][1]:.1f} s  load {r['load']:.1f}"
                 + ("" if r["samples_drawn"] is None else f"  drawn {r['samples_drawn']}"),
+                flush=True,
+            )
+            print(
+                "        cpu % of a core: "
+                + ", ".join(f"{k} {v:.0f}" for k, v in r["cpu_pct"].items())
+                + f"; samples dropped {r['samples_dropped']}",
                 flush=True,
             )
     report = _report(runs, kinds)
