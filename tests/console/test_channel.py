@@ -52,7 +52,8 @@ def test_must_arrive_messages_wait_in_order_and_samples_do_not_jump_them() -> No
         for i in range(5):
             out.send({"k": "r", "id": i, "ok": True, "pad": "x" * 500})  # kept: it is full
         assert len(out.backlog) == 5
-        assert not out.offer({"k": "s", "s": {"seq": "late", "pad": "x" * 500}})  # not ahead of the replies
+        # a sample does not overtake the replies
+        assert not out.offer({"k": "s", "s": {"seq": "late", "pad": "x" * 500}})
         got: list[dict[str, object]] = []
         while len(got) < sent:
             got += inlet.read()
