@@ -188,7 +188,8 @@ def run_once(
     if sched_fifo is not None:
         args += ["--sched-fifo", str(sched_fifo)]
     load = os.getloadavg()[0]
-    errlog = (log_dir / f"stderr-{time.time_ns()}.txt").open("w")
+    errpath = log_dir / f"stderr-{time.time_ns()}.txt"
+    errlog = errpath.open("w")
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=errlog, text=True)
     driver = profile = None
     drawn = None
@@ -196,7 +197,12 @@ def run_once(
         assert proc.stdout is not None
         line = proc.stdout.readline()
         if not line:
-            raise RuntimeError(f"guidectl console ended before its ready line ({proc.wait(30)})")
+            rc = proc.wait(30)
+            errlog.flush()
+            tail = errpath.read_text(errors="replace").strip().splitlines()[-3:]
+            raise RuntimeError(
+                f"guidectl console ended before its ready line ({rc}): " + " | ".join(tail)
+            )
         ready = json.loads(line)
         base = f"http://127.0.0.1:{ready['port']}"
 

@@ -84,6 +84,7 @@ class ServerProcess:
                     str(os.getpid()),
                 ],  # fmt: skip
                 stdin=subprocess.PIPE,
+                stdout=_stderr_or_devnull(),  # this process's stdout carries its JSON lines
                 pass_fds=child_fds,
                 text=True,
             )
@@ -158,6 +159,15 @@ class ServerProcess:
                 self.proc.wait(5.0)
         self.inlet.close()
         return self.proc.returncode
+
+
+def _stderr_or_devnull() -> int:
+    """This process's stderr (the child's prints go there, not on the JSON stdout)."""
+    try:
+        os.fstat(2)
+    except OSError:
+        return subprocess.DEVNULL
+    return 2
 
 
 # -- the child ------------------------------------------------------------------------
