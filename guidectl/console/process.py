@@ -40,7 +40,7 @@ __all__ = ["ServerProcess", "main"]
 
 log = logging.getLogger(__name__)
 
-READY_TIMEOUT = 60.0
+READY_TIMEOUT = 120.0
 """Seconds the web server's process has to start serving."""
 
 STOP_TIMEOUT = 25.0
