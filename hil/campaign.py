@@ -82,7 +82,7 @@ campaign spec (TOML; quantities carry units as in rig profiles: "1500 ft/min", "
 
   [grid]                     # full factorial: every combination is run `seeds` times
   speed = ["500 ft/min", "1500 ft/min"]
-  controller = ["design", "zn-pid"]
+  controller = ["design", "simc-pi", "zn-pid"]
 
   [random]                   # drawn per run; the rig's truth only (tolerances: the
                              # controller is designed on the nominal values)
@@ -98,7 +98,8 @@ parameters:
   sensor_noise                  sensors.noise (1 sigma)
   SECTION.KEY                   any numeric rig-profile key, e.g. "servo.corner_frequency",
                                 "disturbance.upstream_step" (the disturbance program)
-  controller                    "design" (gain-scheduled PI-lead) or "zn-pid" (baseline)
+  controller                    "design" (gain-scheduled PI-lead), or a baseline: "simc-pi"
+                                (Skogestad's SIMC PI) or "zn-pid" (Ziegler-Nichols PID)
   fidelity                      rig web model: "first", "second", "numeric"
   noise                         sensor noise on the rig (true/false)
   disturbance                   the profile's disturbance program: true, false or a list
@@ -138,7 +139,7 @@ _SI_UNITS = {
     "frequency": "Hz",
     "time": "s",
 }
-CONTROLLERS = ("design", "zn-pid")
+CONTROLLERS = ("design", "simc-pi", "zn-pid")
 FIDELITIES = ("first", "second", "numeric")
 DISTURBANCE_PARTS = ("steps", "sine", "splice", "camber")
 RUN_KEYS = ("controller", "fidelity", "noise", "disturbance")
@@ -767,7 +768,8 @@ def execute(task: RunTask, design: Any = None) -> dict[str, Any]:
             design = _design(_design_profile(known, base))
         which = dict(task.known).get("controller", "design")
         controller = design.controller(which)
-        d = (design.zn if which == "zn-pid" else design.design).to_dict()
+        result = {"zn-pid": design.zn, "simc-pi": design.simc}.get(which, design.design)
+        d = result.to_dict()
         ks, ts = known.entering_span(), truth.entering_span()
         row.update(
             KL=ts.KL,

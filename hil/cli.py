@@ -62,7 +62,8 @@ def _add_sweep(sub: argparse._SubParsersAction) -> None:
         description="Measure a frequency response like a frequency-response analyser: per "
         "point settle, integrate over whole cycles (single-bin DFT), check distortion, noise "
         "and coherence; save every point as it finishes (sweep.json, points.csv) and draw "
-        "bode.png. With no --link the virtual rig (firmware-sim) is started in lockstep.",
+        "bode.png. With no --link the virtual rig runs in this process, in lockstep "
+        "(--virtual-link socketcand|slcan|serial starts firmware-sim in its own).",
         epilog="defaults with no --rig: "
         + ", ".join(f"{k} on {v}" for k, v in DEFAULT_PROFILES.items())
         + f". Shipped profiles: {', '.join(list_profiles())}.",
@@ -484,7 +485,13 @@ def build_parser() -> argparse.ArgumentParser:
         "table, write report.json and a PNG trace per scenario. With no SCENARIO the shipped "
         "library runs. Exit code 0 only when every scenario passes.",
     )
-    b.add_argument("scenarios", nargs="*", metavar="SCENARIO", help="scenario file or directory")
+    b.add_argument(
+        "scenarios",
+        nargs="*",
+        metavar="SCENARIO",
+        help="a scenario file, a directory of them, or a library scenario's name "
+        "(e.g. sensor-silence); none: the whole library",
+    )
     b.add_argument("--rig", help="rig profile overriding the scenarios' own")
     b.add_argument(
         "--link",

@@ -128,6 +128,16 @@ def test_a_failing_run_is_a_row_with_its_error(tmp_path: Path) -> None:
     assert row["run"] == bad.index and set(METRICS) <= set(row)
 
 
+def test_every_controller_the_loop_has_runs_in_a_campaign(tmp_path: Path) -> None:
+    # the fair baseline the README scores against, SIMC, included
+    text = SMALL.replace('controller = ["design", "zn-pid"]', 'controller = ["simc-pi"]')
+    tasks = expand(load_spec(_spec(tmp_path, "0.2 s", text)))
+    ok = next(t for t in tasks if t.parameters()["spans.exit_sensor"] < 0.3)
+    row = execute(ok)
+    assert row["status"] == "ok", row["error"]
+    assert row["controller"] == "simc-pi" and row["phase_margin_deg"] > 0
+
+
 @pytest.mark.timeout(300)
 def test_two_worker_cluster_equals_an_existing_one_worker_cluster_and_records_failures(
     tmp_path: Path,
