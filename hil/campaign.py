@@ -48,6 +48,7 @@ import numpy as np
 
 from guidectl.atomicio import atomic_write_text
 from guidectl.errors import ConfigError, ExperimentError
+from guidectl.jsonsafe import json_safe
 from guidectl.plots import save_figure
 from guidectl.rig.profile import _SCHEMA, RigProfile, load_profile, parse_profile
 from guidectl.units import parse_quantity
@@ -800,17 +801,6 @@ def _one_line(text: str) -> str:
     return " ".join(text.split())
 
 
-def _no_nan(v: Any) -> Any:
-    """``v`` with every NaN / infinity replaced by None (strict JSON)."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _no_nan(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_no_nan(x) for x in v]
-    return v
-
-
 def _num(v: Any) -> float:
     return float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
 
@@ -1135,7 +1125,7 @@ def run_campaign(
         summary["parquet"] = str(out_dir / "results.parquet")
     if plot and rows:
         summary["plot"] = _plot(rows, out_dir / "p99.png", spec)
-    atomic_write_text(out_dir / "summary.json", json.dumps(_no_nan(summary), indent=2))
+    atomic_write_text(out_dir / "summary.json", json.dumps(json_safe(summary), indent=2))
     return CampaignResult(out_dir, len(tasks), len(todo), skipped, errors, wall, n_workers, summary)
 
 
@@ -1292,7 +1282,7 @@ def campaign_command(args: Any) -> int:
     )
     s = res.summary
     if args.json:
-        emit_json(_no_nan(s))
+        emit_json(json_safe(s))
     else:
         print(
             f"{s['name']}: {s['runs']} runs ({res.ran} now, {res.skipped} already done), "

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from guidectl.atomicio import Opener, atomic_open, atomic_write_text
 from guidectl.errors import ConfigError, ExperimentError
+from guidectl.jsonsafe import json_safe
 from hil.kinds import Experiment
 
 __all__ = ["POINT_COLUMNS", "ResultWriter", "SweepPoint", "SweepResult", "json_safe"]
@@ -226,26 +227,6 @@ class SweepPoint:
 POINT_COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(SweepPoint))
 """Columns of ``points.csv``: the fields of :class:`SweepPoint` (experiment-specific ones
 are empty where they do not apply)."""
-
-
-def json_safe(obj: Any) -> Any:
-    """``obj`` with numpy scalars made plain and non-finite floats made ``None``."""
-    if isinstance(obj, Mapping):
-        return {str(k): json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return [json_safe(v) for v in obj.tolist()]
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if obj is None or isinstance(obj, str):
-        return obj
-    return str(obj)
 
 
 def _now() -> str:

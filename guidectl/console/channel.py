@@ -24,11 +24,12 @@ import errno
 import fcntl
 import json
 import logging
-import math
 import os
 import select
 from collections import deque
 from typing import Any
+
+from guidectl.jsonsafe import json_safe
 
 __all__ = ["MAX_MESSAGE", "Inlet", "Outlet", "clean", "encode", "grow_pipe"]
 
@@ -54,15 +55,8 @@ def grow_pipe(fd: int, size: int = PIPE_SIZE) -> int:
         return 65536
 
 
-def clean(obj: Any) -> Any:
-    """JSON-able with non-finite floats as null."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: clean(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [clean(v) for v in obj]
-    return obj
+clean = json_safe
+"""JSON-able with non-finite floats as null (:func:`guidectl.jsonsafe.json_safe`)."""
 
 
 def encode(msg: dict[str, Any]) -> bytes:

@@ -39,6 +39,7 @@ from guidectl.design.feedforward import FeedForward
 from guidectl.design.model import LoopPlant, build_plant, check_speed
 from guidectl.design.schedule import GainSchedule, ScheduleCheck, build_schedule
 from guidectl.errors import ConfigError
+from guidectl.jsonsafe import json_safe
 from guidectl.rig.profile import RigProfile, load_profile
 
 __all__ = [
@@ -130,21 +131,6 @@ def robust_check(
         cases=n,
         passed=stable and wp[0] >= pm_deg and wg[0] >= gm_db,
     )
-
-
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, bool | str) or obj is None:
-        return obj
-    if isinstance(obj, int | float | np.floating | np.integer):
-        v = float(obj) if not isinstance(obj, int | np.integer) else int(obj)
-        if isinstance(v, float) and not math.isfinite(v):
-            return None
-        return v
-    return obj
 
 
 @dataclass(frozen=True)
@@ -387,7 +373,7 @@ class Design:
             "simc_schedule": self.simc_schedule_check.to_dict(),
             "plant": p.summary(),
         }
-        return _json_safe(out)
+        return json_safe(out)
 
     def plot(self, path: str | Path) -> Path:
         """Loop Bode (magnitude, phase) and Nyquist of the design and the ZN baseline (PNG).
