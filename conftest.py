@@ -1,4 +1,5 @@
-"""Suite-wide test settings: the Hypothesis profile that a landing run uses.
+"""Suite-wide test settings (repo root, not tests/: a conftest there would put tests/ first on
+sys.path and shadow the hil package with tests/hil): the Hypothesis profile a landing run uses.
 
 ``.ci/run`` selects ``--hypothesis-profile=guidectl-ci``: every property test draws the same
 examples on every run (``derandomize=True``), so a landing run is reproducible and never red by
