@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -219,6 +219,15 @@ class Design:
         The upstream feed-forward (nominal web).
     standstill_speed : float
         Below this speed the controllers hold, m/s.
+    key : tuple
+        What the schedules were built from (the lru-cache key of the builders).
+    step_size, disturbance_size : float
+        The guide-point and upstream steps of the step metrics, m.
+
+    Notes
+    -----
+    ``zn``, ``simc``, ``fopdt``, their schedules and checks, and ``robust`` are computed
+    when first read (and cached): a run of the design controller needs none of them.
     """
 
     profile: RigProfile
@@ -228,21 +237,68 @@ class Design:
     tolerances: Tolerances
     point: PointBudgetDesign
     design: LoopResult
-    zn: LoopResult
-    simc: LoopResult
-    fopdt: FOPDT
     Ku: float
     Pu: float
     schedule: GainSchedule
     schedule_check: ScheduleCheck
-    zn_schedule: GainSchedule
-    zn_schedule_check: ScheduleCheck
-    simc_schedule: GainSchedule
-    simc_schedule_check: ScheduleCheck
-    robust: RobustCheck
     points: tuple[PointBudgetDesign, ...]
     feedforward: FeedForward
     standstill_speed: float
+    key: _ScheduleKey = field(repr=False, compare=False)
+    step_size: float = field(default=1e-3, repr=False, compare=False)
+    disturbance_size: float = field(default=1e-3, repr=False, compare=False)
+
+    # -- the baselines and the robustness check: computed when first asked for ------------
+    # (a run of the design controller needs none of them: about half a design's time)
+    @functools.cached_property
+    def zn_schedule(self) -> GainSchedule:
+        """The Ziegler-Nichols PID schedule (computed on first use)."""
+        return _baseline_schedules(self.key, "zn-pid")[0]
+
+    @functools.cached_property
+    def zn_schedule_check(self) -> ScheduleCheck:
+        """Its worst cases over the speed range."""
+        return _baseline_schedules(self.key, "zn-pid")[1]
+
+    @functools.cached_property
+    def simc_schedule(self) -> GainSchedule:
+        """The SIMC PI schedule (computed on first use)."""
+        return _baseline_schedules(self.key, "simc-pi")[0]
+
+    @functools.cached_property
+    def simc_schedule_check(self) -> ScheduleCheck:
+        """Its worst cases over the speed range."""
+        return _baseline_schedules(self.key, "simc-pi")[1]
+
+    @functools.cached_property
+    def zn(self) -> LoopResult:
+        """The Ziegler-Nichols PID at the design speed."""
+        return _evaluate(
+            self.zn_schedule.at(self.plant.speed),
+            self.plant,
+            self.step_size,
+            self.disturbance_size,
+        )
+
+    @functools.cached_property
+    def simc(self) -> LoopResult:
+        """The SIMC PI at the design speed."""
+        return _evaluate(
+            self.simc_schedule.at(self.plant.speed),
+            self.plant,
+            self.step_size,
+            self.disturbance_size,
+        )
+
+    @functools.cached_property
+    def fopdt(self) -> FOPDT:
+        """The first-order-plus-delay fit SIMC is tuned on (design speed)."""
+        return fit_fopdt(self.plant)
+
+    @functools.cached_property
+    def robust(self) -> RobustCheck:
+        """The design schedule's worst margins over speeds x tolerance corners."""
+        return _robust(self.key)
 
     # -- controllers -----------------------------------------------------------------------
     def controller(
@@ -453,29 +509,15 @@ def _plant_at(
     return plant_at
 
 
-@functools.lru_cache(maxsize=32)
-def _schedules(
-    profile: RigProfile,
-    loop_rate: float,
-    delay_cycles: int,
-    stroke: float,
-    order: int,
-    spec: DesignSpec,
-    v_min: float,
-    points: int,
-    budget: Budget,
-    tolerances: Tolerances,
-) -> tuple[
-    GainSchedule,
-    ScheduleCheck,
-    GainSchedule,
-    ScheduleCheck,
-    GainSchedule,
-    ScheduleCheck,
-    RobustCheck,
-    dict[float, PointBudgetDesign],
-]:
-    plant_at = _plant_at(profile, loop_rate, delay_cycles, stroke, order)
+_ScheduleKey = tuple[
+    RigProfile, float, int, float, int, DesignSpec, float, int, Budget, Tolerances
+]
+"""What the schedules are built from: profile, loop rate, delay cycles, stroke, model
+order, spec, lowest speed, grid size, budget, tolerances."""
+
+
+def _corners_at(key: _ScheduleKey) -> Any:
+    profile, loop_rate, delay_cycles, stroke, order, _, _, _, _, tolerances = key
     corner_profiles = tolerances.corners(profile)
 
     def corners_at(v: float) -> list[tuple[dict[str, float], LoopPlant]]:
@@ -484,6 +526,17 @@ def _schedules(
             for draw, q in corner_profiles
         ]
 
+    return corners_at
+
+
+@functools.lru_cache(maxsize=32)
+def _design_schedule(
+    key: _ScheduleKey,
+) -> tuple[GainSchedule, ScheduleCheck, dict[float, PointBudgetDesign]]:
+    """The budgeted PI-lead schedule, its check and the budget outcome per grid speed."""
+    profile, loop_rate, delay_cycles, stroke, order, spec, v_min, points, budget, _ = key
+    plant_at = _plant_at(profile, loop_rate, delay_cycles, stroke, order)
+    corners_at = _corners_at(key)
     pts: dict[float, PointBudgetDesign] = {}
 
     def design_at(pl: LoopPlant) -> Compensator:
@@ -491,36 +544,47 @@ def _schedules(
         pts[pl.speed] = pt
         return pt.compensator
 
-    v_max = profile.machine_max_speed
     sched, check = build_schedule(
-        "pi-lead", design_at, plant_at, v_min, v_max, points, pm_deg=spec.pm_deg, gm_db=spec.gm_db
-    )
-    zn, zn_check = build_schedule(
-        "pid",
-        ziegler_nichols,
+        "pi-lead",
+        design_at,
         plant_at,
         v_min,
-        v_max,
+        profile.machine_max_speed,
+        points,
+        pm_deg=spec.pm_deg,
+        gm_db=spec.gm_db,
+    )
+    return sched, check, pts
+
+
+@functools.lru_cache(maxsize=64)
+def _baseline_schedules(key: _ScheduleKey, which: str) -> tuple[GainSchedule, ScheduleCheck]:
+    """The ``zn-pid`` or ``simc-pi`` baseline schedule over the design's speed range."""
+    profile, loop_rate, delay_cycles, stroke, order, spec, v_min, points, _, _ = key
+    rule: Any = ziegler_nichols if which == "zn-pid" else lambda pl: simc_pi(fit_fopdt(pl))
+    return build_schedule(
+        "pid" if which == "zn-pid" else "simc-pi",
+        rule,
+        _plant_at(profile, loop_rate, delay_cycles, stroke, order),
+        v_min,
+        profile.machine_max_speed,
         points,
         refine=False,
         pm_deg=spec.pm_deg,
         gm_db=spec.gm_db,
     )
-    simc, simc_check = build_schedule(
-        "simc-pi",
-        lambda pl: simc_pi(fit_fopdt(pl)),
-        plant_at,
-        v_min,
-        v_max,
-        points,
-        refine=False,
-        pm_deg=spec.pm_deg,
-        gm_db=spec.gm_db,
-    )
-    v = sched.speeds
+
+
+@functools.lru_cache(maxsize=32)
+def _robust(key: _ScheduleKey) -> RobustCheck:
+    """The design schedule's worst margins over its grid speeds, the geometric means
+    between them and every tolerance corner."""
+    spec = key[5]
+    v = _design_schedule(key)[0].speeds
     check_speeds = sorted(set(v) | {math.sqrt(a * b) for a, b in zip(v, v[1:], strict=False)})
-    robust = robust_check(sched, corners_at, check_speeds, spec.pm_deg, spec.gm_db)
-    return sched, check, zn, zn_check, simc, simc_check, robust, pts
+    return robust_check(
+        _design_schedule(key)[0], _corners_at(key), check_speeds, spec.pm_deg, spec.gm_db
+    )
 
 
 def design_schedules(
@@ -566,7 +630,7 @@ def design_schedules(
     ConfigError
         For a bad argument (named).
     """
-    return _all_schedules(
+    key = _schedule_key(
         profile,
         loop_rate=loop_rate,
         delay_cycles=delay_cycles,
@@ -578,10 +642,12 @@ def design_schedules(
         v_min=v_min,
         budget=budget,
         tolerances=tolerances,
-    )[:4]
+    )
+    sched, check, _ = _design_schedule(key)
+    return (sched, check, *_baseline_schedules(key, "zn-pid"))
 
 
-def _all_schedules(
+def _schedule_key(
     profile: RigProfile | str | None,
     *,
     loop_rate: float | None,
@@ -594,7 +660,8 @@ def _all_schedules(
     v_min: float | None,
     budget: Budget | None,
     tolerances: Tolerances | None,
-) -> Any:
+) -> _ScheduleKey:
+    """Check the schedule options and return the builders' key."""
     prof = profile if isinstance(profile, RigProfile) else load_profile(profile)
     spec = DesignSpec() if spec is None else spec
     if not (math.isfinite(crawl_fraction) and 0.0 < crawl_fraction <= 1.0):
@@ -604,7 +671,7 @@ def _all_schedules(
         raise ConfigError(f"points: must be an integer >= 2 (got {points!r})")
     rate = float(prof.loop_rate if loop_rate is None else loop_rate)
     build_plant(prof, lo, stroke=stroke, loop_rate=rate, delay_cycles=delay_cycles, order=order)
-    return _schedules(
+    return (
         prof,
         rate,
         int(delay_cycles),
@@ -674,7 +741,7 @@ def design_for_profile(
     v = check_speed(prof, speed)
     _check_fractions(crawl_fraction, standstill_fraction)
     opts: dict[str, Any] = {"loop_rate": loop_rate, "delay_cycles": delay_cycles}
-    schedules = _all_schedules(
+    key = _schedule_key(
         prof,
         **opts,
         stroke=stroke,
@@ -690,7 +757,7 @@ def design_for_profile(
     return _assemble(
         prof,
         plant,
-        schedules,
+        key,
         spec=spec,
         budget=budget,
         tolerances=tolerances,
@@ -712,7 +779,7 @@ def _check_fractions(crawl_fraction: float, standstill_fraction: float) -> None:
 def _assemble(
     prof: RigProfile,
     plant: LoopPlant,
-    schedules: Any,
+    key: _ScheduleKey,
     *,
     spec: DesignSpec,
     budget: Budget,
@@ -721,14 +788,17 @@ def _assemble(
     disturbance: float,
     standstill_speed: float,
 ) -> Design:
-    """The :class:`Design` at the plant's speed from the schedules of :func:`_all_schedules`."""
-    sched, check, zn_sched, zn_check, simc_sched, simc_check, robust, pts = schedules
+    """The :class:`Design` at the plant's speed from the schedules built for ``key``
+    (the baselines and the robustness check follow when first read)."""
+    sched, check, pts = _design_schedule(key)
     v = plant.speed
-    corners = [
-        (draw, _plant_at(q, plant.loop_rate, plant.delay_cycles, plant.stroke, plant.order)(v))
-        for draw, q in tolerances.corners(prof)
-    ]
-    point = pts.get(v) or design_budgeted(plant, budget, corners, spec)
+    point = pts.get(v)
+    if point is None:
+        corners = [
+            (draw, _plant_at(q, plant.loop_rate, plant.delay_cycles, plant.stroke, plant.order)(v))
+            for draw, q in tolerances.corners(prof)
+        ]
+        point = design_budgeted(plant, budget, corners, spec)
     ku, pu = ultimate_gain(plant)
     return Design(
         profile=prof,
@@ -738,23 +808,18 @@ def _assemble(
         tolerances=tolerances,
         point=point,
         design=_evaluate(sched.at(v), plant, step, disturbance),
-        zn=_evaluate(zn_sched.at(v), plant, step, disturbance),
-        simc=_evaluate(simc_sched.at(v), plant, step, disturbance),
-        fopdt=fit_fopdt(plant),
         Ku=ku,
         Pu=pu,
         schedule=sched,
         schedule_check=check,
-        zn_schedule=zn_sched,
-        zn_schedule_check=zn_check,
-        simc_schedule=simc_sched,
-        simc_schedule_check=simc_check,
-        robust=robust,
         points=tuple(pts[s] for s in sched.speeds if s in pts),
         feedforward=FeedForward.from_profile(
             prof, order=plant.order, stroke=plant.stroke, delay_cycles=plant.delay_cycles
         ),
         standstill_speed=standstill_speed,
+        key=key,
+        step_size=step,
+        disturbance_size=disturbance,
     )
 
 
