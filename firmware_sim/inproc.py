@@ -233,7 +233,7 @@ class DirectNode(RigNode):
             return
         if self._link_down():
             return
-        signals = dict(signals)
+        # signals is the caller's fresh dict (RigNode._send's contract): stamped in place
         if COUNTER_SIGNAL in signals:
             signals[COUNTER_SIGNAL] = next(self._counters[name])
         try:
@@ -351,7 +351,7 @@ class InprocStepper:
             raise LinkTimeoutError("in-process rig silent: step not acknowledged")
         node.advance_us(int(advance_us))
         if on_message is not None:
-            while (r := self.link.recv(timeout=0)) is not None:
+            for r in self.link.recv_all():
                 if r.name != "SimStatus":
                     on_message(r)
         self.sim_time_us = node.sim_us

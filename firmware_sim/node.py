@@ -405,9 +405,10 @@ class RigNode:
 
     # -- outbound -------------------------------------------------------------------------
     def _send(self, name: str, signals: dict[str, Any]) -> None:
+        """Stamp the rolling counter, encode and send one message (``signals``: a fresh
+        dict the caller hands over, stamped in place)."""
         if self._link_down():
             return
-        signals = dict(signals)
         if "Counter" in signals:
             signals["Counter"] = next(self._counters[name])
         try:

@@ -98,6 +98,32 @@ class SensorReading(NamedTuple):
     status: EdgeStatus
 
 
+
+class _NormalStream:
+    """``rng.normal(mu, sigma)``, one float per call, drawn from ``rng`` in blocks.
+
+    numpy's Generator draws the same standard normals whether asked one at a time or a
+    block at a time, and ``mu + sigma * z`` is its own arithmetic, so the stream is that
+    of successive scalar ``rng.normal`` calls to the last bit
+    (``tests/firmware_sim/test_plant_noise.py``), without numpy's ~1.5 µs per scalar call.
+    """
+
+    BLOCK = 1024
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self._rng = rng
+        self._block: list[float] = []
+        self._next = 0
+
+    def __call__(self, mu: float, sigma: float) -> float:
+        if self._next >= len(self._block):
+            self._block = self._rng.standard_normal(self.BLOCK).tolist()
+            self._next = 0
+        z = self._block[self._next]
+        self._next += 1
+        return mu + sigma * z
+
+
 class PlantOutputs(NamedTuple):
     """Everything the rig reports (and the true values, for tests and sweeps)."""
 
@@ -281,12 +307,7 @@ class Plant:
         if self.machine:
             self._gauss = random.Random(self._noise_seed).gauss
         else:  # the ideal fidelities keep their historical noise stream (seed as given)
-            rng = np.random.default_rng(self.seed)
-
-            def normal(mu: float, sigma: float) -> float:
-                return float(rng.normal(mu, sigma))
-
-            self._gauss = normal
+            self._gauss = _NormalStream(np.random.default_rng(self.seed))
         self.time = 0.0
         self.speed = p.machine_speed * self.true.speed_factor
         self.tension = p.machine_tension * self.true.tension_factor

@@ -694,8 +694,7 @@ class Runner:
 
     def _drain(self) -> None:
         feed = self._sampler.feed
-        recv = self.link.recv
-        while (r := recv(timeout=0)) is not None:
+        for r in self.link.recv_all():
             feed(r)
 
     def _pump(self, timeout: float) -> None:

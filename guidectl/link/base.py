@@ -491,6 +491,24 @@ class RigLink(abc.ABC):
                     return None
                 self._block(remaining)
 
+    def recv_all(self) -> list[Received]:
+        """Every decoded message buffered now, oldest first (empty if none); never waits.
+
+        What calling ``recv(timeout=0)`` until it returns ``None`` returns, under one
+        lock: for a reader that drains the buffer each cycle (the lockstep steppers, the
+        hil runner). Raises :class:`LinkError` as :meth:`recv` does: once shut down, or
+        failed with nothing left in the buffer.
+        """
+        with self._cond:
+            if self._closed:
+                self._raise_if_unusable()
+            if not self._rxq:
+                self._raise_if_unusable()
+                return []
+            out = list(self._rxq)
+            self._rxq.clear()
+            return out
+
     def latest(self, name: str) -> Latest | None:
         """``(signals, t_rx)`` of the last ``name`` received, or ``None`` if none yet."""
         self.codec.info(name)  # unknown names raise ProtocolError("unknown_message")

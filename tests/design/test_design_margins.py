@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-from conftest import PROFILES
 
 from guidectl.design import (
     DesignSpec,
@@ -16,7 +15,9 @@ from guidectl.design import (
     ultimate_gain,
 )
 from guidectl.design.analysis import fast_margins, frequency_grid
-from guidectl.rig import RigProfile
+from guidectl.rig import RigProfile, list_profiles
+
+PROFILES = list_profiles()
 
 
 def _speeds(sched) -> list[float]:

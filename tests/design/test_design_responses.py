@@ -7,7 +7,6 @@ import math
 import control
 import numpy as np
 import pytest
-from conftest import PROFILES
 
 from guidectl.design import (
     Compensator,
@@ -16,7 +15,9 @@ from guidectl.design import (
     disturbance_response,
     reference_step,
 )
-from guidectl.rig import RigProfile
+from guidectl.rig import RigProfile, list_profiles
+
+PROFILES = list_profiles()
 
 
 @pytest.mark.parametrize("name", PROFILES)

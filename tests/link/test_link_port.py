@@ -158,3 +158,20 @@ def test_reconnect_attempts_back_off_instead_of_hammering(bus_pair):
     assert 3 <= len(attempts) <= 4  # at 0, then 0.1, 0.2, 0.4 s after each attempt ended
     assert all(g >= 0.09 for g in gaps), gaps
     assert gaps == sorted(gaps)  # doubling
+
+
+def test_recv_all_returns_what_repeated_recv_would_in_order_and_then_refuses(bus_pair):
+    link, peer = bus_pair
+    assert link.recv_all() == []
+    for k in range(5):
+        send(peer, "EdgeSensor1", Position=k, Status="valid", Counter=k)
+    settle(link, 5)
+    got = link.recv_all()
+    assert [int(r.signals["Counter"]) for r in got] == [0, 1, 2, 3, 4]
+    assert all(r.name == "EdgeSensor1" for r in got)
+    assert link.recv_all() == [] and link.recv(timeout=0) is None  # the buffer was emptied
+    send(peer, "EdgeSensor1", Position=5, Status="valid", Counter=5)
+    settle(link, 6)
+    link.shutdown()
+    with pytest.raises(LinkError, match="shut down"):
+        link.recv_all()  # as recv: a shut-down link refuses, even with frames buffered

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import can
 import pytest
-from conftest import DESIGN, Bench
+from loop_bench import DESIGN, Bench, open_bench
 
 from guidectl.loop.engine import GuideLoop, LoopConfig, Mode
 from guidectl.loop.recorder import read_cycle_log
@@ -72,9 +72,7 @@ def test_splice_bump_is_rejected(tmp_path: Path) -> None:
         text = text.replace(f'{key} = "', f'{key} = "0 mm" # ', 1)
     rig_file = tmp_path / "splice.toml"
     rig_file.write_text(text)
-    from conftest import _bench
-
-    gen = _bench("socketcand", "--no-noise", "--rig", str(rig_file))
+    gen = open_bench("socketcand", "--no-noise", "--rig", str(rig_file))
     bench = next(gen)
     try:
         # the feedback loop alone (with the design's feed-forward from head 1 the splice
