@@ -769,8 +769,8 @@ def execute(task: RunTask, design: Any = None) -> dict[str, Any]:
             design = _design(_design_profile(known, base))
         which = dict(task.known).get("controller", "design")
         controller = design.controller(which)
-        result = {"zn-pid": design.zn, "simc-pi": design.simc}.get(which, design.design)
-        d = result.to_dict()
+        # the design's baselines are computed when first read: only the one this run uses
+        d = getattr(design, {"zn-pid": "zn", "simc-pi": "simc"}.get(which, "design")).to_dict()
         ks, ts = known.entering_span(), truth.entering_span()
         row.update(
             KL=ts.KL,
