@@ -49,7 +49,7 @@ from __future__ import annotations
 import logging
 import math
 import random
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Literal, NamedTuple
 
@@ -143,13 +143,17 @@ class PlantOutputs(NamedTuple):
     exciter_phase: float
 
 
+_Coefficients = Sequence[float] | NDArray[np.float64]
+"""Polynomial coefficients, descending powers of s."""
+
+
 class _Filter2:
     """A proper SISO transfer function of order <= 2, realised as ``a x'' + b x' + c x = u``,
     ``y = d u + e1 x' + e0 x`` so that ``(x, x')`` keeps its meaning when the coefficients
     change; ZOH-discretised at ``dt``. The state and the discrete coefficients are plain
     floats (computed once per :meth:`set`): a step is a handful of float operations."""
 
-    def __init__(self, num: NDArray[np.float64], den: NDArray[np.float64], dt: float) -> None:
+    def __init__(self, num: _Coefficients, den: _Coefficients, dt: float) -> None:
         self.dt = dt
         self.x0 = 0.0
         self.x1 = 0.0
@@ -160,7 +164,7 @@ class _Filter2:
         """The state ``(x, x')`` (first order: ``(x, 0)``)."""
         return self.x0, self.x1
 
-    def set(self, num: NDArray[np.float64], den: NDArray[np.float64]) -> None:
+    def set(self, num: _Coefficients, den: _Coefficients) -> None:
         num = np.atleast_1d(np.asarray(num, dtype=float))
         den = np.atleast_1d(np.asarray(den, dtype=float))
         if den.size == 2:  # first order: b x' + c x = u
@@ -380,13 +384,15 @@ class Plant:
                 self._num_ent.reset(yL=self._w_state[0], yL_dot=self._w_state[1])
                 self._num_ext.reset(yL=self._e_state[0], yL_dot=self._e_state[1])
             return
-        war = dynamics.web_at_roller(ent.KeL, ent.T1, ent.shear_parameter, order=order)
-        ext_tf = dynamics.between_rollers(ext.KeL, ext.T1, p.exit_sensor_fraction, order=order)
-        blocks = [
-            (war.num[0][0], war.den[0][0]),
-            (war.num[0][1], war.den[0][1]),
-            (ext_tf.num[0][0], ext_tf.den[0][0]),
-        ]
+        # the coefficients dynamics.web_at_roller / between_rollers build their transfer
+        # functions from, without python-control's object (a speed ramp rebuilds per step)
+        (n_e0, n_th), den = dynamics.web_at_roller_coefficients(
+            ent.KeL, ent.T1, ent.shear_parameter, order=order
+        )
+        n_ext, d_ext = dynamics.between_rollers_coefficients(
+            ext.KeL, ext.T1, p.exit_sensor_fraction, order=order
+        )
+        blocks = [(n_e0, den), (n_th, den), (n_ext, d_ext)]
         if self._f_e0 is None:
             self._f_e0, self._f_th, self._f_ext = (_Filter2(n, d, self.dt) for n, d in blocks)
         else:

@@ -41,6 +41,7 @@ from guidectl.physics.static import curvature_factor
 
 __all__ = [
     "between_rollers",
+    "between_rollers_coefficients",
     "center_pivoted_steering_guide",
     "fixed_roller",
     "steering_guide",
@@ -50,6 +51,7 @@ __all__ = [
     "transport_lag_guide_response",
     "two_roller_displacement_guide",
     "web_at_roller",
+    "web_at_roller_coefficients",
 ]
 
 
@@ -174,19 +176,41 @@ def web_at_roller(
         Inputs ``["e0", "Ltheta"]`` (m, m), output ``["w"]`` (m). Both paths are
         strictly proper, so no input derivatives are needed to simulate it.
     """
-    T1 = _time_constant("T1", T1)
-    if _order(order) == 1:
-        den = [T1, 1.0]
-        return control.tf([[[1.0], [1.0]]], [[den, den]], inputs=["e0", "Ltheta"], outputs=["w"])
-    ef = end_functions(KL, shear)
-    f1, f2, g1, g2 = (float(v) for v in ef)
-    den = [(1.0 + g2) * T1**2, (f2 + g1) * T1, f1]
+    (e0_num, lt_num), den = web_at_roller_coefficients(KL, T1, shear=shear, order=order)
     return control.tf(
-        [[[g1 * T1, f1], [g2 * T1, f2]]],
+        [[e0_num, lt_num]],
         [[den, den]],
         inputs=["e0", "Ltheta"],
         outputs=["w"],
     )
+
+
+def web_at_roller_coefficients(
+    KL: float, T1: float, shear: float = 0.0, order: int = 2
+) -> tuple[tuple[list[float], list[float]], list[float]]:
+    """:func:`web_at_roller` as plain coefficients, without building a transfer function.
+
+    For a simulation that rebuilds the span on every speed change (python-control's
+    ``TransferFunction`` costs ~0.6 ms to construct): the very numbers
+    :func:`web_at_roller` hands to ``control.tf``.
+
+    Parameters
+    ----------
+    KL, T1, shear, order
+        As for :func:`web_at_roller`.
+
+    Returns
+    -------
+    ((e0_num, Ltheta_num), den)
+        Numerators of the ``e0`` and ``L theta_r`` paths and their common denominator,
+        descending powers of ``s``.
+    """
+    T1 = _time_constant("T1", T1)
+    if _order(order) == 1:
+        return ([1.0], [1.0]), [T1, 1.0]
+    ef = end_functions(KL, shear)
+    f1, f2, g1, g2 = (float(v) for v in ef)
+    return ([g1 * T1, f1], [g2 * T1, f2]), [(1.0 + g2) * T1**2, (f2 + g1) * T1, f1]
 
 
 def steering_guide_disturbance(
@@ -259,19 +283,28 @@ def between_rollers(
     control.TransferFunction
         Unity DC gain.
     """
+    return control.tf(*between_rollers_coefficients(KL, T2, x_over_L, order=order))
+
+
+def between_rollers_coefficients(
+    KL: float, T2: float, x_over_L: float, order: int = 2
+) -> tuple[list[float], list[float]]:
+    """:func:`between_rollers` as plain ``(num, den)`` coefficients (descending powers of
+    ``s``), without building a transfer function; arguments as for :func:`between_rollers`.
+    """
     T2 = _time_constant("T2", T2)
     xi = _finite("x_over_L", x_over_L)
     if not 0.0 <= xi <= 1.0:
         raise PhysicsInputError(f"x_over_L must lie in [0, 1] (got {x_over_L!r})")
     if _order(order) == 1:
-        return control.tf([T2 * (1.0 - xi), 1.0], [T2, 1.0])
+        return [T2 * (1.0 - xi), 1.0], [T2, 1.0]
     ef = end_functions(KL)
     f1 = float(ef.f1)
     kc = float(curvature_factor(KL))
     f4, f5 = (float(v) for v in span_point_functions(KL, xi))
     num = [T2**2 / f1 * (1.0 - f5), T2 * (kc * (1.0 - f5) + f4), 1.0]
     den = [T2**2 / f1, kc * T2, 1.0]
-    return control.tf(num, den)
+    return num, den
 
 
 def center_pivoted_steering_guide(T1: float, L_over_C: float) -> control.TransferFunction:

@@ -206,3 +206,21 @@ def test_web_at_roller_recovers_the_steering_guide(order: int, shear: float) -> 
         h = model(1j * w)
         assert 1 - h[0, 0] + r * h[0, 1] == pytest.approx(complex(gz(1j * w)), rel=1e-12)
         assert h[0, 0] == pytest.approx(complex(g0(1j * w)), rel=1e-12)
+
+
+@pytest.mark.parametrize(("order", "shear"), [(1, 0.0), (2, 0.0), (2, 0.1)])
+def test_the_plain_coefficients_are_the_transfer_functions(order: int, shear: float) -> None:
+    """What the virtual rig rebuilds on a speed change without python-control is what the
+    transfer functions hold, and their responses agree with the steering guide's (above)."""
+    KL, T1 = 1.5, 0.9
+    (n_e0, n_th), den = dynamics.web_at_roller_coefficients(KL, T1, shear=shear, order=order)
+    tf = dynamics.web_at_roller(KL, T1, shear=shear, order=order)
+    for got, want in ((n_e0, tf.num[0][0]), (n_th, tf.num[0][1]), (den, tf.den[0][0])):
+        # the same polynomial: control.tf drops leading zeros (g1 = g2 = 0 without shear)
+        np.testing.assert_array_equal(np.trim_zeros(np.asarray(got, dtype=float), "f"), want)
+    num, den2 = dynamics.between_rollers_coefficients(KL, 1.3, 0.4, order=order)
+    between = dynamics.between_rollers(KL, 1.3, 0.4, order=order)
+    np.testing.assert_array_equal(np.asarray(num, dtype=float), between.num[0][0])
+    np.testing.assert_array_equal(np.asarray(den2, dtype=float), between.den[0][0])
+    with pytest.raises(PhysicsInputError, match="x_over_L"):
+        dynamics.between_rollers_coefficients(KL, 1.3, 1.5, order=order)
