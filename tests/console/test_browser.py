@@ -134,7 +134,7 @@ def test_manual_key_changes_the_loop_mode(browser: Any, console: Console) -> Non
     try:
         browser.find_element(By.ID, "mode-manual").click()
         st = console.wait_state(lambda s: s["mode"] == "manual", timeout=5)
-        t_manual = [e["t"] for e in st["events"] if e["detail"] == "auto -> manual"][-1]
+        t_manual = [e["t"] for e in st["events"] if e["detail"] == "auto -> manual"][0]
         WebDriverWait(browser, 5).until(lambda d: d.find_element(By.ID, "mode").text == "manual")
         assert "active" in browser.find_element(By.ID, "mode-manual").get_attribute("class")
         # the cycle log records the loop in manual mode (its rows are written in blocks)
@@ -150,7 +150,13 @@ def test_manual_key_changes_the_loop_mode(browser: Any, console: Console) -> Non
         # may skip cycles there, so compare with the rows, not with a fixed time)
         times = [float(r[cols.index("t_s")]) for r in rows]
         first_after = min(t for t in times if t > t_manual - 1e-9)
-        assert float(manual[0][cols.index("t_s")]) == pytest.approx(first_after, abs=1.5e-3)
+        ti, mi = cols.index("t_s"), cols.index("mode")
+        k = [r[mi] for r in rows].index("manual")
+        around = [(r[ti], r[mi]) for r in rows[max(0, k - 3) : k + 3]]
+        events = [(e["t"], e["name"], e["detail"]) for e in st["events"]]
+        assert float(manual[0][cols.index("t_s")]) == pytest.approx(first_after, abs=1.5e-3), (
+            f"first manual row {around} against the events {events}"
+        )
     finally:
         browser.find_element(By.ID, "mode-auto").click()
         console.wait_state(lambda s: s["mode"] == "auto", timeout=5)
