@@ -9,8 +9,22 @@ producer: the actuator's own SYNC thread stops (:meth:`Cia402Actuator.take_sync`
 With ``pump`` (the default) this thread also reads the drive's bus
 (:meth:`Cia402Actuator.take_receive` / :meth:`~Cia402Actuator.pump`): the TPDO is
 received, decoded and answered on one thread, with no hand-off from canopen's notifier
-thread. Frames that arrive while the cycle computes or sleeps (heartbeats, EMCY) wait
-in the socket until the next :meth:`wait`, less than a period.
+thread. Frames that arrive while the cycle computes (heartbeats, EMCY) wait in the
+socket until the next :meth:`wait`, less than a period.
+
+Given the rig port's ``sensors`` (a :class:`~guidectl.link.port.LinkPort`), it reads the
+sensors' link too (:meth:`~guidectl.link.base.RigLink.receive_in_caller`, the link's
+receive thread stops; again after a reconnect), so when the TPDO arrives no other Python
+thread is busy receiving and the cycle reads, computes and sends its RPDO without
+waiting for the interpreter. It waits in slices, through python-can's public ``recv``
+only: it blocks on the drive's bus for at most :data:`WAIT_SLICE_S` (python-can waits on
+its own socket inside, so a TPDO is taken at once), and between slices it hands the
+sensors' link what has arrived (:meth:`~guidectl.link.base.RigLink.pump`,
+:data:`LINK_POLL_S` at a time, while frames keep coming, for at most
+:data:`LINK_BUDGET_S`). A sensor frame waits at most a slice; a TPDO that arrives while
+the link is pumped waits for that pump. Sensor frames that arrive with or after the TPDO
+wait until the RPDO is out. A link kind with its own receive thread only (serial) keeps
+it.
 
 Options for the tail of TPDO in → RPDO out: ``sched_fifo`` (SCHED_FIFO for this thread;
 needs root or CAP_SYS_NICE, a refusal is logged) and ``switch_interval_s``
@@ -27,12 +41,35 @@ import time
 from typing import Any
 
 from guidectl.canopen.drive import Cia402Actuator
-from guidectl.errors import ConfigError
+from guidectl.errors import ConfigError, LinkError
+from guidectl.link.base import RigLink
+from guidectl.link.port import LinkPort
 from guidectl.loop.timing import LatencyHistogram, RealtimeClock
 
-__all__ = ["SyncClock"]
+__all__ = ["TPDO_TO_RPDO_TARGET_US", "SyncClock"]
 
 log = logging.getLogger(__name__)
+
+TPDO_TO_RPDO_TARGET_US = 300.0
+"""Issue 14's target for the drive's TPDO in → RPDO out, p99, µs."""
+
+WAIT_SLICE_S = 100e-6
+"""Longest block on the drive's bus before the sensors' link is served (s). Measured
+(cia402_table, 3 seeds x 20 s, SCHED_FIFO, load 6-9): 100 µs with a 60 µs budget gave
+TPDO -> RPDO p99 214 µs and true error p99 129 µm, 150 µs with 30 µs 223 µs and 192 µm."""
+
+LINK_POLL_S = 10e-6
+"""One :meth:`~guidectl.link.base.RigLink.pump` of the sensors' link between slices (s;
+it blocks this long when nothing has come: with 0 it would not read at all)."""
+
+LINK_BUDGET_S = 60e-6
+"""After a SYNC (its TPDO is due), the sensors' link is pumped again while frames come
+for up to this long per slice (s); before the SYNC, until it is due."""
+LINK_BUDGET_NS = round(LINK_BUDGET_S * 1e9)
+
+CATCH_UP_S = 1.0
+"""At :meth:`SyncClock.start`, at most how long the frames queued on both connections
+are read before the first SYNC (s)."""
 
 
 class SyncClock:
@@ -52,6 +89,8 @@ class SyncClock:
         Pin the process to this CPU.
     switch_interval_s : float, optional
         :func:`sys.setswitchinterval` while the clock runs (restored by :meth:`close`).
+    sensors : LinkPort, optional
+        The rig's sensors: with ``pump``, their link is read in this thread as well.
     """
 
     def __init__(
@@ -63,6 +102,7 @@ class SyncClock:
         sched_fifo: int | None = None,
         cpu: int | None = None,
         switch_interval_s: float | None = None,
+        sensors: LinkPort | None = None,
     ) -> None:
         if switch_interval_s is not None and not 0 < switch_interval_s <= 0.1:
             raise ConfigError(
@@ -85,14 +125,35 @@ class SyncClock:
         self._old_interval: float | None = None
         self._next_sync = 0
         self._last_sync = 0
+        self._last_tpdo = 0
         self._cycle_start = 0
         self._k = 0
         self._seq = 0
+        self.sensors = sensors
+        self.link: RigLink | None = None
+        """The sensors' link this thread receives for (``None``: its own thread does)."""
+        self.link_frames = 0
+        """Frames the sensors' link received while this thread read it."""
+        self.link_pumps = 0
+        self.sensors_in_thread = False
+        """The sensors' link was read in this thread (at some time of the run)."""
+        self._tapped: RigLink | None = None
+        self._taken: RigLink | None = None
+        self._following = False
+        self._running = False
 
     def start(self) -> None:
         """Take SYNC (and the bus) from the drive's threads; the first SYNC goes now."""
         if self.pump:  # first: stopping the notifier takes up to its cycle (1 s)
             self.drive.take_receive()
+        self._running = True
+        if self.pump and self.sensors is not None:
+            self._take_link(self.sensors.link)
+            if not self._following:
+                self.sensors.on_swap(self._take_link)
+                self._following = True
+            if self.link is not None:
+                self._catch_up()
         self.drive.take_sync()
         if self.switch_interval_s is not None:
             self._old_interval = sys.getswitchinterval()
@@ -106,6 +167,69 @@ class SyncClock:
 
     def now_s(self) -> float:
         return self._sched.now_s()
+
+    # -- the sensors' link ------------------------------------------------------------------
+    def _take_link(self, link: RigLink) -> None:
+        """Receive for ``link`` in this thread (a reconnect's new link too)."""
+        self.link = None
+        if not self._running or link.closed:
+            return
+        if not link.caller_driven:
+            if not link.receive_in_caller(True):
+                log.info("SyncClock: %s keeps its receive thread (it has no other)", link)
+                return
+            self._taken = link
+        if self._tapped is not link:  # counts its frames: pump again while they come
+            link.add_frame_tap(self._count_frame)
+            self._tapped = link
+        self.link = link
+        self.sensors_in_thread = True
+
+    def _count_frame(self, arbitration_id: int, data: bytes, stamp: float, is_rx: bool) -> None:
+        if is_rx and self.link is not None:  # not the receive thread's, after finish()
+            self.link_frames += 1
+
+    def _give_link(self) -> None:
+        taken, self._taken, self.link = self._taken, None, None
+        if taken is not None and not taken.closed:
+            taken.receive_in_caller(False)
+
+    def _catch_up(self) -> None:
+        """Before the first SYNC of this thread (the drive's SYNC thread still runs): read
+        what both connections queued meanwhile (python-can parses slower than the
+        frames come while another thread reads too), until both have nothing left, at most
+        :data:`CATCH_UP_S`, so the first cycles do not start behind."""
+        end = time.monotonic() + CATCH_UP_S
+        while self.link is not None and time.monotonic() < end:
+            done = self.drive.catch_up(1e-3)
+            seen = self.link_frames
+            self._serve_link(time.perf_counter_ns() + 1_000_000)
+            if done and self.link_frames - seen <= 1:
+                break
+        else:
+            if self.link is not None:
+                log.warning("SyncClock: still behind after %.1f s of catching up", CATCH_UP_S)
+        self.drive.flush_deferred()
+
+    def _serve_link(self, until_ns: int) -> None:
+        """Between two slices: hand the sensors' link the frames that have come, pumping
+        again while they keep coming, up to ``until_ns`` (:func:`time.perf_counter_ns`)."""
+        link = self.link
+        assert link is not None
+        if link.closed or not link.healthy:
+            self.link = None  # the port reconnects; its new link comes by on_swap
+            return
+        end = until_ns
+        try:
+            while True:
+                seen = self.link_frames
+                link.pump(LINK_POLL_S)
+                self.link_pumps += 1
+                if self.link_frames == seen or time.perf_counter_ns() >= end:
+                    return
+        except LinkError as exc:
+            log.info("SyncClock: %s no longer pumped (%s)", link, exc)
+            self.link = None
 
     def _sync_if_due(self, now: int) -> None:
         if now < self._next_sync:
@@ -123,6 +247,7 @@ class SyncClock:
         """Send each SYNC at its deadline and wait for the next TPDO; ns from its arrival
         to now (0 on a timeout)."""
         since = time.perf_counter_ns()
+        self.drive.flush_deferred()  # canopen sees the last TPDO (the RPDO is out)
         while True:
             now = time.perf_counter_ns()
             self._sync_if_due(now)
@@ -130,7 +255,15 @@ class SyncClock:
                 self.missed += 1
                 return 0
             wait_s = max(0, min(self._next_sync, since + self._timeout_ns) - now) * 1e-9
-            if self.pump:
+            if self.link is not None:
+                fb = self.drive.pump(min(wait_s, WAIT_SLICE_S), self._seq)
+                if fb is None and self.link is not None:
+                    # a TPDO is due only after a SYNC: until then the link gets the time
+                    # it needs (no backlog builds up), afterwards a short turn
+                    awaiting = self._last_sync > self._last_tpdo
+                    budget = time.perf_counter_ns() + LINK_BUDGET_NS
+                    self._serve_link(budget if awaiting else max(budget, self._next_sync))
+            elif self.pump:
                 fb = self.drive.pump(wait_s, self._seq)
             else:
                 fb = self.drive.wait_feedback(wait_s, self._seq)
@@ -138,6 +271,7 @@ class SyncClock:
                 self._seq = self.drive.feedback_seq
                 t_in = self.drive.tpdo_perf_ns
                 self.sync_to_tpdo.add(t_in - self._last_sync)
+                self._last_tpdo = t_in
                 late = max(0, time.perf_counter_ns() - t_in)
                 self.lateness.add(late)
                 return late
@@ -159,7 +293,10 @@ class SyncClock:
 
     def finish(self) -> None:
         """The run is over: the loop's thread gets its scheduling (and the collector its
-        frozen objects) back, as from :meth:`RealtimeClock.finish`."""
+        frozen objects) back, as from :meth:`RealtimeClock.finish`; the sensors' link
+        gets its receive thread back."""
+        self._running = False
+        self._give_link()
         self._sched.finish()
 
     def close(self) -> None:
@@ -173,11 +310,14 @@ class SyncClock:
     def summary(self) -> dict[str, Any]:
         """The ``loop`` object of the run summary: cycles (one per TPDO), the wake-up after
         the TPDO (``p50_us`` ...), compute, SYNC lateness against its deadline, SYNC →
-        TPDO (the drive's answer), TPDO waits that timed out (``overruns``)."""
+        TPDO (the drive's answer), TPDO waits that timed out (``overruns``), and the
+        drive's TPDO in → RPDO out (``tpdo_to_rpdo_p50_us`` / ``_p99_us``, against
+        :data:`TPDO_TO_RPDO_TARGET_US`; see :meth:`Cia402Actuator.timing`)."""
 
         def pct(h: LatencyHistogram, q: float) -> float:
             return h.percentile_us(q)
 
+        timing = self.drive.timing()
         return {
             "clock": "sync",
             "rate_hz": self.rate_hz,
@@ -195,5 +335,11 @@ class SyncClock:
             "sync_to_tpdo_p50_us": pct(self.sync_to_tpdo, 50),
             "sync_to_tpdo_p99_us": pct(self.sync_to_tpdo, 99),
             "pump": self.pump,
+            "tpdo_to_rpdo_p50_us": timing.p50_us,
+            "tpdo_to_rpdo_p99_us": timing.p99_us,
+            "tpdo_to_rpdo_target_p99_us": TPDO_TO_RPDO_TARGET_US,
+            "sensors_in_thread": self.sensors_in_thread,
+            "sensor_frames_in_thread": self.link_frames,
+            "sensor_pumps": self.link_pumps,
             "switch_interval_s": self.switch_interval_s or sys.getswitchinterval(),
         }
