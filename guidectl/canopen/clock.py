@@ -35,7 +35,9 @@ Python thread may keep the interpreter before this one gets it; CPython's defaul
 
 from __future__ import annotations
 
+import gc
 import logging
+import select
 import sys
 import time
 from typing import Any
@@ -43,8 +45,10 @@ from typing import Any
 from guidectl.canopen.drive import Cia402Actuator
 from guidectl.errors import ConfigError, LinkError
 from guidectl.link.base import RigLink
+from guidectl.link.contracts import Timed
 from guidectl.link.port import LinkPort
 from guidectl.loop.timing import LatencyHistogram, RealtimeClock
+from guidectl.protocol.messages import SliderFeedback
 
 __all__ = ["TPDO_TO_RPDO_TARGET_US", "SyncClock"]
 
@@ -66,6 +70,17 @@ LINK_BUDGET_S = 60e-6
 """After a SYNC (its TPDO is due), the sensors' link is pumped again while frames come
 for up to this long per slice (s); before the SYNC, until it is due."""
 LINK_BUDGET_NS = round(LINK_BUDGET_S * 1e9)
+
+LINK_LAG_LIMIT_S = 20e-3
+"""A sensors' link whose frames wait longer than this (s, its
+:meth:`~guidectl.link.can_link.CanLink.receive_lag`) before this thread reads them ...
+"""
+LINK_BEHIND_LIMIT_S = 0.2
+"""... for longer than this (s) has fallen behind in the loop's thread: its frames are
+older than their receive time (when they are handed up) says, and the controller would
+act on late samples without a stale-sensor fault. It gets its receive thread back
+(:meth:`SyncClock._return_link`). A stall that the thread catches up on stays here."""
+LINK_BEHIND_LIMIT_NS = round(LINK_BEHIND_LIMIT_S * 1e9)
 
 CATCH_UP_S = 1.0
 """At :meth:`SyncClock.start`, at most how long the frames queued on both connections
@@ -141,11 +156,28 @@ class SyncClock:
         self._taken: RigLink | None = None
         self._following = False
         self._running = False
+        self._fd_link: RigLink | None = None
+        self._fd_pair: tuple[int, int] | None = None
+        self._link_more = False
+        self._lag_since = 0
+        self.link_lag_max_s = 0.0
+        """The largest receive lag of the sensors' link while this thread read it (s;
+        :meth:`~guidectl.link.can_link.CanLink.receive_lag`): frames that waited unread,
+        sensor data older than its receive time says."""
+        self.link_returned_s: float | None = None
+        """When (loop time, s) the sensors' link got its receive thread back because it
+        fell behind here (``None``: it did not)."""
 
     def start(self) -> None:
         """Take SYNC (and the bus) from the drive's threads; the first SYNC goes now."""
         if self.pump:  # first: stopping the notifier takes up to its cycle (1 s)
             self.drive.take_receive()
+        if self._sched.freeze_gc:
+            # the full collection RealtimeClock.start makes takes 0.1-0.2 s with the
+            # design's libraries loaded: here, before the catch-up, not after it (the
+            # frozen objects are not traversed again there)
+            gc.collect()
+            gc.freeze()
         self._running = True
         if self.pump and self.sensors is not None:
             self._take_link(self.sensors.link)
@@ -174,6 +206,8 @@ class SyncClock:
         self.link = None
         if not self._running or link.closed:
             return
+        if self.link_returned_s is not None:  # it fell behind here once: its own thread
+            return
         if not link.caller_driven:
             if not link.receive_in_caller(True):
                 log.info("SyncClock: %s keeps its receive thread (it has no other)", link)
@@ -194,6 +228,22 @@ class SyncClock:
         if taken is not None and not taken.closed:
             taken.receive_in_caller(False)
 
+    def _return_link(self, lag_s: float) -> None:
+        """The sensors' link fell behind in this thread (its frames waited ``lag_s``:
+        they are older than their receive time says): it gets its receive thread back
+        for the rest of the run (as without ``sensors``)."""
+        link = self.link
+        self._give_link()
+        if link is not None and not link.closed and link.caller_driven:
+            link.receive_in_caller(False)  # taken by someone else before: a thread anyway
+        self._link_more = False
+        self.link_returned_s = self.now_s()
+        log.warning(
+            "SyncClock: the sensors' link fell %.0f ms behind in the loop's thread (more "
+            "frames than it can read); it gets its receive thread back",
+            lag_s * 1e3,
+        )
+
     def _catch_up(self) -> None:
         """Before the first SYNC of this thread (the drive's SYNC thread still runs): read
         what both connections queued meanwhile (python-can parses slower than the
@@ -203,33 +253,91 @@ class SyncClock:
         while self.link is not None and time.monotonic() < end:
             done = self.drive.catch_up(1e-3)
             seen = self.link_frames
-            self._serve_link(time.perf_counter_ns() + 1_000_000)
+            self._serve_link(time.perf_counter_ns() + 1_000_000, track=False)
             if done and self.link_frames - seen <= 1:
                 break
         else:
             if self.link is not None:
                 log.warning("SyncClock: still behind after %.1f s of catching up", CATCH_UP_S)
+        self._link_more = False
         self.drive.flush_deferred()
 
-    def _serve_link(self, until_ns: int) -> None:
-        """Between two slices: hand the sensors' link the frames that have come, pumping
-        again while they keep coming, up to ``until_ns`` (:func:`time.perf_counter_ns`)."""
+    def _serve_link(self, until_ns: int, track: bool = True) -> bool:
+        """Hand the sensors' link the frames that have come, pumping again while they
+        keep coming, up to ``until_ns`` (:func:`time.perf_counter_ns`); whether it was
+        cut there (frames still coming). With ``track``, a link that has not run dry for
+        :data:`LINK_BEHIND_LIMIT_S` is handed back to its receive thread
+        (:meth:`_return_link`)."""
         link = self.link
         assert link is not None
         if link.closed or not link.healthy:
             self.link = None  # the port reconnects; its new link comes by on_swap
-            return
-        end = until_ns
+            return False
+        more = False
         try:
             while True:
                 seen = self.link_frames
                 link.pump(LINK_POLL_S)
                 self.link_pumps += 1
-                if self.link_frames == seen or time.perf_counter_ns() >= end:
-                    return
+                if self.link_frames == seen:
+                    break
+                if time.perf_counter_ns() >= until_ns:
+                    more = True
+                    break
         except LinkError as exc:
             log.info("SyncClock: %s no longer pumped (%s)", link, exc)
             self.link = None
+        self._link_more = more
+        if track and self.link is not None:
+            self._check_lag(link)
+        return more
+
+    def _check_lag(self, link: RigLink) -> None:
+        """A link whose frames have waited more than :data:`LINK_LAG_LIMIT_S` for longer
+        than :data:`LINK_BEHIND_LIMIT_S` gets its receive thread back."""
+        lag_of = getattr(link, "receive_lag", None)
+        lag = None if lag_of is None else lag_of()
+        if lag is None:
+            return
+        self.link_lag_max_s = max(self.link_lag_max_s, lag)
+        if lag <= LINK_LAG_LIMIT_S:
+            self._lag_since = 0
+            return
+        now = time.perf_counter_ns()
+        if not self._lag_since:
+            self._lag_since = now
+        elif now - self._lag_since > LINK_BEHIND_LIMIT_NS:
+            self._return_link(lag)
+
+    def _fds(self) -> tuple[int, int] | None:
+        """The descriptors of the drive's bus and the sensors' link, when both have one
+        (socketcand, SocketCAN; not python-can's ``virtual``)."""
+        link = self.link
+        if link is None:
+            return None
+        if link is not self._fd_link:
+            fileno = getattr(link, "fileno", None)
+            try:
+                pair = None if fileno is None else (self.drive.fileno(), int(fileno()))
+            except (NotImplementedError, OSError, ValueError):
+                pair = None
+            self._fd_link, self._fd_pair = link, pair
+        return self._fd_pair
+
+    def _poll_both(self, fds: tuple[int, int], wait_s: float) -> Timed[SliderFeedback] | None:
+        """One turn of the wait on both connections: the drive's frames that have come
+        (up to the TPDO: its feedback), else one turn of the sensors' link (at most
+        :data:`LINK_BUDGET_S`) if it has frames, else block on both until one has
+        (``select``), at most ``wait_s``. The thread never idles while frames wait."""
+        fb = self.drive.poll(self._seq)
+        if fb is not None:
+            return fb
+        if self._link_more or select.select([fds[1]], [], [], 0)[0]:
+            self._serve_link(time.perf_counter_ns() + LINK_BUDGET_NS)
+            return None
+        if wait_s > 0:
+            select.select(list(fds), [], [], wait_s)
+        return None
 
     def _sync_if_due(self, now: int) -> None:
         if now < self._next_sync:
@@ -255,7 +363,10 @@ class SyncClock:
                 self.missed += 1
                 return 0
             wait_s = max(0, min(self._next_sync, since + self._timeout_ns) - now) * 1e-9
-            if self.link is not None:
+            fds = self._fds()
+            if fds is not None:
+                fb = self._poll_both(fds, wait_s)
+            elif self.link is not None:
                 fb = self.drive.pump(min(wait_s, WAIT_SLICE_S), self._seq)
                 if fb is None and self.link is not None:
                     # a TPDO is due only after a SYNC: until then the link gets the time
@@ -341,5 +452,7 @@ class SyncClock:
             "sensors_in_thread": self.sensors_in_thread,
             "sensor_frames_in_thread": self.link_frames,
             "sensor_pumps": self.link_pumps,
+            "sensor_lag_max_ms": self.link_lag_max_s * 1e3,
+            "sensor_thread_back_s": self.link_returned_s,
             "switch_interval_s": self.switch_interval_s or sys.getswitchinterval(),
         }

@@ -95,6 +95,11 @@ def _step(state: str, target: str) -> int:
     return int(State402.TRANSITIONTABLE.get((state, nxt), State402.CW_SHUTDOWN))
 
 
+_SKIPPED: tuple[int, bytearray, float] = (-1, bytearray(), 0.0)
+"""What :meth:`Cia402Actuator._read` returns for an error or remote frame (read, not
+for canopen)."""
+
+
 @dataclass(frozen=True)
 class DriveFault:
     """A drive fault: the EMCY code (0 if only the statusword showed it) and its text."""
@@ -369,8 +374,10 @@ class Cia402Actuator:
             log.debug("drive bus: %s", exc)
             time.sleep(max(0.0, timeout))  # a closed connection raises at once: never spin
             return None
-        if msg is None or msg.is_error_frame or msg.is_remote_frame:
+        if msg is None:
             return None
+        if msg.is_error_frame or msg.is_remote_frame:
+            return _SKIPPED
         return msg.arbitration_id, msg.data, msg.timestamp
 
     def pump(self, timeout: float, after: int | None = None) -> Timed[SliderFeedback] | None:
@@ -390,9 +397,32 @@ class Cia402Actuator:
             if left <= 0:
                 return None
             frame = self._read(left)
-            if frame is not None:
+            if frame is not None and frame is not _SKIPPED:
                 self._dispatch(*frame)
         return self._feedback
+
+    def poll(self, after: int) -> Timed[SliderFeedback] | None:
+        """Without blocking: read what the drive's bus has received already (each frame as
+        :meth:`pump` does) until a TPDO1 after ``after`` (:attr:`feedback_seq`): its
+        feedback; ``None`` once nothing is left (python-can's ``recv(0)`` returned
+        nothing, so a ``select`` on :meth:`fileno` may wait). Needs :meth:`take_receive`."""
+        self.flush_deferred()
+        while self._fb_seq == after:
+            frame = self._read(0.0)
+            if frame is None:
+                return None
+            if frame is not _SKIPPED:
+                self._dispatch(*frame)
+        return self._feedback
+
+    def fileno(self) -> int:
+        """The descriptor of the drive's bus (python-can's ``fileno``), to wait on it
+        beside another connection; ``NotImplementedError`` without one (``virtual``,
+        disconnected)."""
+        bus = self.network.bus
+        if bus is None:
+            raise NotImplementedError("the drive's bus is not connected")
+        return int(bus.fileno())
 
     def catch_up(self, timeout: float) -> bool:
         """Without blocking, read what the drive's bus has received already (each frame as
@@ -403,7 +433,8 @@ class Cia402Actuator:
             frame = self._read(0.0)
             if frame is None:
                 return True
-            self._dispatch(*frame)
+            if frame is not _SKIPPED:
+                self._dispatch(*frame)
         return False
 
     def _dispatch(self, can_id: int, data: bytearray, stamp: float) -> None:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 
@@ -190,8 +191,44 @@ def test_sync_clock_reads_a_virtual_sensor_link_in_its_thread(sim_rig, actuator)
         link.shutdown()
     assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
     # the rig sends its frames every 1 ms: about a second of them, all handed up here
-    assert got > 500 and summary["sensor_frames_in_thread"] >= got, summary
+    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (summary["sensor_thread_back_s"], summary)
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
+
+
+def test_sync_clock_hands_back_a_sensor_link_that_falls_behind(sim_rig, actuator) -> None:
+    """A sensors' link whose frames the clock's thread cannot read as fast as they come
+    (here each costs 300 us of work in that thread only; on a loaded machine the thread's
+    share of a core did it) gets its receive thread back, so its frames do not pile up.
+    Before, the backlog grew without end, each frame was stamped as received when it was
+    finally handed up, so nothing looked stale, and the loop guided on samples seconds
+    old (issue 14: ``guidectl run --actuator cia402`` did not guide in 2 of 5 runs)."""
+    link = open_link("virtual", channel=sim_rig.channel)
+    sensors = LinkPort(link, Plausibility.for_profile(load_profile(), RIG_CYCLE_US * 1e-6))
+    loop_thread = threading.get_ident()
+
+    def slow_in_the_loop(name: str, signals: object, t_rx: float) -> None:
+        if threading.get_ident() == loop_thread:
+            end = time.perf_counter() + 300e-6
+            while time.perf_counter() < end:
+                pass
+
+    link.add_listener(slow_in_the_loop)
+    clock = SyncClock(actuator, RATE_HZ, sensors=sensors)
+    try:
+        clock.start()
+        _run(clock, actuator, 1e-3, 0.0, syncs=500)
+        # python-can's own queue of the link's bus: what has come and is not read yet
+        backlog = link.bus.queue.qsize()
+        threaded = not link.caller_driven
+        summary = clock.summary()
+    finally:
+        clock.close()
+        sensors.close()
+        link.shutdown()
+    # the rig sends about 8 frames per 1 ms: 100 is what comes in about 12 ms
+    assert backlog < 100, (backlog, summary)
+    assert threaded and summary["sensor_thread_back_s"] is not None, summary
+    assert summary["sensor_lag_max_ms"] > 20, summary
 
 
 @pytest.mark.integration
@@ -234,7 +271,7 @@ def test_sync_clock_reads_the_socketcand_sensor_link_in_its_thread() -> None:
             port.close()
             link.shutdown()
     assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
-    assert got > 500 and summary["sensor_frames_in_thread"] >= got, summary
+    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (summary["sensor_thread_back_s"], summary)
     assert fresh > 100, summary
     assert summary["cycles"] > 300, summary
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
