@@ -191,7 +191,8 @@ def test_sync_clock_reads_a_virtual_sensor_link_in_its_thread(sim_rig, actuator)
         link.shutdown()
     assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
     # the rig sends its frames every 1 ms: about a second of them, all handed up here
-    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (summary["sensor_thread_back_s"], summary)
+    back = summary["sensor_thread_back_s"]  # when it fell behind here, if it did
+    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (back, summary)
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
 
 
@@ -271,7 +272,8 @@ def test_sync_clock_reads_the_socketcand_sensor_link_in_its_thread() -> None:
             port.close()
             link.shutdown()
     assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
-    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (summary["sensor_thread_back_s"], summary)
+    back = summary["sensor_thread_back_s"]  # when it fell behind here, if it did
+    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (back, summary)
     assert fresh > 100, summary
     assert summary["cycles"] > 300, summary
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
