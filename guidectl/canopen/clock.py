@@ -16,15 +16,23 @@ Given the rig port's ``sensors`` (a :class:`~guidectl.link.port.LinkPort`), it r
 sensors' link too (:meth:`~guidectl.link.base.RigLink.receive_in_caller`, the link's
 receive thread stops; again after a reconnect), so when the TPDO arrives no other Python
 thread is busy receiving and the cycle reads, computes and sends its RPDO without
-waiting for the interpreter. It waits in slices, through python-can's public ``recv``
-only: it blocks on the drive's bus for at most :data:`WAIT_SLICE_S` (python-can waits on
-its own socket inside, so a TPDO is taken at once), and between slices it hands the
-sensors' link what has arrived (:meth:`~guidectl.link.base.RigLink.pump`,
-:data:`LINK_POLL_S` at a time, while frames keep coming, for at most
-:data:`LINK_BUDGET_S`). A sensor frame waits at most a slice; a TPDO that arrives while
-the link is pumped waits for that pump. Sensor frames that arrive with or after the TPDO
-wait until the RPDO is out. A link kind with its own receive thread only (serial) keeps
-it.
+waiting for the interpreter. With descriptors on both connections (socketcand,
+SocketCAN) it waits on both at once (``select``): the drive's frames first
+(:meth:`Cia402Actuator.poll`), then turns of the sensors' link
+(:meth:`~guidectl.link.base.RigLink.pump`, :data:`LINK_POLL_S` at a time, while frames
+keep coming, at most :data:`LINK_BUDGET_S` a turn); it never idles while frames wait.
+Without (python-can's ``virtual``) it waits in slices: it blocks on the drive's bus for
+at most :data:`WAIT_SLICE_S` and hands the sensors' link what has arrived between them.
+A TPDO that arrives while the link is pumped waits for that pump. Sensor frames that
+arrive with or after the TPDO wait until the RPDO is out. A link kind with its own
+receive thread only (serial) keeps it.
+
+The thread parses every frame of both connections: on a loaded machine it may not keep
+up, and the frames that wait in the socket look fresh when they are handed up (their
+receive time is then). A sensors' link whose receive lag
+(:meth:`~guidectl.link.can_link.CanLink.receive_lag`) stays above
+:data:`LINK_LAG_LIMIT_S` for :data:`LINK_BEHIND_LIMIT_S` gets its receive thread back
+for the rest of the run (:attr:`SyncClock.link_returned_s`).
 
 Options for the tail of TPDO in → RPDO out: ``sched_fifo`` (SCHED_FIFO for this thread;
 needs root or CAP_SYS_NICE, a refusal is logged) and ``switch_interval_s``
