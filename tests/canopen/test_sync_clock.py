@@ -5,9 +5,12 @@ virtual rig."""
 
 from __future__ import annotations
 
+import fcntl
 import json
+import struct
 import subprocess
 import sys
+import termios
 import threading
 import time
 from collections.abc import Iterator
@@ -196,6 +199,18 @@ def test_sync_clock_reads_a_virtual_sensor_link_in_its_thread(sim_rig, actuator)
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
 
 
+def _slow_in(thread: int):
+    """A frame listener that works 300 us per frame in ``thread`` only."""
+
+    def slow(name: str, signals: object, t_rx: float) -> None:
+        if threading.get_ident() == thread:
+            end = time.perf_counter() + 300e-6
+            while time.perf_counter() < end:
+                pass
+
+    return slow
+
+
 def test_sync_clock_hands_back_a_sensor_link_that_falls_behind(sim_rig, actuator) -> None:
     """A sensors' link whose frames the clock's thread cannot read as fast as they come
     (here each costs 300 us of work in that thread only; on a loaded machine the thread's
@@ -205,15 +220,7 @@ def test_sync_clock_hands_back_a_sensor_link_that_falls_behind(sim_rig, actuator
     old (issue 14: ``guidectl run --actuator cia402`` did not guide in 2 of 5 runs)."""
     link = open_link("virtual", channel=sim_rig.channel)
     sensors = LinkPort(link, Plausibility.for_profile(load_profile(), RIG_CYCLE_US * 1e-6))
-    loop_thread = threading.get_ident()
-
-    def slow_in_the_loop(name: str, signals: object, t_rx: float) -> None:
-        if threading.get_ident() == loop_thread:
-            end = time.perf_counter() + 300e-6
-            while time.perf_counter() < end:
-                pass
-
-    link.add_listener(slow_in_the_loop)
+    link.add_listener(_slow_in(threading.get_ident()))
     clock = SyncClock(actuator, RATE_HZ, sensors=sensors)
     try:
         clock.start()
@@ -278,3 +285,41 @@ def test_sync_clock_reads_the_socketcand_sensor_link_in_its_thread() -> None:
     assert summary["cycles"] > 300, summary
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
     assert summary["tpdo_to_rpdo_target_p99_us"] == TPDO_TO_RPDO_TARGET_US
+
+
+@pytest.mark.integration
+def test_sync_clock_hands_back_a_socketcand_sensor_link_that_falls_behind() -> None:
+    """As above over firmware-sim's socketcand (the clock waits on both connections with
+    ``select``; the lag is read from the server's timestamps): the link that cannot keep
+    up in the loop's thread gets its receive thread back and its frames stay fresh."""
+    profile = load_profile()
+    rig = VirtualRig(
+        "socketcand", clock="realtime",
+        extra_args=["--no-noise", "--no-disturbance", "--drive", "cia402", "--node-id", "6"],
+    )  # fmt: skip
+    with rig:
+        cfg = rig.link_config()
+        link = open_link(cfg.pop("kind"), **cfg)
+        sensors = LinkPort(link, Plausibility.for_profile(profile, RIG_CYCLE_US * 1e-6))
+        drive = open_cia402_actuator(
+            Cia402Config(node_id=6, heartbeat_timeout_s=1.0, host_heartbeat_timeout_s=2.0),
+            cfg, loop_rate_hz=500.0, travel_m=profile.guide_max_stroke,
+        )  # fmt: skip
+        port = Cia402Port(sensors, drive)
+        link.add_listener(_slow_in(threading.get_ident()))
+        clock = SyncClock(drive, 500.0, sensors=sensors)
+        try:
+            drive.node.sdo[0x2000].raw = 250  # the drive's SYNC-loss tolerance: CI stalls
+            clock.start()
+            _run(clock, drive, 1e-3, 0.0, syncs=1000)
+            unread = struct.unpack("i", fcntl.ioctl(link.fileno(), termios.FIONREAD, b"0000"))[0]
+            lag = link.receive_lag()
+            summary = clock.summary()
+        finally:
+            clock.close()
+            port.close()
+            link.shutdown()
+    # a rig frame is about 40 bytes on socketcand's wire: 8 kB is 25 ms of frames
+    assert unread < 8000, (unread, summary)
+    assert summary["sensor_thread_back_s"] is not None, summary
+    assert lag is not None and lag < 0.05, (lag, summary)
