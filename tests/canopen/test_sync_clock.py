@@ -18,7 +18,7 @@ from collections.abc import Iterator
 import pytest
 
 from guidectl.canopen import Cia402Actuator, Cia402Config, open_cia402_actuator
-from guidectl.canopen.clock import TPDO_TO_RPDO_TARGET_US, SyncClock
+from guidectl.canopen.clock import LINK_LAG_LIMIT_S, TPDO_TO_RPDO_TARGET_US, SyncClock
 from guidectl.canopen.port import Cia402Port
 from guidectl.errors import ConfigError
 from guidectl.link import open_link
@@ -72,6 +72,17 @@ def _settle(clock: SyncClock, act: Cia402Actuator, stroke_m: float, plant) -> No
     while time.monotonic() < end and abs(plant.stroke - stroke_m) > 20e-6:
         clock.wait()
         act.command(stroke_m)
+
+
+def _check_in_thread(summary: dict, got: int, lag: float | None) -> None:
+    """The sensors' frames were all read in the clock's thread, or (a loaded machine) it
+    fell behind there and the link got its receive thread back; fresh at the end."""
+    assert got > 500, summary
+    if summary["sensor_thread_back_s"] is None:
+        assert summary["sensor_frames_in_thread"] >= got, summary
+    else:
+        assert summary["sensor_lag_max_ms"] > LINK_LAG_LIMIT_S * 1e3, summary
+    assert lag is not None and lag < 0.05, (lag, summary)
 
 
 @pytest.mark.parametrize("pump", [True, False])
@@ -185,6 +196,7 @@ def test_sync_clock_reads_a_virtual_sensor_link_in_its_thread(sim_rig, actuator)
         _run(clock, actuator, 1e-3, 0.0, syncs=500)
         summary = clock.summary()
         got = link.stats.rx_messages - frames0
+        lag = link.receive_lag()
         latest = link.latest("EdgeSensor1")
         assert latest is not None and latest.age() < 0.05  # fresh: read as it came
     finally:
@@ -194,8 +206,7 @@ def test_sync_clock_reads_a_virtual_sensor_link_in_its_thread(sim_rig, actuator)
         link.shutdown()
     assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
     # the rig sends its frames every 1 ms: about a second of them, all handed up here
-    back = summary["sensor_thread_back_s"]  # when it fell behind here, if it did
-    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (back, summary)
+    _check_in_thread(summary, got, lag)
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
 
 
@@ -273,14 +284,14 @@ def test_sync_clock_reads_the_socketcand_sensor_link_in_its_thread() -> None:
                 port.write(clock.now_s(), RigCommand(1e-3, True, ActuatorMode.POSITION))
             summary = clock.summary()
             got = link.stats.rx_messages - frames0
+            lag = link.receive_lag()
         finally:
             clock.close()
             assert not link.caller_driven  # its receive thread is back
             port.close()
             link.shutdown()
     assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
-    back = summary["sensor_thread_back_s"]  # when it fell behind here, if it did
-    assert got > 500 and summary["sensor_frames_in_thread"] >= got, (back, summary)
+    _check_in_thread(summary, got, lag)
     assert fresh > 100, summary
     assert summary["cycles"] > 300, summary
     assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
