@@ -5,9 +5,7 @@ TPDO1 (statusword + position actual); the loop wakes on that TPDO
 (:meth:`Cia402Actuator.wait_feedback`), computes the next set point (a sine trajectory
 and a proportional correction on the feedback, standing in for the guide controller) and
 sends RPDO1 (controlword + target position). The latency is measured inside the
-actuator from the TPDO's arrival (canopen's callback; with ``--sync-clock``, the return
-of python-can's ``recv`` in the loop's thread) to the return of the RPDO send, and printed
-against issue 14's target (p99 <= 300 us).
+actuator from the TPDO's arrival (canopen callback) to the return of the RPDO send.
 
     python benchmarks/canopen_benchmark.py                       # virtual bus, in process
     python benchmarks/canopen_benchmark.py --link socketcand     # firmware-sim subprocess
@@ -34,7 +32,7 @@ from firmware_sim.cia402 import Cia402Drive
 from firmware_sim.node import RigNode
 from firmware_sim.plant import Plant
 from guidectl.canopen import Cia402Actuator, Cia402Config, open_cia402_actuator
-from guidectl.canopen.clock import TPDO_TO_RPDO_TARGET_US, SyncClock
+from guidectl.canopen.clock import SyncClock
 from guidectl.link.contracts import Timed
 from guidectl.protocol.messages import SliderFeedback
 from guidectl.rig import load_profile
@@ -192,10 +190,8 @@ def main() -> None:
     print(f"CiA 402 SYNC-driven loop ({where}), {args.link}, {args.rate:g} Hz, {args.seconds:g} s")
     print(f"  cycles {out['cycles']}, SYNC sent {out['syncs_sent']}, "
           f"TPDO waits timed out {out['missed_tpdo']}")  # fmt: skip
-    verdict = "met" if out["p99_us"] <= TPDO_TO_RPDO_TARGET_US else "NOT met"
-    print(f"  TPDO in -> RPDO out: p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us "
-          f"(target {TPDO_TO_RPDO_TARGET_US:.0f} us: {verdict}), max {out['max_us']:.0f} us "
-          f"({out['samples']} samples); load average {os.getloadavg()[0]:.1f}")  # fmt: skip
+    print(f"  TPDO in -> RPDO out: p50 {out['p50_us']:.0f} us, p99 {out['p99_us']:.0f} us, "
+          f"max {out['max_us']:.0f} us ({out['samples']} samples)")  # fmt: skip
     print(
         f"  tracking error (after 1 s) max {out['tracking_error_max_mm']:.3f} mm; "
         f"commands refused (link lost) {out['commands_refused']}; events {out['events']}"

@@ -17,9 +17,6 @@ faults.
 ``--trigger sync`` (default for the drive, as ``guidectl run --actuator cia402``): the
 loop sends SYNC and runs on the drive's TPDO (:class:`guidectl.canopen.clock.SyncClock`);
 ``clock``: the loop's free-running clock and the actuator's own SYNC thread.
-``--sensor-thread``: the sensors' link keeps its receive thread (SyncClock reads only the
-drive's bus), for comparison with the default, where the loop's thread reads both. The
-last line gives the TPDO in -> RPDO out p99 of each run against the 300 µs target.
 """
 
 from __future__ import annotations
@@ -43,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from controller_table import _read_log, _seeds  # noqa: E402
 
 from guidectl.canopen import Cia402Config, open_cia402_actuator  # noqa: E402
-from guidectl.canopen.clock import TPDO_TO_RPDO_TARGET_US, SyncClock  # noqa: E402
+from guidectl.canopen.clock import SyncClock  # noqa: E402
 from guidectl.canopen.port import Cia402Port  # noqa: E402
 from guidectl.design import design_for_profile  # noqa: E402
 from guidectl.link import open_link  # noqa: E402
@@ -120,7 +117,6 @@ def run_case(actuator: str, seed: int, seconds: float, args: argparse.Namespace)
                     drive, rate, pump=not args.no_pump, sched_fifo=args.sched_fifo,
                     switch_interval_s=args.switch_interval_us * 1e-6
                     if args.switch_interval_us else None,
-                    sensors=None if args.sensor_thread else port.sensors,
                 )  # fmt: skip
         if args.host_fifo:  # this process's other threads (receive, heartbeats, logs)
             _fifo_process(os.getpid(), args.host_fifo)
@@ -170,10 +166,6 @@ def main() -> None:
     ap.add_argument("--actuators", default="native,cia402")
     ap.add_argument("--trigger", choices=["sync", "clock"], default="sync")
     ap.add_argument("--no-pump", action="store_true", help="SyncClock without pump")
-    ap.add_argument(
-        "--sensor-thread", action="store_true",
-        help="the sensors' link keeps its own receive thread (SyncClock reads only the drive)",
-    )  # fmt: skip
     ap.add_argument("--sched-fifo", type=int, help="SCHED_FIFO priority for the loop thread")
     ap.add_argument(
         "--rig-fifo", type=int, help="SCHED_FIFO priority for the rig subprocess (all threads)"
@@ -209,15 +201,6 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for name in args.actuators.split(","):
         print(_row(name, [r for r in rows if r["actuator"] == name]))
-    drive = [r for r in rows if r.get("tpdo_to_rpdo")]
-    if drive:
-        p99s = [r["tpdo_to_rpdo"]["p99_us"] for r in drive]
-        med = float(np.median(p99s))
-        verdict = "met" if med <= TPDO_TO_RPDO_TARGET_US else "NOT met"
-        print(
-            f"TPDO in -> RPDO out p99 per run: {' / '.join(f'{v:.0f}' for v in p99s)} us; "
-            f"median {med:.0f} us against the target {TPDO_TO_RPDO_TARGET_US:.0f} us: {verdict}"
-        )
     if args.out:
         args.out.write_text(json.dumps(rows, indent=1, default=str))
     if any(math.isnan(r["true_p99_um"]) for r in rows):

@@ -34,7 +34,6 @@ Faults: an EMCY from the drive, or a statusword with the fault bit, is an
 
 from __future__ import annotations
 
-import functools
 import logging
 import struct
 import threading
@@ -64,40 +63,11 @@ CW_NEW_SETPOINT = 0x0010
 CW_CHANGE_IMMEDIATELY = 0x0020
 RPDO1_LAYOUT = struct.Struct("<Hi")
 """RPDO1 as mapped: controlword 0x6040 (UNSIGNED16), target position 0x607A (INTEGER32)."""
-TPDO1_LAYOUT = struct.Struct("<Hi")
-"""TPDO1 as mapped: statusword 0x6041 (UNSIGNED16), position actual 0x6064 (INTEGER32)."""
 INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 RESET_PHASE = 10
 """Commands per phase of the non-blocking fault reset (0, then bit 7)."""
 MODE_CODES = {DriveMode.CSP: 8, DriveMode.PP: 1}
 SUPPORTED_BITS = {DriveMode.CSP: 0x0080, DriveMode.PP: 0x0001}
-
-
-@functools.lru_cache(maxsize=1024)
-def _state_of(sw: int) -> str:
-    """The CiA 402 state of a statusword (canopen's names)."""
-    return next(
-        (name for name, (mask, bits) in State402.SW_MASK.items() if sw & mask == bits),
-        "NOT READY TO SWITCH ON",
-    )
-
-
-@functools.lru_cache(maxsize=256)
-def _step(state: str, target: str) -> int:
-    """The controlword from ``state`` one step toward ``target`` (canopen's CiA 402
-    transition table; not for the fault states)."""
-    if state == target:
-        return int(State402.CW_COMMANDS_CODE[target])  # hold it: 0x0F or 0x06
-    if (state, target) in State402.TRANSITIONTABLE:
-        nxt = target
-    else:
-        nxt = State402.next_state_indirect(state)
-    return int(State402.TRANSITIONTABLE.get((state, nxt), State402.CW_SHUTDOWN))
-
-
-_SKIPPED: tuple[int, bytearray, float] = (-1, bytearray(), 0.0)
-"""What :meth:`Cia402Actuator._read` returns for an error or remote frame (read, not
-for canopen)."""
 
 
 @dataclass(frozen=True)
@@ -113,10 +83,7 @@ class DriveFault:
 class DriveTiming:
     """TPDO received → RPDO sent, in a loop that answers each TPDO (µs): until the send
     returned (``p50_us`` ...; includes taking the interpreter back after the socket write),
-    and until the send was called (``issue_p50_us`` ...). "Received" is when python-can
-    handed the TPDO over: canopen's callback, or, when the loop's thread reads the bus
-    (:meth:`Cia402Actuator.pump`, :class:`~guidectl.canopen.clock.SyncClock`), the return
-    of python-can's ``recv``."""
+    and until the send was called (``issue_p50_us`` ...)."""
 
     samples: int
     p50_us: float
@@ -209,8 +176,6 @@ class Cia402Actuator:
         self._pumping = False
         self._last_rpdo: tuple[int, int] | None = None
         self._rpdo_cob_id = 0x200 + config.node_id
-        self._tpdo_cob_id = 0x180 + config.node_id
-        self._deferred: list[tuple[int, bytearray, float]] = []
         self._fb_callbacks: list[Callable[[Timed[SliderFeedback]], None]] = []
 
     # -- bring-up ---------------------------------------------------------------------------
@@ -316,7 +281,6 @@ class Cia402Actuator:
         node.rpdo.save()
         node.tpdo.save()
         self._rpdo_cob_id = int(rpdo.cob_id or 0x200 + self.config.node_id)
-        self._tpdo_cob_id = int(tpdo.cob_id or 0x180 + self.config.node_id)
         tpdo.add_callback(self._on_tpdo)
         # start from where the slider is: no jump when the RPDO first goes out
         rpdo[0x607A].raw = node.sdo[0x6064].raw
@@ -353,108 +317,32 @@ class Cia402Actuator:
 
     def release_receive(self) -> None:
         """Give the bus back to a notifier thread of canopen's (undo :meth:`take_receive`)."""
-        if self._pumping:
-            self.flush_deferred()
-            if self.network.bus is not None:
-                self.network.notifier = can.Notifier(
-                    self.network.bus, self.network.listeners, self.network.NOTIFIER_CYCLE
-                )
+        if self._pumping and self.network.bus is not None:
+            self.network.notifier = can.Notifier(
+                self.network.bus, self.network.listeners, self.network.NOTIFIER_CYCLE
+            )
         self._pumping = False
-
-    def _read(self, timeout: float) -> tuple[int, bytearray, float] | None:
-        """One data frame of the drive's bus for :meth:`pump`, through python-can's
-        ``recv`` (``None``: nothing within ``timeout``, or a frame not for canopen)."""
-        bus = self.network.bus
-        if bus is None:
-            time.sleep(max(0.0, timeout))  # disconnected: never spin
-            return None
-        try:
-            msg = bus.recv(timeout)
-        except (can.CanError, OSError) as exc:
-            log.debug("drive bus: %s", exc)
-            time.sleep(max(0.0, timeout))  # a closed connection raises at once: never spin
-            return None
-        if msg is None:
-            return None
-        if msg.is_error_frame or msg.is_remote_frame:
-            return _SKIPPED
-        return msg.arbitration_id, msg.data, msg.timestamp
 
     def pump(self, timeout: float, after: int | None = None) -> Timed[SliderFeedback] | None:
         """In the calling thread: read the bus (handing every frame to canopen: TPDOs,
         EMCY, heartbeats, SDO) until the next TPDO1 (with ``after``: one after that
         :attr:`feedback_seq`) or ``timeout``; its feedback or ``None``. Needs
-        :meth:`take_receive`.
-
-        TPDO1 is decoded here (its mapping is :data:`TPDO1_LAYOUT`) and handed to canopen
-        (``BaseNode402``'s statusword) only by the next :meth:`pump` or
-        :meth:`flush_deferred`: after the caller has answered it."""
-        self.flush_deferred()
+        :meth:`take_receive`."""
+        bus, notify = self.network.bus, self.network.notify
         seq = self._fb_seq if after is None else after
         deadline = time.monotonic() + timeout
         while self._fb_seq == seq:
             left = deadline - time.monotonic()
-            if left <= 0:
+            if left <= 0 or bus is None:
                 return None
-            frame = self._read(left)
-            if frame is not None and frame is not _SKIPPED:
-                self._dispatch(*frame)
-        return self._feedback
-
-    def poll(self, after: int) -> Timed[SliderFeedback] | None:
-        """Without blocking: read what the drive's bus has received already (each frame as
-        :meth:`pump` does) until a TPDO1 after ``after`` (:attr:`feedback_seq`): its
-        feedback; ``None`` once nothing is left (python-can's ``recv(0)`` returned
-        nothing, so a ``select`` on :meth:`fileno` may wait). Needs :meth:`take_receive`."""
-        self.flush_deferred()
-        while self._fb_seq == after:
-            frame = self._read(0.0)
-            if frame is None:
+            try:
+                msg = bus.recv(left)
+            except can.CanError as exc:
+                log.debug("drive bus: %s", exc)
                 return None
-            if frame is not _SKIPPED:
-                self._dispatch(*frame)
+            if msg is not None and not msg.is_error_frame and not msg.is_remote_frame:
+                notify(msg.arbitration_id, msg.data, msg.timestamp)
         return self._feedback
-
-    def fileno(self) -> int:
-        """The descriptor of the drive's bus (python-can's ``fileno``), to wait on it
-        beside another connection; ``NotImplementedError`` without one (``virtual``,
-        disconnected)."""
-        bus = self.network.bus
-        if bus is None:
-            raise NotImplementedError("the drive's bus is not connected")
-        return int(bus.fileno())
-
-    def catch_up(self, timeout: float) -> bool:
-        """Without blocking, read what the drive's bus has received already (each frame as
-        :meth:`pump` does), for at most ``timeout`` s; whether it is all read (python-can's
-        ``recv(0)`` returned nothing). Needs :meth:`take_receive`."""
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            frame = self._read(0.0)
-            if frame is None:
-                return True
-            if frame is not _SKIPPED:
-                self._dispatch(*frame)
-        return False
-
-    def _dispatch(self, can_id: int, data: bytearray, stamp: float) -> None:
-        """One received data frame: TPDO1 decoded here (canopen gets it deferred), every
-        other frame to canopen at once."""
-        if can_id == self._tpdo_cob_id and len(data) == TPDO1_LAYOUT.size:
-            t_in = time.perf_counter_ns()  # TPDO in: python-can has handed it over
-            sw, counts = TPDO1_LAYOUT.unpack(data)
-            self._take_feedback(sw, counts, t_in)
-            self._deferred.append((can_id, data, stamp))
-            return
-        self.network.notify(can_id, data, stamp)
-
-    def flush_deferred(self) -> None:
-        """Hand the TPDOs that :meth:`pump` decoded itself to canopen."""
-        if not self._deferred:
-            return
-        frames, self._deferred = self._deferred, []
-        for can_id, data, stamp in frames:
-            self.network.notify(can_id, data, stamp)
 
     def _sync_loop(self) -> None:
         period = self.sync_period_s
@@ -475,17 +363,10 @@ class Cia402Actuator:
 
     # -- callbacks (network thread) -----------------------------------------------------------
     def _on_tpdo(self, pdo_map: Any) -> None:
-        if self._pumping:
-            return  # pump() decoded it itself (this is canopen seeing it afterwards)
         t_in = time.perf_counter_ns()  # TPDO in: before it is decoded
+        t = self._clock()
         sw = int(pdo_map[0x6041].raw)
         counts = int(pdo_map[0x6064].raw)
-        self._take_feedback(sw, counts, t_in)
-
-    def _take_feedback(self, sw: int, counts: int, t_in: int) -> None:
-        """A TPDO1: feedback, fault edges, waiters and callbacks (``t_in``: perf ns when it
-        came in)."""
-        t = self._clock()
         stroke = self.config.stroke(counts)
         status = SliderStatus.OK
         if sw & SW_FAULT:
@@ -554,8 +435,7 @@ class Cia402Actuator:
         started, link lost)."""
         if not self._started or not self.link_ok():
             return False
-        if mode.__class__ is not ActuatorMode:
-            mode = ActuatorMode(mode)
+        mode = ActuatorMode(mode)
         with self._lock:
             sw = self._statusword
             fb = self._feedback
@@ -612,7 +492,10 @@ class Cia402Actuator:
     def _controlword(self, sw: int, target: str) -> int:
         """The controlword that takes the drive one step toward ``target`` (non-blocking,
         from canopen's CiA 402 transition table); a fault is only reset on request."""
-        state = _state_of(sw)
+        state = next(
+            (name for name, (mask, bits) in State402.SW_MASK.items() if sw & mask == bits),
+            "NOT READY TO SWITCH ON",
+        )
         if state in ("FAULT", "FAULT REACTION ACTIVE"):
             if not self._reset_pending:
                 return 0
@@ -621,7 +504,13 @@ class Cia402Actuator:
             # only the last RPDO before each SYNC, so a one-command pulse may be lost)
             self._reset_count += 1
             return CW_FAULT_RESET if (self._reset_count // RESET_PHASE) % 2 else 0
-        return _step(state, target)
+        if state == target:
+            return State402.CW_COMMANDS_CODE[target]  # hold it: 0x0F or 0x06
+        if (state, target) in State402.TRANSITIONTABLE:
+            nxt = target
+        else:
+            nxt = State402.next_state_indirect(state)
+        return State402.TRANSITIONTABLE.get((state, nxt), State402.CW_SHUTDOWN)
 
     def feedback(self) -> Timed[SliderFeedback] | None:
         """The stroke of the drive's last TPDO (``status`` FAULT while it is faulted)."""
@@ -676,9 +565,8 @@ class Cia402Actuator:
 
     @property
     def state(self) -> str:
-        """The CiA 402 state of the last statusword (canopen's names; canopen's own
-        ``BaseNode402`` sees a TPDO that :meth:`pump` decoded only after it is answered)."""
-        return _state_of(self.statusword)
+        """The CiA 402 state of the last statusword (canopen's names)."""
+        return self.node.state
 
     def events(self) -> list[tuple[str, str]]:
         """Events since the last call, oldest first: ``("actuator_fault", detail)``,
@@ -719,7 +607,7 @@ class Cia402Actuator:
             return DriveTiming(0, float("nan"), float("nan"), float("nan"))
 
         def pct(d: list[float], q: float) -> float:
-            return d[min(len(d) - 1, int(q * len(d)))] * 1e6 if d else float("nan")
+            return d[min(len(d) - 1, int(q * len(d)))] * 1e6
 
         return DriveTiming(
             len(data), pct(data, 0.5), pct(data, 0.99), data[-1] * 1e6,

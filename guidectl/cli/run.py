@@ -357,7 +357,7 @@ def _clock(args: argparse.Namespace, link: RigLink, cfg: LoopConfig, port: RigPo
         interval = None if args.switch_interval is None else args.switch_interval * 1e-6
         return SyncClock(
             port.drive, cfg.rate_hz, sched_fifo=args.sched_fifo, cpu=args.cpu,
-            switch_interval_s=interval, sensors=port.sensors,
+            switch_interval_s=interval,
         )  # fmt: skip
     if args.trigger == "sensor":
         head = SOURCE_HEADS[cfg.source][0]

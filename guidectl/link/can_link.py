@@ -31,7 +31,6 @@ Behaviour of python-can 4.6 that this module works around or documents:
 from __future__ import annotations
 
 import logging
-import math
 import os
 import select
 import socket
@@ -47,11 +46,6 @@ from guidectl.errors import ConfigError, LinkError
 from guidectl.link.base import ANY_FRAME, RigLink, _check_timeout
 from guidectl.scheduling import ThreadScheduling
 
-LAG_FLOOR_CREEP = 1e-3
-"""How fast (s per s) the floor of :meth:`CanLink.receive_lag` may rise: the clock of
-python-can's timestamps may run slow by up to 1000 ppm without being taken for frames
-that wait."""
-
 
 class _Listener(can.Listener):
     def __init__(self, link: CanLink) -> None:
@@ -62,12 +56,10 @@ class _Listener(can.Listener):
         link = self._link
         if link._worker_priority != (None if self._sched is None else self._sched.priority):
             self._sched = link._follow_priority(self._sched, "receive")
-        t_rx = time.monotonic()
-        link._note_stamp(msg.timestamp, t_rx)
         link._on_frame(
             msg.arbitration_id,
             msg.data,
-            t_rx,
+            time.monotonic(),
             is_extended_id=msg.is_extended_id,
             is_remote_frame=msg.is_remote_frame,
             is_error_frame=msg.is_error_frame,
@@ -140,16 +132,6 @@ class SocketcandBus(SocketCanDaemonBus):
                 sock.close()
             self._is_shutdown = True  # nothing left to shut down (quiet __del__)
             raise
-
-    def fileno(self) -> int:
-        """The TCP connection's descriptor, to wait on it beside another connection
-        (``select``); python-can's client has none (``BusABC`` raises
-        ``NotImplementedError``, as here when its socket is not found). Frames python-can
-        has parsed already are not on it: read with ``recv(0)`` until ``None`` first."""
-        sock = getattr(self, "_SocketCanDaemonBus__socket", None)
-        if sock is None:
-            return super().fileno()
-        return int(sock.fileno())
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         # python-can keeps these private (name-mangled); without them fall back to its
@@ -232,9 +214,6 @@ class CanLink(RigLink):
         if bus is not None and config:
             raise ConfigError(f"give bus= or a bus configuration, not both: {sorted(config)}")
         self._bus = bus if bus is not None else self._open_bus(config)
-        self._lag: float | None = None
-        self._lag_floor = math.inf
-        self._lag_at = 0.0
         self._notifier: can.Notifier | None = None
         try:
             self._notifier = can.Notifier(self._bus, [_Listener(self)], timeout=self._receive_poll)
@@ -278,30 +257,6 @@ class CanLink(RigLink):
     def describe(self) -> str:
         return f"{self.kind}:{self._bus.channel_info}"
 
-    def _note_stamp(self, stamp: float, t_rx: float) -> None:
-        """The receive delay of a frame stamped ``stamp`` (python-can's timestamp: wall
-        clock, the server's or the kernel's) handed up at ``t_rx`` (monotonic)."""
-        if not stamp > 0:
-            return
-        delay = time.time() - stamp
-        floor = min(delay, self._lag_floor + (t_rx - self._lag_at) * LAG_FLOOR_CREEP)
-        self._lag_floor, self._lag_at = floor, t_rx
-        self._lag = delay - floor
-
-    def receive_lag(self) -> float | None:
-        """How much later than the quickest frame so far the last frame was handed up
-        (s; ``None``: no frame with a timestamp yet). python-can's timestamp may be on
-        another clock (a socketcand server's, an adapter's): only its delay above the
-        smallest counts, which follows a clock running slow by up to
-        :data:`LAG_FLOOR_CREEP`. Frames that wait unread (a receiving thread that does
-        not keep up) raise it; their receive time (``t_rx``) does not show that."""
-        return self._lag
-
-    def fileno(self) -> int:
-        """The bus's descriptor (python-can's ``fileno``), to wait on it beside another
-        connection; ``NotImplementedError`` for an interface without one (``virtual``)."""
-        return int(self._bus.fileno())
-
     def _send_internal(self, arbitration_id: int, data: bytes) -> None:
         msg = can.Message(
             arbitration_id=arbitration_id,
@@ -342,12 +297,10 @@ class CanLink(RigLink):
             if msg is None:
                 continue  # timed out (the deadline is checked above)
             accepted = self._rx_messages
-            t_rx = monotonic()
-            self._note_stamp(msg.timestamp, t_rx)
             self._on_frame(
                 msg.arbitration_id,
                 msg.data,
-                t_rx,
+                monotonic(),
                 is_extended_id=msg.is_extended_id,
                 is_remote_frame=msg.is_remote_frame,
                 is_error_frame=msg.is_error_frame,

@@ -1,33 +1,19 @@
 """The SYNC-driven loop: :class:`SyncClock` against the simulated drive, the non-blocking
-fault reset, the sensors' link read in the clock's thread (python-can's virtual bus and
-firmware-sim's socketcand), and ``guidectl run --actuator cia402`` end to end on the
-virtual rig."""
+fault reset, and ``guidectl run --actuator cia402`` end to end on the virtual rig."""
 
 from __future__ import annotations
 
-import fcntl
 import json
-import struct
 import subprocess
 import sys
-import termios
-import threading
 import time
 from collections.abc import Iterator
 
 import pytest
 
-from guidectl.canopen import Cia402Actuator, Cia402Config, open_cia402_actuator
-from guidectl.canopen.clock import LINK_LAG_LIMIT_S, TPDO_TO_RPDO_TARGET_US, SyncClock
-from guidectl.canopen.port import Cia402Port
+from guidectl.canopen import Cia402Actuator, Cia402Config
+from guidectl.canopen.clock import SyncClock
 from guidectl.errors import ConfigError
-from guidectl.link import open_link
-from guidectl.link.port import LinkPort, Plausibility
-from guidectl.loop.clock import RIG_CYCLE_US
-from guidectl.port import RigCommand
-from guidectl.protocol.messages import ActuatorMode
-from guidectl.rig import load_profile
-from guidectl.rig.virtual import VirtualRig
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -72,17 +58,6 @@ def _settle(clock: SyncClock, act: Cia402Actuator, stroke_m: float, plant) -> No
     while time.monotonic() < end and abs(plant.stroke - stroke_m) > 20e-6:
         clock.wait()
         act.command(stroke_m)
-
-
-def _check_in_thread(summary: dict, got: int, lag: float | None) -> None:
-    """The sensors' frames were all read in the clock's thread, or (a loaded machine) it
-    fell behind there and the link got its receive thread back; fresh at the end."""
-    assert got > 500, summary
-    if summary["sensor_thread_back_s"] is None:
-        assert summary["sensor_frames_in_thread"] >= got, summary
-    else:
-        assert summary["sensor_lag_max_ms"] > LINK_LAG_LIMIT_S * 1e3, summary
-    assert lag is not None and lag < 0.05, (lag, summary)
 
 
 @pytest.mark.parametrize("pump", [True, False])
@@ -180,157 +155,3 @@ def test_guidectl_run_on_the_simulated_drive(tmp_path) -> None:
     # guided (unguided the default disturbance moves the web by mm); a loaded CI machine
     # without SCHED_FIFO starves the rig now and then, hence the loose bound
     assert summary["true_error_mm"]["p99"] < 1.0, (summary["true_error_mm"], summary["faults"])
-
-
-def test_sync_clock_reads_a_virtual_sensor_link_in_its_thread(sim_rig, actuator) -> None:
-    """The rig's sensor frames on python-can's virtual bus reach the link while the
-    clock's thread reads both buses (no receive thread), and the link gets its thread
-    back after."""
-    link = open_link("virtual", channel=sim_rig.channel)
-    sensors = LinkPort(link, Plausibility.for_profile(load_profile(), RIG_CYCLE_US * 1e-6))
-    clock = SyncClock(actuator, RATE_HZ, sensors=sensors)
-    try:
-        clock.start()
-        assert clock.link is link and link.caller_driven
-        frames0 = link.stats.rx_messages
-        _run(clock, actuator, 1e-3, 0.0, syncs=500)
-        summary = clock.summary()
-        got = link.stats.rx_messages - frames0
-        lag = link.receive_lag()
-        latest = link.latest("EdgeSensor1")
-        assert latest is not None and latest.age() < 0.05  # fresh: read as it came
-    finally:
-        clock.close()
-        assert not link.caller_driven  # its receive thread is back
-        sensors.close()
-        link.shutdown()
-    assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
-    # the rig sends its frames every 1 ms: about a second of them, all handed up here
-    _check_in_thread(summary, got, lag)
-    assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
-
-
-def _slow_in(thread: int):
-    """A frame listener that works 300 us per frame in ``thread`` only."""
-
-    def slow(name: str, signals: object, t_rx: float) -> None:
-        if threading.get_ident() == thread:
-            end = time.perf_counter() + 300e-6
-            while time.perf_counter() < end:
-                pass
-
-    return slow
-
-
-def test_sync_clock_hands_back_a_sensor_link_that_falls_behind(sim_rig, actuator) -> None:
-    """A sensors' link whose frames the clock's thread cannot read as fast as they come
-    (here each costs 300 us of work in that thread only; on a loaded machine the thread's
-    share of a core did it) gets its receive thread back, so its frames do not pile up.
-    Before, the backlog grew without end, each frame was stamped as received when it was
-    finally handed up, so nothing looked stale, and the loop guided on samples seconds
-    old (issue 14: ``guidectl run --actuator cia402`` did not guide in 2 of 5 runs)."""
-    link = open_link("virtual", channel=sim_rig.channel)
-    sensors = LinkPort(link, Plausibility.for_profile(load_profile(), RIG_CYCLE_US * 1e-6))
-    link.add_listener(_slow_in(threading.get_ident()))
-    clock = SyncClock(actuator, RATE_HZ, sensors=sensors)
-    try:
-        clock.start()
-        _run(clock, actuator, 1e-3, 0.0, syncs=500)
-        # python-can's own queue of the link's bus: what has come and is not read yet
-        backlog = link.bus.queue.qsize()
-        threaded = not link.caller_driven
-        summary = clock.summary()
-    finally:
-        clock.close()
-        sensors.close()
-        link.shutdown()
-    # the rig sends about 8 frames per 1 ms: 100 is what comes in about 12 ms
-    assert backlog < 100, (backlog, summary)
-    assert threaded and summary["sensor_thread_back_s"] is not None, summary
-    assert summary["sensor_lag_max_ms"] > 20, summary
-
-
-@pytest.mark.integration
-def test_sync_clock_reads_the_socketcand_sensor_link_in_its_thread() -> None:
-    """The SYNC-driven loop over firmware-sim's socketcand: the sensors' link has no
-    receive thread while the clock runs (its frames still arrive, fresh), gets it back
-    after; one cycle per TPDO, the run JSON's TPDO -> RPDO figures."""
-    profile = load_profile()
-    rig = VirtualRig(
-        "socketcand", clock="realtime",
-        extra_args=["--no-noise", "--no-disturbance", "--drive", "cia402", "--node-id", "6"],
-    )  # fmt: skip
-    with rig:
-        cfg = rig.link_config()
-        link = open_link(cfg.pop("kind"), **cfg)
-        sensors = LinkPort(link, Plausibility.for_profile(profile, RIG_CYCLE_US * 1e-6))
-        drive = open_cia402_actuator(
-            Cia402Config(node_id=6, heartbeat_timeout_s=1.0, host_heartbeat_timeout_s=2.0),
-            cfg, loop_rate_hz=500.0, travel_m=profile.guide_max_stroke,
-        )  # fmt: skip
-        port = Cia402Port(sensors, drive)
-        clock = SyncClock(drive, 500.0, sensors=sensors)
-        try:
-            drive.node.sdo[0x2000].raw = 250  # the drive's SYNC-loss tolerance: CI stalls
-            clock.start()
-            assert link.caller_driven and clock.link is link
-            frames0 = link.stats.rx_messages
-            fresh = 0
-            end = time.monotonic() + 10.0
-            while clock.syncs < 1000 and time.monotonic() < end:
-                clock.wait()
-                inputs = port.read()
-                fresh += inputs.heads[0].fresh
-                port.write(clock.now_s(), RigCommand(1e-3, True, ActuatorMode.POSITION))
-            summary = clock.summary()
-            got = link.stats.rx_messages - frames0
-            lag = link.receive_lag()
-        finally:
-            clock.close()
-            assert not link.caller_driven  # its receive thread is back
-            port.close()
-            link.shutdown()
-    assert summary["sensors_in_thread"] and summary["sensor_pumps"] > 0
-    _check_in_thread(summary, got, lag)
-    assert fresh > 100, summary
-    assert summary["cycles"] > 300, summary
-    assert 0 < summary["tpdo_to_rpdo_p50_us"] <= summary["tpdo_to_rpdo_p99_us"]
-    assert summary["tpdo_to_rpdo_target_p99_us"] == TPDO_TO_RPDO_TARGET_US
-
-
-@pytest.mark.integration
-def test_sync_clock_hands_back_a_socketcand_sensor_link_that_falls_behind() -> None:
-    """As above over firmware-sim's socketcand (the clock waits on both connections with
-    ``select``; the lag is read from the server's timestamps): the link that cannot keep
-    up in the loop's thread gets its receive thread back and its frames stay fresh."""
-    profile = load_profile()
-    rig = VirtualRig(
-        "socketcand", clock="realtime",
-        extra_args=["--no-noise", "--no-disturbance", "--drive", "cia402", "--node-id", "6"],
-    )  # fmt: skip
-    with rig:
-        cfg = rig.link_config()
-        link = open_link(cfg.pop("kind"), **cfg)
-        sensors = LinkPort(link, Plausibility.for_profile(profile, RIG_CYCLE_US * 1e-6))
-        drive = open_cia402_actuator(
-            Cia402Config(node_id=6, heartbeat_timeout_s=1.0, host_heartbeat_timeout_s=2.0),
-            cfg, loop_rate_hz=500.0, travel_m=profile.guide_max_stroke,
-        )  # fmt: skip
-        port = Cia402Port(sensors, drive)
-        link.add_listener(_slow_in(threading.get_ident()))
-        clock = SyncClock(drive, 500.0, sensors=sensors)
-        try:
-            drive.node.sdo[0x2000].raw = 250  # the drive's SYNC-loss tolerance: CI stalls
-            clock.start()
-            _run(clock, drive, 1e-3, 0.0, syncs=1000)
-            unread = struct.unpack("i", fcntl.ioctl(link.fileno(), termios.FIONREAD, b"0000"))[0]
-            lag = link.receive_lag()
-            summary = clock.summary()
-        finally:
-            clock.close()
-            port.close()
-            link.shutdown()
-    # a rig frame is about 40 bytes on socketcand's wire: 8 kB is 25 ms of frames
-    assert unread < 8000, (unread, summary)
-    assert summary["sensor_thread_back_s"] is not None, summary
-    assert lag is not None and lag < 0.05, (lag, summary)
