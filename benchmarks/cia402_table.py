@@ -6,10 +6,11 @@ disturbance, the design controller), once with the rig's own ActuatorCommand
 (``--actuator native``) and once with the slider on the simulated CiA 402 drive
 (``--actuator cia402``: ``firmware-sim --drive cia402``, guidectl's SYNC, RPDO / TPDO).
 The CiA 402 path only runs in real time, so both do. Columns (mean over the seeds):
-measured and true error p99 / max (µm) and IAE (mm·s), the share of cycles in which
-the slider moved at its rate limit (from the logged stroke), faults (events other than
-mode changes), and for the drive its TPDO in → RPDO out latency (µs) and the rig's drive
-faults.
+measured and true error p99 / max (µm) and IAE (mm·s), the true error p99 / max after
+the first second (:data:`SETTLED_S`: the drive's run starts off the guide point), the
+share of cycles in which the slider moved at its rate limit (from the logged stroke),
+faults (events other than mode changes), and for the drive its TPDO in → RPDO out
+latency (µs) and the rig's drive faults.
 
     python benchmarks/cia402_table.py --seconds 25 --seeds 1-3
     python benchmarks/cia402_table.py --trigger clock     # the loop on its own clock
@@ -53,6 +54,10 @@ from guidectl.rig import load_profile  # noqa: E402
 from guidectl.rig.virtual import VirtualRig  # noqa: E402
 
 NODE_ID = 5
+SETTLED_S = 1.0
+"""The settled columns leave out the first second: the drive's bring-up (NMT, SDO, the 402
+state machine) happens before the loop's t = 0 while the rig's web already runs unguided, so
+the drive's run starts off the guide point (~0.2 mm) where the native one starts on it."""
 
 
 def _metrics(summary: dict[str, Any], log_path: Path, max_rate: float) -> dict[str, Any]:
@@ -62,7 +67,11 @@ def _metrics(summary: dict[str, Any], log_path: Path, max_rate: float) -> dict[s
     rate = np.abs(np.diff(stroke))[ok] / np.diff(t)[ok]
     em, te = summary["error_mm"], summary["true_error_mm"]
     faults = [f["name"] for f in summary["faults"]]
+    true = cols["true_error_m"]
+    settled = np.abs(true[(t >= SETTLED_S) & np.isfinite(true)]) * 1e6
     return {
+        "settled_true_p99_um": float(np.percentile(settled, 99)) if settled.size else math.nan,
+        "settled_true_max_um": float(settled.max()) if settled.size else math.nan,
         "measured_p99_um": em["p99"] * 1e3,
         "measured_max_um": em["max"] * 1e3,
         "measured_iae_mm_s": em["iae"],
@@ -153,7 +162,9 @@ def _row(name: str, rs: list[dict[str, Any]]) -> str:
     return (
         f"| {name} | {m('measured_p99_um'):.1f} / {m('measured_max_um'):.1f} | "
         f"{m('measured_iae_mm_s'):.2f} | {m('true_p99_um'):.1f} / {m('true_max_um'):.1f} | "
-        f"{m('true_iae_mm_s'):.2f} | {m('rate_limit_share') * 100:.1f} % | "
+        f"{m('true_iae_mm_s'):.2f} | "
+        f"{m('settled_true_p99_um'):.1f} / {m('settled_true_max_um'):.1f} | "
+        f"{m('rate_limit_share') * 100:.1f} % | "
         f"{m('faults'):.1f} | {timing or '–'} |"
     )
 
@@ -197,8 +208,9 @@ def main() -> None:
         f"{load[0]:.1f} at start, {load_end[0]:.1f} at end"
     )
     print("| actuator | measured p99 / max µm | measured IAE mm·s | true p99 / max µm | "
-          "true IAE mm·s | at rate limit | faults | TPDO→RPDO p50 / p99 µs (median) |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+          f"true IAE mm·s | true p99 / max µm after {SETTLED_S:g} s | at rate limit | faults | "
+          "TPDO→RPDO p50 / p99 µs (median) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for name in args.actuators.split(","):
         print(_row(name, [r for r in rows if r["actuator"] == name]))
     if args.out:
