@@ -51,6 +51,16 @@ def _finite(value: Any, what: str) -> float:
     return v
 
 
+def _within(value: Any, what: str, unit: str, bound: float, why: str) -> float:
+    """``value`` (in ``unit``, milli-SI) checked to lie within ``±bound``; in SI units."""
+    v = _finite(value, f"{what} ({unit})")
+    if abs(v) > bound:
+        raise BadValueError(
+            f"{what} must lie within ±{bound:.4g} {unit}, {why} (got {v:g} {unit})"
+        )
+    return v * 1e-3
+
+
 @dataclasses.dataclass(frozen=True)
 class ConsoleRules:
     """The ranges and choices of the operator's settings (JSON-able, for the server's
@@ -117,21 +127,10 @@ class ConsoleRules:
                 raise BadValueError(f"mode must be one of {', '.join(MODES)} (got {value!r})")
             return Mode(value)
         if command == Command.GUIDE_POINT:
-            v = _finite(value, "guide point (mm)")
-            if abs(v) > r["guide_point_mm"]:
-                raise BadValueError(
-                    f"guide point must lie within ±{r['guide_point_mm']:.4g} mm, the sensors' "
-                    f"half proportional band (got {v:g} mm)"
-                )
-            return v * 1e-3
+            band = "the sensors' half proportional band"
+            return _within(value, "guide point", "mm", r["guide_point_mm"], band)
         if command == Command.JOG:
-            v = _finite(value, "jog speed (mm/s)")
-            if abs(v) > r["jog_mm_s"]:
-                raise BadValueError(
-                    f"jog speed must lie within ±{r['jog_mm_s']:.4g} mm/s, the servo's rate "
-                    f"(got {v:g} mm/s)"
-                )
-            return v * 1e-3
+            return _within(value, "jog speed", "mm/s", r["jog_mm_s"], "the servo's rate")
         if command == Command.DEADBAND:
             v = _finite(value, "dead band (mm)")
             if not 0 <= v <= r["deadband_mm"]:

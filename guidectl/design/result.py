@@ -580,11 +580,10 @@ def _robust(key: _ScheduleKey) -> RobustCheck:
     """The design schedule's worst margins over its grid speeds, the geometric means
     between them and every tolerance corner."""
     spec = key[5]
-    v = _design_schedule(key)[0].speeds
+    sched = _design_schedule(key)[0]
+    v = sched.speeds
     check_speeds = sorted(set(v) | {math.sqrt(a * b) for a, b in zip(v, v[1:], strict=False)})
-    return robust_check(
-        _design_schedule(key)[0], _corners_at(key), check_speeds, spec.pm_deg, spec.gm_db
-    )
+    return robust_check(sched, _corners_at(key), check_speeds, spec.pm_deg, spec.gm_db)
 
 
 def design_schedules(
