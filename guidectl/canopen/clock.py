@@ -81,6 +81,9 @@ class SyncClock:
         self.compute = LatencyHistogram()
         self.missed = 0
         self.syncs = 0
+        #: ``perf_counter_ns`` of the SYNC grid's origin: SYNC k goes at or after
+        #: ``origin_ns + k * period_ns``, never before (0 until :meth:`start`)
+        self.origin_ns = 0
         self._timeout_ns = 3 * self.period_ns
         self._old_interval: float | None = None
         self._next_sync = 0
@@ -98,7 +101,7 @@ class SyncClock:
             self._old_interval = sys.getswitchinterval()
             sys.setswitchinterval(self.switch_interval_s)
         self._sched.start()
-        self._next_sync = time.perf_counter_ns()
+        self._next_sync = self.origin_ns = time.perf_counter_ns()
         self._k = 0
         self._seq = self.drive.feedback_seq
         self._await_tpdo()

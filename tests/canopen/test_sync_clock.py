@@ -64,21 +64,22 @@ def _settle(clock: SyncClock, act: Cia402Actuator, stroke_m: float, plant) -> No
 def test_sync_clock_sends_sync_and_runs_on_the_tpdo(sim_rig, actuator, pump: bool) -> None:
     clock = SyncClock(actuator, RATE_HZ, pump=pump, switch_interval_s=5e-4)
     clock.start()
-    t0 = time.monotonic()
     try:
         assert actuator._sync_thread is None  # guidectl's SYNC now comes from this thread
         syncs0 = sim_rig.drive.stats.syncs
         cycles = _run(clock, actuator, 2e-3, 0.0, syncs=600)
         assert sys.getswitchinterval() == pytest.approx(5e-4)
-        elapsed = time.monotonic() - t0
         syncs = clock.syncs
+        elapsed_ns = time.perf_counter_ns() - clock.origin_ns  # since the first SYNC
         _settle(clock, actuator, 2e-3, sim_rig.plant)
     finally:
         clock.close()
     assert sys.getswitchinterval() == pytest.approx(0.005)
     # SYNC on the grid (missed deadlines are skipped, never bunched: a loaded CI machine
-    # skips many) and seen by the drive
-    assert 600 <= syncs <= elapsed * RATE_HZ + 2
+    # skips many) and seen by the drive. The grid starts at the first SYNC, inside
+    # start(): SYNC k goes no earlier than k periods after it, so n SYNCs need at least
+    # n - 1 periods (timing from after start() flaked on CI: 600 SYNCs in "1.196 s")
+    assert syncs >= 600 and (syncs - 1) * clock.period_ns <= elapsed_ns
     assert sim_rig.drive.stats.syncs - syncs0 >= 0.8 * (syncs - 2)
     assert cycles >= 0.7 * syncs  # one cycle per TPDO
     fb = actuator.feedback()
