@@ -10,6 +10,7 @@ import serial
 
 from firmware_sim.transports import BusCapacity, SlcanAdapterBus, slcan_btr_bitrate
 from guidectl.protocol.budget import can_frame_bits
+from guidectl.protocol.codec import get_codec
 from guidectl.rig.virtual import VirtualRig
 
 FLAG_RX_FULL, FLAG_OVERRUN = 0x01, 0x08
@@ -32,7 +33,14 @@ def _read_reply(bus: can.BusABC, cmd: str, timeout: float = 2.0) -> str:
 def test_slcan_at_500_kbit_reports_overruns_instead_of_carrying_the_1ms_traffic() -> None:
     """At 500 kbit/s the rig's 1 ms traffic (6 frames, ~610 kbit/s worst case) does not
     fit: python-can's slcan client receives at most what 500 kbit/s carries, and the
-    adapter's ``F`` reply flags the data overrun."""
+    adapter's ``F`` reply flags the data overrun.
+
+    The emulated bus runs on the rig's sim clock, so the carried bits are bounded over the
+    sim time between two ``SimStatus`` frames (exempt from the bus, like the real rig's
+    lockstep channel), not over the test's wall time: a realtime rig that catches up after
+    a stall sends a burst of sim time in little wall time."""
+    codec = get_codec()
+    status_id = codec.info("SimStatus").frame_id
     with VirtualRig("slcan", clock="realtime", fidelity="machine") as rig:
         bus = can.Bus(
             interface="slcan", channel=rig.info["tty"], sleep_after_open=0, bitrate=500_000
@@ -40,19 +48,28 @@ def test_slcan_at_500_kbit_reports_overruns_instead_of_carrying_the_1ms_traffic(
         try:
             _read_reply(bus, "F")  # clear the flags
             t0 = time.monotonic()
-            bits = frames = 0
+            sim_us: list[int] = []
+            bits = frames = pending_bits = pending_frames = 0
             while time.monotonic() - t0 < 2.0:
                 msg = bus.recv(0.1)
-                if msg is not None:
-                    frames += 1
-                    bits += can_frame_bits(len(msg.data), msg.is_extended_id)
-            elapsed = time.monotonic() - t0
+                if msg is None:
+                    continue
+                if msg.arbitration_id == status_id:  # frames up to here: within the span
+                    sim_us.append(int(codec.decode(status_id, msg.data)[1]["SimTimeUs"]))
+                    bits, frames = bits + pending_bits, frames + pending_frames
+                    pending_bits = pending_frames = 0
+                elif sim_us:
+                    pending_frames += 1
+                    pending_bits += can_frame_bits(len(msg.data), msg.is_extended_id)
             flags = int(_read_reply(bus, "F")[1:3], 16)
         finally:
             bus.shutdown()
     assert frames > 1000, "the rig sent nearly nothing"
-    assert frames / elapsed < 5000
-    assert bits / elapsed <= 500_000 * 1.05
+    assert sim_us == sorted(sim_us) and len(sim_us) >= 2
+    span_s = (sim_us[-1] - sim_us[0]) * 1e-6
+    queued_bits = (BusCapacity.QUEUE_FRAMES + 1) * can_frame_bits(8, True)  # at the start
+    assert bits <= 500_000 * span_s + queued_bits, (bits, span_s)
+    assert frames < 5000 * span_s + BusCapacity.QUEUE_FRAMES + 1
     assert flags & FLAG_OVERRUN
 
 

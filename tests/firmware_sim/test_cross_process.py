@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import socket
 import time
+from collections.abc import Callable
 
 import can
 import numpy as np
@@ -151,8 +153,9 @@ def test_two_socketcand_clients_both_receive_every_frame(realtime_socketcand) ->
         diffs_b = [(y - x) % 16 for x, y in zip(sb, sb[1:], strict=False)]
         assert set(diffs_a[:k]) == {1} and set(diffs_b[:k]) == {1}
         # and a client's command reaches the other client (bus semantics)
+        sent = time.monotonic()  # before the send: b may receive it before wait_for runs
         a.send("ActuatorCommand", ActuatorCommand(1e-4, enable=False))
-        assert b.wait_for("ActuatorCommand", 2.0) is not None
+        assert b.wait_for("ActuatorCommand", 5.0, since=sent) is not None
 
 
 def _final_stats(rig: VirtualRig) -> dict:
@@ -269,6 +272,16 @@ def test_simweb_scripts_speed_tension_and_upstream_error(lockstep_rig) -> None:
     assert _um(link, "EdgeSensor1", "Position") == pytest.approx(2e-3, abs=2e-6)
 
 
+def _poll(done: Callable[[], bool], timeout: float) -> bool:
+    """True once ``done()`` is, False after ``timeout`` s."""
+    deadline = time.monotonic() + timeout
+    while not done():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
 def test_python_can_logger_records_alongside_the_controller(realtime_socketcand, tmp_path) -> None:
     """`python -m can.logger -i socketcand ...` as a recorder next to a controller link."""
     import subprocess
@@ -294,16 +307,22 @@ def test_python_can_logger_records_alongside_the_controller(realtime_socketcand,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
+    command_id = f" {get_codec().frame_id('ActuatorCommand'):X}x "  # as ASC writes it
     try:
         cfg = realtime_socketcand.link_config()
         with open_link(cfg.pop("kind"), **cfg) as link:
             assert link.wait_for("EdgeSensor3", 5.0)
-            time.sleep(1.0)
+            # the logger is recording once its file grows (its start-up is slow under load)
+            assert _poll(lambda: out.exists() and out.stat().st_size > 4096, 30.0), "no log"
             link.send("ActuatorCommand", ActuatorCommand(1e-4, enable=False))
-            time.sleep(0.5)
+            assert _poll(lambda: command_id in out.read_text(errors="replace"), 30.0)
     finally:
-        rec.terminate()
-        rec.wait(10)
+        rec.send_signal(signal.SIGINT)  # can.logger closes its file on Ctrl-C, not SIGTERM
+        try:
+            rec.wait(10)
+        except subprocess.TimeoutExpired:
+            rec.kill()
+            rec.wait(10)
     frames = list(can.LogReader(str(out)))
     ids = {m.arbitration_id for m in frames}
     assert len(frames) > 500

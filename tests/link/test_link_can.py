@@ -49,10 +49,11 @@ def test_bus_level_rejects(virtual_pair):
 
 def test_error_frames_are_counted_by_class(virtual_pair):
     link, rig = virtual_pair
+    sent = time.monotonic()  # before the sends: the link may receive them before wait_for
     rig.send_raw(0x040, bytes(8), is_error_frame=True)  # CAN_ERR_BUSOFF
     rig.send_raw(0x024, bytes(8), is_error_frame=True)  # CAN_ERR_ACK | CAN_ERR_CRTL
     rig.send("EdgeSensor1", EDGE)
-    assert link.wait_for("EdgeSensor1", 2.0).signals == EDGE
+    assert link.wait_for("EdgeSensor1", 5.0, since=sent).signals == EDGE
     stats = link.stats
     assert stats.bus_errors == {"bus_off": 1, "no_ack": 1, "controller": 1}
     assert stats.rx_rejected == {"error_frame": 2}

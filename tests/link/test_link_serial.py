@@ -110,7 +110,10 @@ def test_rig_going_away_fails_the_link(pty_pair):
 
 def test_send_never_blocks_on_an_undrained_port():
     rig = SerialPtyRig()  # never reads: the pty fills up (about 16 kB)
-    link = open_link("serial", url=rig.path, tx_queue_size=8, write_timeout=0.05, drain_timeout=0.2)
+    # a send() that waited for the port would take the whole 0.5 s write timeout: bounding
+    # the worst send() by half of it tells the two apart without timing a busy machine's
+    # scheduler (a single 20 ms preemption among ~1000 sends is no block)
+    link = open_link("serial", url=rig.path, tx_queue_size=8, write_timeout=0.5, drain_timeout=0.2)
     try:
         worst = 0.0
         refused = 0
@@ -129,7 +132,7 @@ def test_send_never_blocks_on_an_undrained_port():
         assert stats.tx_errors >= 1, "the pty never filled up"  # a write timed out
         assert stats.tx_messages * 12 > 8000  # several kB went out before that
         assert refused > 0 and stats.tx_dropped == refused
-        assert worst < 0.02, f"send() blocked for {worst * 1e3:.1f} ms"
+        assert worst < 0.25, f"send() blocked for {worst * 1e3:.1f} ms"
     finally:
         t0 = time.monotonic()
         link.shutdown()

@@ -210,8 +210,9 @@ def test_receive_in_caller_stops_the_thread_and_pump_hands_frames_up(virtual_pai
     assert latest.signals["Position"] == 102.0
     # and back to a receive thread
     assert not link.receive_in_caller(False)
+    sent = time.monotonic()  # the receive thread may take it before wait_for runs
     peer.send(_frame(4))
-    link.wait_for("EdgeSensor3", 2.0, lambda s: s["Counter"] == 4)
+    link.wait_for("EdgeSensor3", 5.0, lambda s: s["Counter"] == 4, since=sent)
 
 
 def _thread_policy(thread: threading.Thread) -> tuple[int, int]:

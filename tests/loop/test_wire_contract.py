@@ -67,15 +67,22 @@ def _guided_rig(
             bystander.shutdown()
 
 
-def _decoded(bystander: can.BusABC, timeout: float) -> tuple[str, dict[str, Any]] | None:
-    """The next frame the bystander can read, decoded with the DBC, or ``None``."""
+def _decoded(bystander: can.BusABC, timeout: float) -> tuple[str, dict[str, Any], float] | None:
+    """The next frame the bystander can read, decoded with the DBC, with its timestamp (the
+    wall time the socketcand server put it on the bus), or ``None``.
+
+    The timestamp, not this process's receive time: the bystander decodes ~6 000 frames/s
+    in Python and on a loaded machine reads in bursts, late."""
     msg = bystander.recv(timeout)
     if msg is None or msg.is_error_frame:
         return None
     try:
-        return CODEC.decode(msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id)
+        name, signals = CODEC.decode(
+            msg.arbitration_id, bytes(msg.data), is_extended_id=msg.is_extended_id
+        )
     except Exception:  # noqa: BLE001 - a bystander ignores what it cannot read
         return None
+    return name, signals, msg.timestamp
 
 
 def test_an_independent_client_sees_counters_step_by_one_and_a_10_hz_heartbeat(tmp_path):
@@ -85,7 +92,7 @@ def test_an_independent_client_sees_counters_step_by_one_and_a_10_hz_heartbeat(t
         while run.poll() is None and time.monotonic() < deadline:
             decoded = _decoded(bystander, 0.1)
             if decoded is not None and decoded[0] in frames:
-                frames[decoded[0]].append((time.monotonic(), int(decoded[1]["Counter"])))
+                frames[decoded[0]].append((decoded[2], int(decoded[1]["Counter"])))
         out, err = run.communicate(timeout=30)
     assert run.returncode == 0, err
     summary = json.loads(out.strip().splitlines()[-1])
@@ -113,24 +120,24 @@ def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_it
     with _guided_rig(tmp_path, run_args, ["--no-noise"]) as (run, bystander):
         t0 = time.monotonic()
         while run.poll() is None and time.monotonic() - t0 < 90:
-            now = time.monotonic()
+            now = time.time()  # wall time, as the frames' timestamps
             # stop it once it has been guiding for a second (not during its start-up)
             if stopped_at is None and first_command is not None and now - first_command > 1:
                 os.kill(run.pid, signal.SIGSTOP)
-                stopped_at = now
+                stopped_at = time.time()
             if stopped_at is not None and resumed_at is None and now - stopped_at > 1.5:
+                resumed_at = time.time()
                 os.kill(run.pid, signal.SIGCONT)
-                resumed_at = now
             decoded = _decoded(bystander, 0.05)
             if decoded is None:
                 continue
-            name, signals = decoded
+            name, signals, stamp = decoded
             if name == "ActuatorCommand" and first_command is None:
-                first_command = time.monotonic()
+                first_command = stamp
             if name == "RigHeartbeat":
-                states.append((time.monotonic(), str(signals["State"])))
+                states.append((stamp, str(signals["State"])))
             elif name == "SliderFeedback":
-                strokes.append((time.monotonic(), int(signals["Stroke"])))
+                strokes.append((stamp, int(signals["Stroke"])))
         out, err = run.communicate(timeout=60)
     assert stopped_at is not None and resumed_at is not None
     assert run.returncode == 0, err

@@ -120,6 +120,26 @@ def _bcm_client(bus: SocketcandServerBus) -> socket.socket:
     return s
 
 
+def _processed(bcm: socket.socket) -> None:
+    """Return once the server has handled every command sent before: it answers one
+    client's commands in order, so the error reply to a refused job (faster than 1 ms)
+    comes after them."""
+    bcm.sendall(b"< add 0 10 125 0 >")
+    assert b"< error " in _read_until(bcm, b"< error "), "no reply from the server"
+
+
+def _frames(bus: SocketcandServerBus, can_id: int, n: int, timeout: float) -> list[can.Message]:
+    """The next ``n`` frames with ``can_id`` the server's bus receives (fewer after
+    ``timeout`` s)."""
+    got: list[can.Message] = []
+    deadline = time.monotonic() + timeout
+    while len(got) < n and (left := deadline - time.monotonic()) > 0:
+        m = bus.recv(left)
+        if m is not None and m.arbitration_id == can_id:
+            got.append(m)
+    return got
+
+
 def test_bcm_mode_send_add_update_delete_subscribe(server: SocketcandServerBus) -> None:
     raw = can.Bus(interface="socketcand", host=server.host, port=server.port, channel="rig")
     bcm = _bcm_client(server)
@@ -131,32 +151,32 @@ def test_bcm_mode_send_add_update_delete_subscribe(server: SocketcandServerBus) 
         got = raw.recv(2.0)
         assert got is not None and got.arbitration_id == 0x123
         # < add > a 10 ms job; < update > its data; < delete > it
+        t_add = time.time()
         bcm.sendall(b"< add 0 10000 124 1 aa >")
-        time.sleep(0.3)
-        n = 0
-        while (m := server.recv(0)) is not None:
-            n += m.arbitration_id == 0x124 and bytes(m.data) == b"\xaa"
-        assert 15 <= n <= 40, n
+        stamps = [m.timestamp for m in _frames(server, 0x124, 20, 5.0) if m.data == b"\xaa"]
+        assert len(stamps) == 20
+        # on the 10 ms grid from the add, never bunched (the frames' own send times, not
+        # this test's sleeps: a stalled test reads a backlog, a stalled server skips)
+        assert len(stamps) <= (stamps[-1] - t_add) / 0.010 + 1.5, stamps
         bcm.sendall(b"< update 124 1 bb >")
-        time.sleep(0.1)
-        while server.recv(0) is not None:
-            pass
-        m = server.recv(1.0)
-        assert m is not None and bytes(m.data) == b"\xbb"
+        _processed(bcm)
+        got = [bytes(m.data) for m in _frames(server, 0x124, 5, 3.0)]
+        assert got[-2:] == [b"\xbb", b"\xbb"], got  # (one frame may already be on its way)
         bcm.sendall(b"< delete 124 >")
-        time.sleep(0.1)
-        while server.recv(0) is not None:
-            pass
-        assert server.recv(0.2) is None
+        _processed(bcm)
+        late = []
+        while (m := server.recv(0.3)) is not None:
+            late.append(m)
+        assert len(late) <= 1, late  # at most the one already on its way, then silence
         # < subscribe > only the named id comes back; < unsubscribe > stops it
         bcm.sendall(b"< subscribe 0 0 321 >")
-        time.sleep(0.05)
+        _processed(bcm)
         server.send(can.Message(arbitration_id=0x320, data=b"\x01", is_extended_id=False))
         server.send(can.Message(arbitration_id=0x321, data=b"\x02", is_extended_id=False))
         reply = _read_until(bcm, b"02 >")
         assert b"< frame 321 " in reply and b"320" not in reply
         bcm.sendall(b"< unsubscribe 321 >")
-        time.sleep(0.05)
+        _processed(bcm)
         server.send(can.Message(arbitration_id=0x321, data=b"\x03", is_extended_id=False))
         bcm.settimeout(0.3)
         with contextlib.suppress(TimeoutError):
