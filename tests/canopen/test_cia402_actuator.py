@@ -45,7 +45,10 @@ def _drive_to(act: Cia402Actuator, stroke_m: float, seconds: float) -> float:
 
 @pytest.fixture
 def actuator(sim_rig, master) -> Iterator[Cia402Actuator]:
-    cfg = Cia402Config(node_id=sim_rig.drive.node_id, heartbeat_timeout_s=0.5)
+    # patient heartbeat watchdogs both ways (a loaded CI machine stalls threads)
+    cfg = Cia402Config(
+        node_id=sim_rig.drive.node_id, heartbeat_timeout_s=1.0, host_heartbeat_timeout_s=1.0
+    )
     act = _patient(
         Cia402Actuator(master, cfg, sync_period_s=1 / RATE_HZ, travel_m=sim_rig.plant.guide_travel)
     )
@@ -65,7 +68,7 @@ def test_bring_up_and_position_the_slider(sim_rig, actuator: Cia402Actuator) -> 
     assert actuator.state == "OPERATION ENABLED"
     assert actuator.link_ok()
     assert actuator.node.sdo[0x1006].raw == 2000  # the SYNC period, µs
-    assert actuator.node.sdo[0x1016][1].raw == (127 << 16) | 500
+    assert actuator.node.sdo[0x1016][1].raw == (127 << 16) | 1000  # host 127, 1 s
     got = _drive_to(actuator, 3e-3, 1.5)
     assert got == pytest.approx(3e-3, abs=50e-6)
     assert sim_rig.plant.stroke == pytest.approx(3e-3, abs=50e-6)
@@ -156,7 +159,8 @@ def test_firmware_sim_drive_over_socketcand() -> None:
         cfg = rig.link_config()
         cfg.pop("kind")
         act = open_cia402_actuator(
-            Cia402Config(node_id=7, heartbeat_timeout_s=0.5), cfg, loop_rate_hz=RATE_HZ,
+            Cia402Config(node_id=7, heartbeat_timeout_s=1.0, host_heartbeat_timeout_s=1.0),
+            cfg, loop_rate_hz=RATE_HZ,
             start=False,
         )  # fmt: skip
         try:

@@ -36,11 +36,16 @@ def _patient(node: BaseNode402) -> BaseNode402:
     return node
 
 
-def _bring_up(master: canopen.Network, mode: int, node_id: int) -> BaseNode402:
+def _bring_up(
+    master: canopen.Network, mode: int, node_id: int, sync_loss: int = 1000
+) -> BaseNode402:
+    """``sync_loss``: the drive's SYNC-loss tolerance (0x2000, SYNC periods); 2 s unless a
+    test loses SYNC on purpose (a loaded CI machine stalls canopen's SYNC thread)."""
     node = _patient(BaseNode402(node_id, DEFAULT_EDS))
     master.add_node(node)
     node.nmt.wait_for_heartbeat(2.0)  # the EDS default: 100 ms heartbeat
     node.nmt.state = "PRE-OPERATIONAL"
+    node.sdo[0x2000].raw = sync_loss
     node.sdo[0x1006].raw = round(SYNC_S * 1e6)
     node.sdo[0x6060].raw = mode
     node.tpdo.read()
@@ -91,7 +96,7 @@ def test_state_machine_csp_target_moves_the_slider(sim_rig, master) -> None:
 
 
 def test_lost_sync_faults_the_drive_with_emcy_and_fault_reset_recovers(sim_rig, master) -> None:
-    node = _bring_up(master, mode=8, node_id=sim_rig.drive.node_id)
+    node = _bring_up(master, mode=8, node_id=sim_rig.drive.node_id, sync_loss=100)
     node.state = "OPERATION ENABLED"
     master.sync.stop()  # SYNC lost: 0x2000 (100) x 0x1006 (2 ms) = 0.2 s
     emcy = node.emcy.wait(0x8700, 2.0)
@@ -110,10 +115,10 @@ def test_lost_sync_faults_the_drive_with_emcy_and_fault_reset_recovers(sim_rig, 
 def test_lost_host_heartbeat_faults_the_drive(sim_rig, master) -> None:
     host_id = 100
     node = _bring_up(master, mode=8, node_id=sim_rig.drive.node_id)
-    node.sdo[0x1016][1].raw = (host_id << 16) | 150  # consume node 100's heartbeat, 150 ms
+    node.sdo[0x1016][1].raw = (host_id << 16) | 500  # consume node 100's heartbeat, 500 ms
     beat = master.send_periodic(0x700 + host_id, bytes([0x05]), 0.05)
     node.state = "OPERATION ENABLED"
-    time.sleep(0.3)
+    time.sleep(0.8)
     assert node.state == "OPERATION ENABLED"  # heartbeats arrive: all well
     beat.stop()
     emcy = node.emcy.wait(0x8130, 2.0)

@@ -110,7 +110,9 @@ def test_canopen_edge_sensor_reads_a_tpdo() -> None:
             assert reading is not None
             assert reading.value.position_m == pytest.approx(position * 1e-6 - 0.5e-3)
         head_net.send_message(cfg.cob_id, b"\x01\x02")  # too short for the mapping
-        time.sleep(0.05)
+        deadline = time.monotonic() + 2.0  # (canopen's notifier thread handles it)
+        while not sensor.rejected and time.monotonic() < deadline:
+            time.sleep(0.005)
         assert sensor.rejected and "needs 5" in sensor.rejected[-1]
         time.sleep(0.25)
         assert sensor.read() is None  # silent for longer than the timeout

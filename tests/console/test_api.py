@@ -40,8 +40,7 @@ def test_state_has_the_live_fields_and_moves(console: Console) -> None:
     lo, hi = a["limits_mm"]
     assert lo < 0 < hi
     assert a["design"]["phase_margin_deg"] > 30
-    time.sleep(0.5)
-    b = console.state()
+    b = console.wait_state(lambda s: s["seq"] > a["seq"], timeout=10.0)
     assert b["seq"] > a["seq"] and b["t"] > a["t"]
 
 
@@ -125,9 +124,13 @@ def test_cycle_log_stop_and_start(console: Console) -> None:
         r = console.post("/api/log", {"record": True})
         t_start = r.json()["t"]
         assert r.json()["recording"] is True
-        time.sleep(1.0)
-        _, cols, rows = read_cycle_log(console.cycle_log)
-        ts = [float(row[cols.index("t_s")]) for row in rows]
+        deadline = time.monotonic() + 10.0  # rows reach the file in blocks
+        while True:
+            _, cols, rows = read_cycle_log(console.cycle_log)
+            ts = [float(row[cols.index("t_s")]) for row in rows]
+            if ts[-1] > t_start or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
         gap = [t for t in ts if t_stop + 0.01 < t < t_start - 0.05]
         assert not gap, "rows were recorded while the log was stopped"
         assert ts[-1] > t_start
@@ -204,7 +207,7 @@ def test_bad_values_get_422_with_the_reason(
 
 def test_history_since(console: Console) -> None:
     seq = console.state()["seq"]
-    time.sleep(0.5)
+    console.wait_state(lambda s: s["seq"] > seq, timeout=10.0)
     h = console.get(f"/api/history?since={seq}").json()
     assert h and all(s["seq"] > seq for s in h)
     assert [s["seq"] for s in h] == sorted(s["seq"] for s in h)
@@ -221,8 +224,10 @@ def test_stream_pushes_at_least_10_hz(console: Console) -> None:
                 samples.extend(json.loads(line[6:]))
                 if len(samples) > 1 and time.monotonic() - t0 > 3.0:
                     break
-    # the first event is the buffered backlog; count the live ones after it
-    live = [s for s in samples if float(s["wall"]) > time.time() - 2.0]  # type: ignore[arg-type]
+    # the first event is the buffered backlog; the live ones are the last 2 s of the
+    # samples' own wall times (the server's clock: a stalled reader only reads them late)
+    walls = [float(s["wall"]) for s in samples]  # type: ignore[arg-type]
+    live = [w for w in walls if w > walls[-1] - 2.0]
     assert len(live) >= 20, len(live)  # >= 10 Hz over the last 2 s
     seqs = [int(s["seq"]) for s in samples]  # type: ignore[call-overload]
     assert seqs == sorted(set(seqs))

@@ -173,8 +173,8 @@ def test_update_is_cheap(schedules) -> None:
     sched = schedules["shelton1968"][0]
     ctrl = Controller(sched, limits=(-0.038, 0.038))
     speeds = np.linspace(sched.speeds[0], sched.speeds[-1], 5000).tolist()
-    t0 = time.perf_counter()
+    t0 = time.thread_time()  # the CPU it costs (a shared machine's wall time is noise)
     for v in speeds:  # a speed ramp: the gains are recomputed every few steps
         ctrl.update(1e-4, v, TS)
-    per_update = (time.perf_counter() - t0) / len(speeds)
+    per_update = (time.thread_time() - t0) / len(speeds)
     assert per_update < 100e-6  # a small fraction of the 1 ms loop

@@ -217,12 +217,14 @@ def test_corrupt_frames_are_refused_and_counted_by_the_link() -> None:
 
 def test_a_silent_rig_does_not_acknowledge() -> None:
     with open_inproc_rig(PROFILE, seed=0, step_timeout=0.01) as ip:
-        ip.node.inject(FaultCode.LINK_DROP, 0, 50)  # 50 ms of wall time in lockstep
+        # 500 ms of wall time in lockstep: long enough that a stalled test still steps
+        # inside it
+        ip.node.inject(FaultCode.LINK_DROP, 0, 500)
         with pytest.raises(LinkTimeoutError):
             ip.clock.step()
         import time
 
-        time.sleep(0.06)
+        time.sleep(0.55)
         assert ip.clock.step() == 1000
 
 

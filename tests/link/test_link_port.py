@@ -123,9 +123,8 @@ def test_an_independent_client_sees_counters_step_by_one_and_the_heartbeat_at_10
     link, peer = bus_pair
     port = LinkPort(link, LIMITS)
     cmd = RigCommand(1e-3, True, ActuatorMode.POSITION)
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 1.0:
-        port.write(time.monotonic() - t0, cmd)
+    for k in range(1000):  # 1 s of loop time at 1 kHz (a stall cannot thin the heartbeat)
+        port.write(k * 1e-3, cmd)
         time.sleep(0.001)
     link.flush(1.0)
     got: dict[str, list[tuple[float, int]]] = {"ActuatorCommand": [], "CtrlHeartbeat": []}
@@ -135,7 +134,7 @@ def test_an_independent_client_sees_counters_step_by_one_and_the_heartbeat_at_10
     commands, beats = got["ActuatorCommand"], got["CtrlHeartbeat"]
     steps = [(b[1] - a[1]) % 16 for a, b in itertools.pairwise(commands)]
     assert len(commands) > 300 and sum(s == 1 for s in steps) / len(steps) >= 0.99
-    assert 9 <= len(beats) <= 11  # 10 Hz for 1 s
+    assert len(beats) == 10  # 10 Hz for 1 s of loop time
     assert all((b[1] - a[1]) % 16 == 1 for a, b in itertools.pairwise(beats))
 
 
@@ -151,13 +150,13 @@ def test_reconnect_attempts_back_off_instead_of_hammering(bus_pair):
 
     port = LinkPort(link, LIMITS, failing_factory, reconnect_backoff=(0.1, 2.0))
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 0.75:
+    while len(attempts) < 4 and time.monotonic() - t0 < 10.0:
         port.reconnect()  # as the loop does, once a cycle
         time.sleep(0.001)
     gaps = [b - a for a, b in itertools.pairwise(attempts)]
-    assert 3 <= len(attempts) <= 4  # at 0, then 0.1, 0.2, 0.4 s after each attempt ended
-    assert all(g >= 0.09 for g in gaps), gaps
-    assert gaps == sorted(gaps)  # doubling
+    assert len(attempts) == 4  # at 0, then 0.1, 0.2, 0.4 s after each attempt ended
+    # doubling: a stall can only lengthen a gap, so lower bounds tell back-off from hammering
+    assert all(g >= 0.09 * 2**i for i, g in enumerate(gaps)), gaps
 
 
 def test_recv_all_returns_what_repeated_recv_would_in_order_and_then_refuses(bus_pair):

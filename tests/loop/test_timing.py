@@ -235,7 +235,7 @@ def test_a_fifo_loop_runs_the_links_threads_one_priority_below_and_gives_it_back
     port = LinkPort(link, Plausibility.for_profile(PROFILE, 1e-3))
     design = design_for_profile(PROFILE)
     loop = GuideLoop(port, PROFILE, design.controller(), LoopConfig(rt_priority=20))
-    seen: dict[str, set[tuple[int, int]]] = {"tx": set(), "rx": set()}
+    seen: dict[str, list[tuple[int, int]]] = {"tx": [], "rx": []}
     k = [0]
 
     def each_cycle(_loop: GuideLoop, _t: float) -> None:
@@ -243,12 +243,17 @@ def test_a_fifo_loop_runs_the_links_threads_one_priority_below_and_gives_it_back
         peer.send(_frame(k[0] % 16))  # the receive thread handles a frame every cycle
         if k[0] > 20:  # both threads have handled frames since the run began
             assert link._tx_thread is not None
-            seen["tx"].add(_thread_policy(link._tx_thread))
-            seen["rx"].add(_thread_policy(_notifier_thread()))
+            seen["tx"].append(_thread_policy(link._tx_thread))
+            seen["rx"].append(_thread_policy(_notifier_thread()))
 
-    loop.run(0.1, on_cycle=each_cycle)
-    assert seen["tx"] == {(os.SCHED_FIFO, 19)}, seen
-    assert seen["rx"] == {(os.SCHED_FIFO, 19)}, seen
+    loop.run(0.3, on_cycle=each_cycle)
+    fifo = (os.SCHED_FIFO, 19)
+    for name, policies in seen.items():
+        # each switches when it next handles a frame (a loaded machine may run it a few
+        # cycles late), and from then on stays one below the loop for the whole run
+        first = policies.index(fifo) if fifo in policies else len(policies)
+        assert first < len(policies) / 2, (name, policies)
+        assert set(policies[first:]) == {fifo}, (name, policies)
     assert loop.summary()["loop"]["link_rt_priority"] == 19
     # after the run the threads go back as soon as they next handle a frame
     peer.send(_frame(1))
@@ -301,6 +306,7 @@ def test_sample_triggered_clock_on_a_caller_driven_link(virtual_pair):
     link, peer = virtual_pair
     link.receive_in_caller(True)
     clock = SampleTriggeredClock(link, "EdgeSensor3", rate_hz=200.0)
+    clock.timeout = 2.0  # a sample is never missed here: only a stalled sender could be late
     sender = _peer_sends(peer, 0.005, 60)
     clock.start()
     for _ in range(40):
@@ -308,8 +314,8 @@ def test_sample_triggered_clock_on_a_caller_driven_link(virtual_pair):
     sender.join()
     s = clock.summary()
     assert s["receive"] == "loop thread"
-    assert s["cycles"] == 40 and clock.missed <= 2
-    assert clock.lateness.count >= 38
+    assert s["cycles"] == 40 and clock.missed == 0
+    assert clock.lateness.count == 40
 
 
 def test_a_flood_of_trigger_frames_cannot_make_the_loop_race(virtual_pair):
