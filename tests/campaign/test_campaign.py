@@ -192,7 +192,9 @@ def test_two_worker_cluster_equals_an_existing_one_worker_cluster_and_records_fa
 
 @pytest.mark.timeout(300)
 def test_resume_after_kill_9_keeps_finished_runs(tmp_path: Path) -> None:
-    spec = _spec(tmp_path, "1 s")
+    # 5 s runs: the kill must come before the last of them ends, and with 1 s runs the
+    # last rows came 0.5 s after the second, closer than a loaded machine's stalls
+    spec = _spec(tmp_path, "5 s")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "hil.cli", "campaign", str(spec), "--out", str(out)]
     proc = subprocess.Popen(

@@ -120,10 +120,14 @@ def test_page_loads_with_bokeh_figures(browser: Any) -> None:
 
 def test_traces_move(browser: Any) -> None:
     a = _live(browser)
-    time.sleep(1.5)
+    # over a second and a half of the loop's time (a loaded machine runs the browser late,
+    # so wait for the loop time, not for the wall clock)
+    WebDriverWait(browser, 15, poll_frequency=0.1).until(
+        lambda d: _live(d)["lastT"] > a["lastT"] + 1.5
+    )
     b = _live(browser)
-    assert b["samples"] - a["samples"] >= 15  # >= 10 Hz
-    assert b["lastT"] > a["lastT"] + 1.0
+    span = b["lastT"] - a["lastT"]
+    assert b["samples"] - a["samples"] >= 10 * span, (a, b)  # >= 10 Hz of the loop's time
     assert b["points"] >= a["points"]
     assert isinstance(b["lastError"], float | int)
     t = float(browser.find_element(By.ID, "v-t").text)
@@ -148,8 +152,10 @@ def test_manual_key_changes_the_loop_mode(browser: Any, console: Console) -> Non
             time.sleep(0.3)
         # the first manual row is the first cycle after the mode event (a loaded machine
         # may skip cycles there, so compare with the rows, not with a fixed time)
+        # (events carry t rounded to 1 µs, the cycle log 9 significant digits: the mode's
+        # own cycle may read up to 0.5 µs before its event, as CI once saw)
         times = [float(r[cols.index("t_s")]) for r in rows]
-        first_after = min(t for t in times if t > t_manual - 1e-9)
+        first_after = min(t for t in times if t >= t_manual - 1e-6)
         ti, mi = cols.index("t_s"), cols.index("mode")
         k = [r[mi] for r in rows].index("manual")
         around = [(r[ti], r[mi]) for r in rows[max(0, k - 3) : k + 3]]
