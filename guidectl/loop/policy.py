@@ -91,11 +91,14 @@ class AngleLimits:
             theta = self.margin * float(
                 static.critical_angle(span.KeL, w_over_l, span.shear_parameter)
             )
-            # the mechanism's own reach bounds the angle too (asymmetric double slider)
-            th_hi = min(theta, float(self.guide.roller_angle(self.travel)))
-            th_lo = min(theta, -float(self.guide.roller_angle(-self.travel)))
-            lo = max(lo, float(self.guide.stroke(-th_lo)))
-            hi = min(hi, float(self.guide.stroke(th_hi)))
+            # the mechanism's own reach bounds the angle too (asymmetric double slider): an
+            # angle the travel cannot reach leaves the travel as the limit, never a stroke
+            # converted back from the reach's own angle (a hair past it in floating point)
+            if theta < float(self.guide.roller_angle(self.travel)):
+                hi = min(hi, float(self.guide.stroke(theta)))
+            if theta < -float(self.guide.roller_angle(-self.travel)):
+                lo = max(lo, float(self.guide.stroke(-theta)))
+            lo, hi = min(max(lo, -self.travel), 0.0), max(min(hi, self.travel), 0.0)
         self.lo, self.hi = lo, hi
         self.tension = tension
         return True

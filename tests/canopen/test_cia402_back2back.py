@@ -151,4 +151,4 @@ def test_profile_position_mode_moves_at_the_profile_velocity(sim_rig, master) ->
     node.controlword = 0x0F
     assert _wait(lambda: abs(node.tpdo[1][0x6064].raw - (start + 4000)) < 30, 3.0)
     took = time.monotonic() - t0
-    assert took > 0.15  # 4 mm at 20 mm/s = 0.2 s (plus the servo's lag)
+    assert took > 0.15  # lower bound: 4 mm at 20 mm/s = 0.2 s (plus the servo's lag)

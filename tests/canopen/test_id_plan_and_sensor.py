@@ -104,7 +104,7 @@ def test_canopen_edge_sensor_reads_a_tpdo() -> None:
             head_net.send_message(cfg.cob_id, bytes(pdo.data))
             deadline = time.monotonic() + 2.0
             while sensor.frames < 1 or sensor.read().value.status != expected:  # type: ignore[union-attr]
-                assert time.monotonic() < deadline, (position, status)
+                assert time.monotonic() < deadline, (position, status)  # liveness: stops a hang
                 time.sleep(0.005)
             reading = sensor.read()
             assert reading is not None

@@ -79,6 +79,7 @@ def test_sync_clock_sends_sync_and_runs_on_the_tpdo(sim_rig, actuator, pump: boo
     # skips many) and seen by the drive. The grid starts at the first SYNC, inside
     # start(): SYNC k goes no earlier than k periods after it, so n SYNCs need at least
     # n - 1 periods (timing from after start() flaked on CI: 600 SYNCs in "1.196 s")
+    # lower bound: the SYNCs need at least this long; a loaded machine only takes longer
     assert syncs >= 600 and (syncs - 1) * clock.period_ns <= elapsed_ns
     assert sim_rig.drive.stats.syncs - syncs0 >= 0.8 * (syncs - 2)
     assert cycles >= 0.7 * syncs  # one cycle per TPDO

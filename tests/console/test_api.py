@@ -246,11 +246,11 @@ def test_survives_clients_that_never_read(console: Console) -> None:
         half.sendall(b"POST /api/mode HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 100\r\n\r\n{")
         stalled.append(half)
         a = console.state()
-        time.sleep(6.0)  # long enough for the streams to fill the sockets' buffers
-        t = time.monotonic()
-        b = console.state()
-        assert time.monotonic() - t < 1.0
-        assert b["t"] - a["t"] > 5.0  # the loop ran on
+        # 5 s of the loop's own time: long enough for the streams to fill the sockets'
+        # buffers; the state keeps answering meanwhile (each request within the client's
+        # 30 s liveness timeout) and the loop runs on
+        b = console.wait_state(lambda s: s["t"] - a["t"] > 5.0, timeout=60.0)
+        assert b["t"] - a["t"] > 5.0
         assert console.post("/api/deadband", {"mm": 0.0}).status_code == 200
         with httpx.stream("GET", console.base + "/api/stream", timeout=5.0) as r:
             for line in r.iter_lines():

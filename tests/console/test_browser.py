@@ -23,7 +23,6 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMEDRIVER = Path("/usr/bin/chromedriver")
-SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "figures" / "console.png"
 
 if not (CHROMIUM.exists() and CHROMEDRIVER.exists()):
     pytest.skip(
@@ -148,7 +147,7 @@ def test_manual_key_changes_the_loop_mode(browser: Any, console: Console) -> Non
             manual = [r for r in rows if r[cols.index("mode")] == "manual"]
             if manual:
                 break
-            assert time.monotonic() < deadline, "no manual row in the cycle log"
+            assert time.monotonic() < deadline, "no manual row in the cycle log"  # liveness
             time.sleep(0.3)
         # the first manual row is the first cycle after the mode event (a loaded machine
         # may skip cycles there, so compare with the rows, not with a fixed time)
@@ -223,7 +222,9 @@ def _set(driver: Any, element_id: str, value: str) -> None:
     el.send_keys(value)
 
 
-def test_a_sweep_started_from_the_page_grows_its_bode_plot(browser: Any, console: Console) -> None:
+def test_a_sweep_started_from_the_page_grows_its_bode_plot(
+    browser: Any, console: Console, tmp_path: Path
+) -> None:
     from selenium.webdriver.support.ui import Select
 
     Select(browser.find_element(By.ID, "exp-kind")).select_by_value("sweep")
@@ -269,6 +270,6 @@ def test_a_sweep_started_from_the_page_grows_its_bode_plot(browser: Any, console
     assert console.state()["t"] > t0 + 5.0
     assert _live(browser)["lastT"] > t0 + 5.0
     time.sleep(2.0)  # the guide point settles back in the picture
-    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    assert browser.save_screenshot(str(SCREENSHOT))
-    assert SCREENSHOT.stat().st_size > 20_000
+    shot = tmp_path / "console.png"  # never into the checkout
+    assert browser.save_screenshot(str(shot))
+    assert shot.stat().st_size > 20_000

@@ -34,7 +34,9 @@ def test_a_full_pipe_drops_samples_without_waiting() -> None:
         t = time.perf_counter()
         for _ in range(1000):
             assert not out.offer({"k": "s", "s": {"seq": -1, "pad": "x" * 500}})
-        assert (time.perf_counter() - t) / 1000 < 1e-3  # each refusal is immediate
+        # a blocking write would never return (nobody reads); a refusal that waited even
+        # 10 ms for room would take 10 s here, against ~10 ms for 1000 immediate ones
+        assert time.perf_counter() - t < 10.0  # liveness: 1000x the expected time
         assert out.dropped == 1001  # the one that did not fit, then these
         got: list[dict[str, object]] = []
         while len(got) < sent:

@@ -37,6 +37,7 @@ def _wait(console: Console, exp_id: str, timeout: float = 180.0) -> list[dict[st
         seen.append(r.json())
         if seen[-1]["status"] not in ("running", "cancelling"):
             return seen
+        # liveness: stops a hang
         assert time.monotonic() < end, f"experiment still {seen[-1]['status']}: {seen[-1]}"
         time.sleep(0.2)
 

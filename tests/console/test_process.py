@@ -49,7 +49,7 @@ def _last_t(log: Path, timeout: float = 20.0) -> float:
         _, cols, rows = read_cycle_log(log)
         if rows:
             return float(rows[-1][cols.index("t_s")])
-        assert time.monotonic() < end, "the cycle log has no row"
+        assert time.monotonic() < end, "the cycle log has no row"  # liveness
         time.sleep(0.2)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import fnmatch
 import json
 import math
 from pathlib import Path
@@ -51,13 +52,47 @@ def test_kinds_parse_and_compare_as_their_strings() -> None:
     assert SweepSettings(**json.loads(json.dumps(SweepSettings().to_dict()))).lock is Lock.HOST
 
 
-def test_point_columns_are_the_fields_of_sweep_point() -> None:
-    assert tuple(f.name for f in dataclasses.fields(SweepPoint)) == POINT_COLUMNS
-    assert len(set(POINT_COLUMNS)) == len(POINT_COLUMNS)
+def test_points_csv_carries_every_value_of_a_point_under_its_name(tmp_path: Path) -> None:
+    """A point with every optional field set, written by the ResultWriter and read back by
+    the csv module: each field's value is in the column of its name (a writer that dropped,
+    renamed or shifted a column fails), and the numpydoc of SweepPoint documents each one."""
+    optional = {
+        f.name: (f"x{i}" if f.name == "exciter" else 1000.0 + i)
+        for i, f in enumerate(dataclasses.fields(SweepPoint))
+        if f.default is None
+    }
+    p = _point(**optional, index=7)
+    w = ResultWriter(tmp_path)
+    w.start({"experiment": "fixed-roller", "plan": {"a": 1}})
+    w.point(p.to_record())
+    w.stop("complete")
+    lines = [ln for ln in (tmp_path / CSV_NAME).read_text().splitlines() if ln[:1] != "#"]
+    (row,) = list(csv.DictReader(lines))
+    for f in dataclasses.fields(SweepPoint):
+        want = getattr(p, f.name)
+        got = row.pop(f.name)
+        if isinstance(want, bool | str):
+            assert got == str(want), f.name
+        elif isinstance(want, int | float):
+            assert float(got) == pytest.approx(want), f.name
+        else:  # notes: a list, empty here
+            assert got in ("", "[]"), (f.name, got)
+    assert not row, f"columns that are no field: {sorted(row)}"
     # every key the two sweeps write (before this schema, ~20 were missing from the CSV)
     for key in ("noise_in_m", "lost_samples", "halves_differ", "KL", "exciter", "u_per_r",
                 "C_mag", "theory_P_phase_deg", "S_err_db", "linearity_amplitude_m"):  # fmt: skip
         assert key in POINT_COLUMNS
+    # the numpydoc's attribute lines (4 spaces in; a group may be a pattern, ``S_*``)
+    doc = (SweepPoint.__doc__ or "").split("Attributes\n    ----------\n")[1].splitlines()
+    patterns = {
+        name.strip()
+        for line in doc
+        if line.startswith("    ") and not line.startswith("     ") and line.strip()
+        for name in line.split(" : ")[0].split(",")
+    }
+    names = [f.name for f in dataclasses.fields(SweepPoint)]
+    assert [n for n in names if not any(fnmatch.fnmatchcase(n, p) for p in patterns)] == []
+    assert [p for p in patterns if not any(fnmatch.fnmatchcase(n, p) for n in names)] == []
 
 
 def test_record_round_trip_and_missing_fields() -> None:

@@ -37,7 +37,7 @@ def test_latest_values_with_ages(pair):
     assert isinstance(last, Latest)
     signals, t_rx = link.latest("WebState")
     assert signals == {"Speed": 1500, "Tension": pytest.approx(120.5), "Counter": 0}
-    assert t0 <= t_rx <= time.monotonic()
+    assert t0 <= t_rx <= time.monotonic()  # lower bound: stamped after the send, before now
     for i, name in enumerate(("EdgeSensor1", "EdgeSensor2", "EdgeSensor3")):
         assert link.wait_for(name, 2.0, since=t0).signals["Position"] == 1000 * (i + 1)
         assert 0 <= link.age(name) < 5.0

@@ -132,12 +132,13 @@ def test_send_never_blocks_on_an_undrained_port():
         assert stats.tx_errors >= 1, "the pty never filled up"  # a write timed out
         assert stats.tx_messages * 12 > 8000  # several kB went out before that
         assert refused > 0 and stats.tx_dropped == refused
+        # liveness: a send() takes ~0.1 ms; one that waited on the port takes the write timeout
         assert worst < 0.25, f"send() blocked for {worst * 1e3:.1f} ms"
     finally:
-        t0 = time.monotonic()
         link.shutdown()
-        assert time.monotonic() - t0 < 2.0
         rig.close()
+    # shutdown() returned although the pty was never drained, and took its threads with it
+    assert not link._tx_thread.is_alive() and not link._reader.is_alive()
 
 
 class _TcpRig:

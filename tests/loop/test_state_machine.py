@@ -240,3 +240,17 @@ def test_run_until_stop_and_shutdown_switches_the_drive_off():
     assert 0.2 <= loop.summary()["duration_s"] < 0.21
     stop = fake.commands[-1]  # the last command written switches the drive off
     assert fake.closed and not stop.enable and stop.mode == ActuatorMode.OFF
+
+
+@pytest.mark.parametrize("tension", [133.0, 300.0, 400.0, 444.8, 500.0])
+def test_a_high_tension_keeps_the_limits_inside_the_travel(tension: float) -> None:
+    """Up to the DBC's 500 N (and a profile's ``100 lbf``): at high tension the slack-edge
+    angle lies past the mechanism's reach, and the limits are the travel itself, never a
+    stroke converted back a hair past it (which raised and ended the run)."""
+    loop, fake = make(tension=tension, disturbance=1e-3)
+    run(loop, 0.0, 0.5)
+    lim = loop.policy.limits
+    travel = PROFILE.guide_max_stroke
+    assert -travel <= lim.lo < 0.0 < lim.hi <= travel
+    assert all(lim.lo <= c.stroke <= lim.hi for c in fake.commands)
+    assert fake.commands[-1].enable and fake.commands[-1].mode == ActuatorMode.POSITION

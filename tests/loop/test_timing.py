@@ -283,7 +283,7 @@ def test_pump_blocks_for_its_timeout_when_nothing_arrives_even_on_a_dead_link(vi
     for _ in range(2):
         t0, cpu0 = time.perf_counter(), time.thread_time()
         assert link.pump(0.05) is None
-        assert time.perf_counter() - t0 >= 0.045
+        assert time.perf_counter() - t0 >= 0.045  # lower bound: it waited
         assert time.thread_time() - cpu0 < 0.02  # blocked, not spinning
         link._fail(OSError("gone"))  # the second round: a failed link sleeps it out
 
@@ -327,5 +327,5 @@ def test_a_flood_of_trigger_frames_cannot_make_the_loop_race(virtual_pair):
     t0 = time.perf_counter()
     for _ in range(10):
         clock.wait()
-    assert time.perf_counter() - t0 >= 10 * clock.min_interval * 0.9
+    assert time.perf_counter() - t0 >= 10 * clock.min_interval * 0.9  # lower bound
     sender.join()

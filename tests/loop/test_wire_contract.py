@@ -116,6 +116,7 @@ def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_it
     run_args = ["--duration", "7", "--mode", "manual", "--jog-speed", "1"]
     states: list[tuple[float, str]] = []
     strokes: list[tuple[float, int]] = []
+    ctrl_beats: list[float] = []
     stopped_at = resumed_at = first_command = None
     with _guided_rig(tmp_path, run_args, ["--no-noise"]) as (run, bystander):
         t0 = time.monotonic()
@@ -136,6 +137,8 @@ def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_it
                 first_command = stamp
             if name == "RigHeartbeat":
                 states.append((stamp, str(signals["State"])))
+            elif name == "CtrlHeartbeat":
+                ctrl_beats.append(stamp)
             elif name == "SliderFeedback":
                 strokes.append((stamp, int(signals["Stroke"])))
         out, err = run.communicate(timeout=60)
@@ -143,7 +146,10 @@ def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_it
     assert run.returncode == 0, err
     fault_at = next((t for t, s in states if s == "fault" and t > stopped_at), None)
     assert fault_at is not None, "the rig never reported fault"
-    assert fault_at - stopped_at < 0.5 + 0.1  # 300 ms watchdog + a 100 ms heartbeat period
+    # in the frames' own timestamps (the server's): the rig says fault within its 300 ms
+    # watchdog + one 100 ms heartbeat period of the controller's last heartbeat
+    last_beat = max(t for t in ctrl_beats if t < fault_at)
+    assert fault_at - last_beat < 0.3 + 0.1 + 0.1
     held = [s for t, s in strokes if fault_at + 0.05 < t < resumed_at]
     assert held and max(held) - min(held) <= 2  # the drive is off: the slider stands (µm)
     assert any(s == "running" for t, s in states if t > resumed_at)

@@ -230,10 +230,10 @@ def test_step_with_end_inputs_matches_stagewise_advance(L_over_L1: float | None)
 def test_step_costs_well_under_a_millisecond() -> None:
     span = NumericSpan(2.0, T1, 0.1, L_over_L1=2.0)
     n = 2000
-    start = time.perf_counter()
+    start = time.thread_time()  # CPU time: a busy machine's scheduler does not count
     for k in range(n):
         span.step(1e-3, z=1e-3 * k, dz=1.0)
-    per_step = (time.perf_counter() - start) / n
+    per_step = (time.thread_time() - start) / n
     assert per_step < 2.5e-4
 
 
