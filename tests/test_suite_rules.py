@@ -5,8 +5,8 @@ timestamps or CPU time, never against the wall clock of a shared machine; the on
 bounds allowed are liveness timeouts (at least 10x the expected time, there only to stop a
 hang) and lower bounds (a machine under load only makes things slower). Either kind says so on
 its line or the comment line above it, ``# liveness: ...`` or ``# lower bound: ...`` (or
-``# cpu time: ...`` where CPU time is divided by the wall time it was spent in), so that a reader and this checker can
-tell it from a latency target, which belongs in ``benchmarks/``.
+``# cpu time: ...`` where CPU time is divided by the wall time it was spent in), so that a
+reader and this checker can tell it from a latency target, which belongs in ``benchmarks/``.
 
 The checker reads every test module's syntax tree: a value is *wall-clock* if it comes from
 ``time.monotonic()``, ``time.perf_counter()``, ``time.time()`` (or their ``_ns`` forms), or is
@@ -73,9 +73,12 @@ def _bounds(test: ast.AST, tainted: set[str]) -> bool:
     A comprehension's filter (``any(... for t, s in states if t > t0)``) selects, it does not
     bound, so it is not read.
     """
-    if isinstance(test, ast.Compare) and any(isinstance(op, ORDERING) for op in test.ops):
-        if any(_uses(side, tainted) for side in [test.left, *test.comparators]):
-            return True
+    if (
+        isinstance(test, ast.Compare)
+        and any(isinstance(op, ORDERING) for op in test.ops)
+        and any(_uses(side, tainted) for side in [test.left, *test.comparators])
+    ):
+        return True
     if isinstance(test, ast.comprehension):
         return _bounds(test.iter, tainted)
     return any(_bounds(child, tainted) for child in ast.iter_child_nodes(test))
@@ -111,9 +114,7 @@ def wall_clock_asserts(source: str) -> list[int]:
     scopes = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef | ast.AsyncFunctionDef)]
     for fn in scopes:
         tainted: set[str] = set()
-        body = sorted(
-            (n for n in ast.walk(fn) if isinstance(n, ast.stmt)), key=lambda n: n.lineno
-        )
+        body = sorted((n for n in ast.walk(fn) if isinstance(n, ast.stmt)), key=lambda n: n.lineno)
         for _ in range(2):  # twice: a loop may use a name before the line that taints it
             for stmt in body:
                 if not isinstance(stmt, ast.Assign | ast.AugAssign | ast.AnnAssign):
@@ -152,9 +153,7 @@ def test_no_test_bounds_the_wall_clock() -> None:
     for path in sorted(TESTS.rglob("*.py")):
         for line in wall_clock_asserts(path.read_text()):
             found.append(f"{path.relative_to(TESTS.parent)}:{line}")
-    assert not found, "wall-clock asserts without a liveness/lower-bound mark:\n" + "\n".join(
-        found
-    )
+    assert not found, "wall-clock asserts without a liveness/lower-bound mark:\n" + "\n".join(found)
 
 
 @pytest.mark.parametrize(
