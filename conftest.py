@@ -13,6 +13,39 @@ no effect; with ``filterwarnings = error`` that warning failed every property te
 
 from __future__ import annotations
 
+import subprocess
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
 from hypothesis import settings
 
 settings.register_profile("guidectl-ci", derandomize=True, database=None, print_blob=True)
+
+
+# -- the tiers ---------------------------------------------------------------------------
+# ``pytest`` runs the fast tier: unit and in-process tests (pyproject's addopts deselect the
+# rest). ``pytest -m integration`` runs the cross-process, browser and CANopen tests,
+# ``pytest -m slow`` the long numerical checks and sweeps. A test of the fast tier that
+# starts a process belongs to the integration tier: it fails here, naming the marker, so the
+# fast tier stays fast and in-process as the suite grows.
+_REAL_POPEN_INIT = subprocess.Popen.__init__
+
+
+@pytest.fixture(autouse=True)
+def _fast_tier_starts_no_process(request: pytest.FixtureRequest) -> Iterator[None]:
+    if request.node.get_closest_marker("integration") is not None:
+        yield
+        return
+    nodeid = request.node.nodeid
+
+    def refuse(self: subprocess.Popen[Any], args: Any, *a: Any, **kw: Any) -> None:
+        raise AssertionError(
+            f"{nodeid} starts a process ({args!r}): mark it pytest.mark.integration"
+        )
+
+    subprocess.Popen.__init__ = refuse  # type: ignore[assignment,method-assign]
+    try:
+        yield
+    finally:
+        subprocess.Popen.__init__ = _REAL_POPEN_INIT  # type: ignore[method-assign]

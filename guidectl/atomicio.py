@@ -14,12 +14,23 @@ from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["Opener", "atomic_open", "atomic_write_bytes", "atomic_write_text", "fsync_dir"]
+from guidectl.errors import OutputPathError
+
+__all__ = [
+    "Opener",
+    "atomic_open",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "check_output_path",
+    "fsync_dir",
+]
+
 
 def _umask() -> int:
     old = os.umask(0o022)
@@ -42,6 +53,61 @@ def fsync_dir(directory: str | Path) -> None:
             os.fsync(fd)
         finally:
             os.close(fd)
+
+
+def check_output_path(path: str | Path, *, follow_symlinks: bool = False) -> Path:
+    """The path a result may be written to: a new path or a regular file.
+
+    A result replaces its target (``os.replace``): on a device node (``/dev/null``), a FIFO,
+    a socket or a directory that would destroy or hide it, and on a symbolic link it would
+    replace the link, not write where it points. Those are refused before anything is
+    written.
+
+    Parameters
+    ----------
+    path : str or Path
+        The target.
+    follow_symlinks : bool
+        Write to the regular file a symbolic link points to (the link stays).
+
+    Returns
+    -------
+    Path
+        The path to replace (the link's target when following one).
+
+    Raises
+    ------
+    OutputPathError
+        If the path exists and is not a regular file, or is a symbolic link and
+        ``follow_symlinks`` is false, or its directory does not exist.
+    """
+    target = Path(path)
+    try:
+        st = os.lstat(target)
+    except FileNotFoundError:
+        if not target.parent.is_dir():
+            raise OutputPathError(
+                f"{target}: its directory {target.parent} does not exist"
+            ) from None
+        return target
+    if stat.S_ISLNK(st.st_mode):
+        if not follow_symlinks:
+            raise OutputPathError(
+                f"{target}: a symbolic link; results are written to regular files only"
+            )
+        return check_output_path(target.resolve(), follow_symlinks=False)
+    if not stat.S_ISREG(st.st_mode):
+        kind = (
+            "a directory"
+            if stat.S_ISDIR(st.st_mode)
+            else "a FIFO"
+            if stat.S_ISFIFO(st.st_mode)
+            else "a socket"
+            if stat.S_ISSOCK(st.st_mode)
+            else "a device node"
+        )
+        raise OutputPathError(f"{target}: {kind}; results are written to regular files only")
+    return target
 
 
 @contextlib.contextmanager
@@ -71,6 +137,8 @@ def atomic_open(
 
     Raises
     ------
+    OutputPathError
+        If ``path`` is no regular file or new path (:func:`check_output_path`).
     OSError
         From the file system (e.g. ``ENOSPC``), with ``filename`` set to the target when
         the file system did not name one; the target is then unchanged and no temporary
@@ -78,7 +146,7 @@ def atomic_open(
     """
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_open: mode must be 'w' or 'wb' (got {mode!r})")
-    target = Path(path)
+    target = check_output_path(path)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)
     tmp = Path(tmp_name)

@@ -13,7 +13,9 @@ catch either::
     ├── LinkError           (OSError)      the rig link failed
     │   └── LinkTimeoutError (TimeoutError) nothing arrived in time
     ├── ExperimentError     (RuntimeError) a sweep / bench plan could not run
-    └── SchedulingError     (PermissionError) the OS refused the real-time scheduling
+    ├── SchedulingError     (PermissionError) the OS refused the real-time scheduling
+    └── OutputPathError     (OSError)      an output path that is no regular file (a device
+                                           node, a FIFO, a symlink, a directory)
 """
 
 from __future__ import annotations
@@ -62,3 +64,8 @@ class ExperimentError(GuidectlError, RuntimeError):
 class SchedulingError(GuidectlError, PermissionError):
     """The OS refused the real-time scheduling asked for (names the policy, priority
     and the OS's reason)."""
+
+
+class OutputPathError(GuidectlError, OSError):
+    """An output path names something a result must not replace: a device node, a FIFO,
+    a socket, a directory, or (unless asked for) a symbolic link. Names the path."""

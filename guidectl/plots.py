@@ -15,6 +15,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 from guidectl.atomicio import Opener, atomic_open  # noqa: E402
+from guidectl.errors import ConfigError  # noqa: E402
 
 
 def save_figure(fig: Figure, path: str | Path, *, dpi: int = 110, opener: Opener = open) -> Path:
@@ -33,10 +34,17 @@ def save_figure(fig: Figure, path: str | Path, *, dpi: int = 110, opener: Opener
 
     Raises
     ------
+    ConfigError
+        If the name does not end in ``.png`` (the figure is a PNG whatever it is called).
+    OutputPathError
+        If the path is a device node, a FIFO, a symlink or a directory.
     OSError
         If the file cannot be written (a full disk: no 0-byte or partial PNG is left).
     """
     target = Path(path)
+    if target.suffix.lower() != ".png":
+        plt.close(fig)
+        raise ConfigError(f"{target}: a plot is written as PNG; name it *.png")
     try:
         target.parent.mkdir(parents=True, exist_ok=True)
         with atomic_open(target, "wb", opener=opener) as fh:

@@ -26,9 +26,11 @@ mode auto                                              ``auto``: the controller
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 from guidectl.design.controller import Controller
+from guidectl.errors import PhysicsInputError
 from guidectl.loop.config import LoopConfig, Mode, StaleAction
 from guidectl.physics import static
 from guidectl.physics.kinematics import DoubleSlider
@@ -88,9 +90,12 @@ class AngleLimits:
             p = self.profile
             span = p.entering_span(speed=max(speed, 1e-3), tension=tension)
             w_over_l = p.web_width / p.spans_entering
-            theta = self.margin * float(
-                static.critical_angle(span.KeL, w_over_l, span.shear_parameter)
-            )
+            try:
+                theta = self.margin * float(
+                    static.critical_angle(span.KeL, w_over_l, span.shear_parameter)
+                )
+            except PhysicsInputError:  # a tension so small that KL underflows to 0
+                theta = 0.0  # the slack web's limit, as the trend towards it says
             # the mechanism's own reach bounds the angle too (asymmetric double slider): an
             # angle the travel cannot reach leaves the travel as the limit, never a stroke
             # converted back from the reach's own angle (a hair past it in floating point)
@@ -133,8 +138,9 @@ class ModePolicy:
             self.controller.limit(self.limits.lo, self.limits.hi)
 
     def reset(self, stroke: float) -> None:
-        """Start again from the slider's stroke (after a link loss or an actuator retry)."""
-        self.command = stroke
+        """Start again from the slider's stroke (after a link loss or an actuator retry),
+        inside the limits (the reported stroke may be wrong or spoofed)."""
+        self.command = self._within(stroke)
 
     def choose(self, mode: Mode, f: Faults) -> Source:
         """The source of this cycle's command (the module table)."""
@@ -167,10 +173,11 @@ class ModePolicy:
         self.source = source
         cmd = self._raw(source, error, fresh, stroke, speed, dt, upstream)
         if source == Source.OFF:
+            cmd = self._within(cmd)
             self.command = cmd
             self.controller.manual(cmd)
             return RigCommand(cmd, False, ActuatorMode.OFF)
-        cmd = self._limit(cmd, stroke, f, dt)
+        cmd = self._within(self._limit(cmd, stroke, f, dt))
         if self.engaged:
             # anti-windup on every limit (travel, angle, rate, and the slider's end stop)
             held = f.at_limit and abs(cmd - stroke) > STOP_MARGIN
@@ -206,6 +213,17 @@ class ModePolicy:
             return self.controller.update(error, speed, dt, upstream=upstream)
         # hold; or automatic without a new sample: hold rather than integrate an old error
         return self.command
+
+    def _within(self, cmd: float) -> float:
+        """The invariant, applied last to every command that leaves the loop: inside the
+        present limits (travel and slack-edge angle), whatever the mode, the hold or the
+        stroke the rig reported (a spoofed or wrong feedback of 30 mm must not become a set
+        point of 30 mm; the rate limit yields to it). A non-finite command becomes the
+        nearest safe one: centre."""
+        lim = self.limits
+        if not math.isfinite(cmd):
+            return min(max(0.0, lim.lo), lim.hi)
+        return min(max(cmd, lim.lo), lim.hi)
 
     def _limit(self, cmd: float, stroke: float, f: Faults, dt: float) -> float:
         lim = self.limits

@@ -254,3 +254,12 @@ def test_a_high_tension_keeps_the_limits_inside_the_travel(tension: float) -> No
     assert -travel <= lim.lo < 0.0 < lim.hi <= travel
     assert all(lim.lo <= c.stroke <= lim.hi for c in fake.commands)
     assert fake.commands[-1].enable and fake.commands[-1].mode == ActuatorMode.POSITION
+
+
+@pytest.mark.parametrize("tension", [5e-324, 1e-300, 1e-6])
+def test_a_vanishing_tension_narrows_the_limits_without_raising(tension: float) -> None:
+    loop, fake = make(tension=tension)
+    run(loop, 0.0, 0.2)
+    lim = loop.policy.limits
+    assert -1e-6 <= lim.lo <= 0.0 <= lim.hi <= 1e-6  # a slack web: next to no angle
+    assert all(lim.lo <= c.stroke <= lim.hi for c in fake.commands)
