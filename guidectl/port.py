@@ -106,6 +106,11 @@ class RigInputs:
     truth : tuple of float or None
         Virtual rig only: the true web position (m) at heads 1, 3 and 4, without
         noise, lag or mounting offset; ``None`` on a real rig.
+    implausible : int
+        Running count of the frames the port refused as implausible (a head beyond its
+        band, a stroke beyond the travel, a jump no physics allows); it only grows.
+    implausible_what : str
+        ``"<message>:<reason>"`` of the last such frame (``""``: none yet).
     """
 
     heads: list[HeadInput] = field(default_factory=lambda: [HeadInput() for _ in range(HEADS)])
@@ -115,6 +120,8 @@ class RigInputs:
     link_ok: bool = True
     link_fresh: bool = False
     truth: tuple[float, float, float] | None = None
+    implausible: int = 0
+    implausible_what: str = ""
 
 
 @dataclass(slots=True)

@@ -67,6 +67,11 @@ class Plausibility:
     max_speed, tension_range : float, (float, float)
         Plausible WebState: 0 <= speed <= max_speed (m/s; 0 = the web stands still),
         tension within the range (N).
+    edge_range : float
+        Largest |position| a head can report, m: half its proportional band (where it
+        saturates) plus noise and mounting offset. A reading beyond it is never believed.
+    stroke_range : float
+        Largest |stroke| the slider can report, m: the travel plus a margin.
     """
 
     def __init__(
@@ -75,11 +80,15 @@ class Plausibility:
         slider_jump: float,
         max_speed: float,
         tension_range: tuple[float, float],
+        edge_range: float = float("inf"),
+        stroke_range: float = float("inf"),
     ) -> None:
         self.edge_jump = edge_jump
         self.slider_jump = slider_jump
         self.max_speed = max_speed
         self.tension_range = tension_range
+        self.edge_range = edge_range
+        self.stroke_range = stroke_range
 
     @classmethod
     def for_profile(cls, profile: Any, frame_s: float) -> Plausibility:
@@ -93,6 +102,11 @@ class Plausibility:
             slider_jump=3 * profile.servo_max_rate * frame_s + 5e-6,
             max_speed=1.25 * profile.machine_max_speed,
             tension_range=(0.1 * profile.machine_tension, 10 * profile.machine_tension),
+            edge_range=0.5 * profile.sensors_proportional_band
+            + 6 * profile.sensors_noise
+            + (profile.sensors_mounting_offset or 0.0)
+            + 0.5e-3,
+            stroke_range=profile.guide_max_stroke + 1e-3,
         )
 
 
@@ -107,11 +121,13 @@ class _Track:
         "seq",
         "refusals",
         "jump",
+        "limit",
         "sample",
     )
 
-    def __init__(self, jump: float) -> None:
+    def __init__(self, jump: float, limit: float = float("inf")) -> None:
         self.jump = jump
+        self.limit = limit
         self.counter: int | None = None
         self.counter_at_accept = 0
         self.value: float | None = None
@@ -153,7 +169,11 @@ class LinkPort:
         self.plausibility = plausibility
         self.link_factory = link_factory
         self.rejected: Counter[str] = Counter()
-        """Frames refused, by ``"<message>:<reason>"`` (reason ``counter`` or ``jump``)."""
+        """Frames refused, by ``"<message>:<reason>"`` (reason ``counter``, ``jump`` or
+        ``range``)."""
+        self.implausible = 0
+        """Frames refused as implausible (``jump`` or ``range``), a running count."""
+        self.implausible_what = ""
         self.implausible_web_state = 0
         self._backoff0, self._backoff_max = reconnect_backoff
         self._backoff = self._backoff0
@@ -171,8 +191,10 @@ class LinkPort:
     def _attach(self, link: RigLink) -> None:
         self.link = link
         p = self.plausibility
-        self._tracks: dict[str, _Track] = {n: _Track(p.edge_jump) for n in EDGE_SENSOR_MESSAGES}
-        self._tracks["SliderFeedback"] = _Track(p.slider_jump)
+        self._tracks: dict[str, _Track] = {
+            n: _Track(p.edge_jump, p.edge_range) for n in EDGE_SENSOR_MESSAGES
+        }
+        self._tracks["SliderFeedback"] = _Track(p.slider_jump, p.stroke_range)
         self._seen = {n: 0 for n in self._tracks}
         self._ages = {n: NEVER for n in self._tracks}
         self._web: tuple[float, float, int] | None = None
@@ -225,6 +247,13 @@ class LinkPort:
         step = 1 if tr.counter is None else (counter - tr.counter) % 16
         tr.counter = counter
         reason = None
+        if status not in _NOT_MEASURING and not abs(value) <= tr.limit:
+            # beyond the head's band (or the slider's travel) with a measuring status: no
+            # such reading exists, whoever sent it; never believed, however often it comes
+            self.rejected[f"{name}:range"] += 1
+            self.implausible += 1
+            self.implausible_what = f"{name}:range"
+            return
         if tr.value is not None:
             since = (counter - tr.counter_at_accept) % 16 or 16
             if step == 0:
@@ -240,6 +269,9 @@ class LinkPort:
         if reason is not None and tr.refusals < RESYNC_AFTER:
             tr.refusals += 1
             self.rejected[f"{name}:{reason}"] += 1
+            if reason == "jump":
+                self.implausible += 1
+                self.implausible_what = f"{name}:jump"
             return
         tr.refusals = 0
         tr.value, tr.status, tr.counter_at_accept = value, status, counter
@@ -281,6 +313,8 @@ class LinkPort:
             self._web_seen = web[2]
         inputs.rig_state = self._rig_state
         inputs.truth = self._truth
+        inputs.implausible = self.implausible
+        inputs.implausible_what = self.implausible_what
         link = self.link
         inputs.link_ok = link.healthy
         inputs.link_fresh = self._frames != self._frames_seen

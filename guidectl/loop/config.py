@@ -54,6 +54,8 @@ EVENTS: tuple[str, ...] = (
     "actuator_off_limit",
     "actuator_retry",
     "controller",
+    "feedback_implausible",
+    "feedback_plausible",
     "link_lost",
     "link_recovered",
     "mode",

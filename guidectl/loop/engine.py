@@ -33,7 +33,7 @@ from typing import Any
 from guidectl.design.controller import Controller
 from guidectl.errors import ConfigError, GuidectlError, LinkError
 from guidectl.link.base import RigLink
-from guidectl.link.port import LinkPort, Plausibility
+from guidectl.link.port import RESYNC_AFTER, LinkPort, Plausibility
 from guidectl.loop.clock import RIG_CYCLE_US, Clock, SampleTriggeredClock
 from guidectl.loop.config import (
     SOURCE_HEADS,
@@ -46,6 +46,7 @@ from guidectl.loop.config import (
 )
 from guidectl.loop.monitors import (
     ActuatorMonitor,
+    FeedbackMonitor,
     GuideSample,
     LinkMonitor,
     RigMonitor,
@@ -222,6 +223,12 @@ class GuideLoop:
             emit,
         )
         self.rig_monitor = RigMonitor(cfg.rig_retry, emit)
+        self.feedback_monitor = FeedbackMonitor(
+            window=round(1.0 / self.dt),
+            tolerated=2 * RESYNC_AFTER,
+            recover_cycles=round(0.2 / self.dt),
+            emit=emit,
+        )
         self.policy = ModePolicy(
             self.controller, AngleLimits(p, self.guide, cfg), cfg, p.servo_max_rate
         )
@@ -373,6 +380,7 @@ class GuideLoop:
         off = self.mode == Mode.OFF or self.rig_monitor.active
         if self.actuator_monitor.update(t, stroke, inputs.slider.status, off):
             self.policy.reset(stroke)  # re-enable at the present stroke
+        self.feedback_monitor.update(inputs)
         return Faults(
             web_lost=self.web_monitor.active,
             stuck=self.stuck_monitor.active,
@@ -381,6 +389,7 @@ class GuideLoop:
             rig_fault=self.rig_monitor.active,
             rig_off=rig_off,
             at_limit=self.actuator_monitor.at_limit,
+            implausible=self.feedback_monitor.active,
         )
 
     def _record_error(

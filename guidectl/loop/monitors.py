@@ -22,12 +22,18 @@ monitor                fault (event)                          recovery (event)
                        end stop is not a fault)
 :class:`RigMonitor`    ``rig_fault``: the rig's heartbeat     ``rig_recovered`` once the
                        says ``fault`` (its drive is off)      rig runs again
+:class:`FeedbackMonitor` ``feedback_implausible``: a head     ``feedback_plausible`` after
+                       beyond its band or a stroke beyond     ``recover_cycles`` cycles
+                       the travel, or frames that jump more   with no refused frame
+                       than a genuine step would (two
+                       sources on the bus)
 =====================  =====================================  ===========================
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -37,6 +43,7 @@ from guidectl.protocol.messages import EdgeStatus, NodeState, SliderStatus
 __all__ = [
     "ActuatorMonitor",
     "Emit",
+    "FeedbackMonitor",
     "GuideSample",
     "LinkMonitor",
     "RigMonitor",
@@ -323,3 +330,62 @@ class RigMonitor:
         if not self.active:
             return True
         return int((t - self._since) / self.off_time) % 2 == 1
+
+
+class FeedbackMonitor:
+    """``feedback_implausible`` / ``feedback_plausible`` (see the module table).
+
+    The port refuses implausible frames one by one (:class:`guidectl.link.port.LinkPort`);
+    this monitor turns them into a fault the policy acts on (the guide holds). A reading
+    beyond a head's band or the slider's travel is a fault at once. Jumps are a fault
+    when more come than a genuine step brings (the port believes a sender after
+    ``tolerated // 2`` refusals in a row): more than ``tolerated`` in ``window`` cycles is
+    two sources on the bus, or a sensor gone wild.
+
+    Parameters
+    ----------
+    window : int
+        Cycles over which refused jumps are counted.
+    tolerated : int
+        Refused jumps in the window that are still a genuine step.
+    recover_cycles : int
+        Cycles with no refused frame before ``feedback_plausible``.
+    emit : callable
+        ``emit(name, detail)``.
+    """
+
+    def __init__(self, window: int, tolerated: int, recover_cycles: int, emit: Emit) -> None:
+        self.window = window
+        self.tolerated = tolerated
+        self.recover_cycles = recover_cycles
+        self.emit = emit
+        self.active = False
+        self._seen = 0
+        self._recent: deque[int] = deque(maxlen=window)
+        self._sum = 0
+        self._clean = 0
+
+    def update(self, inputs: RigInputs) -> None:
+        """Update from this cycle's snapshot."""
+        count = inputs.implausible
+        new = max(0, count - self._seen)
+        self._seen = count
+        if len(self._recent) == self.window:
+            self._sum -= self._recent[0]
+        self._recent.append(new)
+        self._sum += new
+        if new == 0:
+            if self.active:
+                self._clean += 1
+                if self._clean >= self.recover_cycles:
+                    self.active = False
+                    self.emit("feedback_plausible", f"no refused frame for {self._clean} cycles")
+            return
+        self._clean = 0
+        what = inputs.implausible_what
+        if not self.active and (what.endswith(":range") or self._sum > self.tolerated):
+            self.active = True
+            self.emit(
+                "feedback_implausible",
+                f"{what}; {self._sum} frames refused in the last {len(self._recent)} cycles",
+            )

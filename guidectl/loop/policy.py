@@ -18,6 +18,7 @@ mode off, actuator fault, rig fault (drive off phase)  ``off``: drive disabled
 mode servo-centre, or web lost with ``stale_action``   ``centre``: to mid-stroke
 centre
 web lost, sensor stuck, rig fault (Enable edge phase)  ``hold``: keep the command
+implausible feedback                                   ``hold``
 mode manual                                            ``manual``: jog at ``jog_speed``
 mode auto                                              ``auto``: the controller
 =====================================================  ==============================
@@ -66,6 +67,7 @@ class Faults:
     rig_fault: bool = False
     rig_off: bool = False
     at_limit: bool = False
+    implausible: bool = False
 
 
 class AngleLimits:
@@ -150,7 +152,7 @@ class ModePolicy:
             f.web_lost and self.config.stale_action == StaleAction.CENTRE
         ):
             return Source.CENTRE
-        if f.web_lost or f.stuck or f.rig_fault:
+        if f.web_lost or f.stuck or f.rig_fault or f.implausible:
             # a rig in fault is asked to re-enable at the present command (the Enable
             # edge), not driven by the controller until it runs again
             return Source.HOLD

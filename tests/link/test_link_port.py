@@ -174,3 +174,31 @@ def test_recv_all_returns_what_repeated_recv_would_in_order_and_then_refuses(bus
     link.shutdown()
     with pytest.raises(LinkError, match="shut down"):
         link.recv_all()  # as recv: a shut-down link refuses, even with frames buffered
+
+
+def test_a_head_beyond_its_band_and_a_stroke_beyond_the_travel_are_never_believed(bus_pair):
+    """A head can report no more than half its proportional band (it saturates there): a
+    'valid' 100 mm from a 4 in head is no reading, however often it comes; the same for a
+    stroke past the travel. Each is counted as implausible for the loop's monitor."""
+    link, peer = bus_pair
+    limits = Plausibility(
+        edge_jump=50e-6, slider_jump=20e-6, max_speed=10.0, tension_range=(1, 1e3),
+        edge_range=51e-3, stroke_range=39e-3,
+    )  # fmt: skip
+    port = LinkPort(link, limits)
+    send(peer, "EdgeSensor3", Position=100, Status="valid", Counter=0)
+    send(peer, "SliderFeedback", Stroke=0, Status="ok", Counter=0)
+    for k in range(1, 11):  # ten times: never believed (a jump would be after 5)
+        send(peer, "EdgeSensor3", Position=100_000, Status="valid", Counter=k)
+        send(peer, "SliderFeedback", Stroke=-30_000 if k < 6 else 45_000, Status="ok", Counter=k)
+    settle(link, 22)
+    inputs = port.read()
+    assert inputs.heads[2].position == pytest.approx(100e-6)
+    assert port.rejected["EdgeSensor3:range"] == 10
+    assert port.rejected["SliderFeedback:range"] == 5
+    assert inputs.implausible == port.implausible >= 15
+    assert inputs.implausible_what in ("EdgeSensor3:range", "SliderFeedback:range")
+    # no-web and fault frames carry no position: never out of range
+    send(peer, "EdgeSensor3", Position=100_000, Status="no_web", Counter=11)
+    settle(link, 23)
+    assert port.rejected["EdgeSensor3:range"] == 10

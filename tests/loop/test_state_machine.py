@@ -263,3 +263,41 @@ def test_a_vanishing_tension_narrows_the_limits_without_raising(tension: float) 
     lim = loop.policy.limits
     assert -1e-6 <= lim.lo <= 0.0 <= lim.hi <= 1e-6  # a slack web: next to no angle
     assert all(lim.lo <= c.stroke <= lim.hi for c in fake.commands)
+
+
+def test_implausible_feedback_holds_the_guide_with_a_named_fault_and_recovers() -> None:
+    """The port refuses a head beyond its band (or frames of two sources) and counts them;
+    the loop says ``feedback_implausible``, holds the command, and guides again 0.2 s after
+    the last refused frame (``feedback_plausible``). A single genuine step (5 refused jumps,
+    then believed) is no fault."""
+
+    class Spoofed(FakeRig):
+        refused = 0
+        what = ""
+
+        def read(self):  # type: ignore[no-untyped-def]
+            inputs = super().read()
+            inputs.implausible, inputs.implausible_what = self.refused, self.what
+            return inputs
+
+    loop, fake = make(disturbance=1e-3)
+    fake.__class__ = Spoofed
+    t = run(loop, 0.0, 1.0)
+    fake.refused, fake.what = 5, "EdgeSensor3:jump"  # one genuine step
+    t = run(loop, t, 0.5)
+    assert "feedback_implausible" not in names(loop)
+    held_from = len(fake.commands)
+    for _ in range(300):  # a wild head: a range refusal every cycle for 0.3 s
+        fake.refused += 1
+        fake.what = "EdgeSensor3:range"
+        fake.disturbance = -fake.disturbance  # the web moves; a held guide does not follow
+        loop.cycle(t)
+        t += DT
+    assert "feedback_implausible" in names(loop)
+    held = [c.stroke for c in fake.commands[held_from + 1 :]]
+    assert max(held) - min(held) < 1e-9 and all(c.enable for c in fake.commands[held_from:])
+    t = run(loop, t, 0.19)
+    assert "feedback_plausible" not in names(loop)
+    run(loop, t, 0.5)
+    assert names(loop).count("feedback_plausible") == 1
+    assert fake.commands[-1].stroke != held[-1]  # guiding again
