@@ -11,6 +11,8 @@ import pytest
 
 from guidectl._threads import BLAS_THREAD_VARIABLES
 
+pytestmark = pytest.mark.integration
+
 COUNT = "import os; print(len(os.listdir('/proc/self/task')), os.environ['OPENBLAS_NUM_THREADS'])"
 
 

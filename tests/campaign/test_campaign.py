@@ -139,6 +139,7 @@ def test_every_controller_the_loop_has_runs_in_a_campaign(tmp_path: Path) -> Non
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.integration
 def test_two_worker_cluster_equals_an_existing_one_worker_cluster_and_records_failures(
     tmp_path: Path,
 ) -> None:
@@ -191,6 +192,7 @@ def test_two_worker_cluster_equals_an_existing_one_worker_cluster_and_records_fa
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.integration
 def test_resume_after_kill_9_keeps_finished_runs(tmp_path: Path) -> None:
     # 5 s runs: the kill must come before the last of them ends, and with 1 s runs the
     # last rows came 0.5 s after the second, closer than a loaded machine's stalls

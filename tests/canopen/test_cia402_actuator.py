@@ -17,7 +17,7 @@ from guidectl.link import contracts
 from guidectl.protocol.messages import ActuatorMode, SliderStatus
 from guidectl.rig.virtual import VirtualRig
 
-pytestmark = pytest.mark.timeout(90)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(90)]
 
 RATE_HZ = 500.0
 

@@ -11,7 +11,7 @@ from canopen.profiles.p402 import BaseNode402
 
 from guidectl.canopen import DEFAULT_EDS
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
 SYNC_S = 0.002
 

@@ -15,7 +15,7 @@ from guidectl.link.can_link import VirtualLink
 from guidectl.protocol import get_codec
 from guidectl.protocol.messages import ActuatorCommand, Heartbeat, NodeState
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
 
 def test_canopen_network_and_guidectl_link_share_a_bus(sim_rig, master) -> None:

@@ -17,6 +17,8 @@ from guidectl.protocol import get_codec
 from guidectl.protocol.codec import ID_BASE, ID_PREFIX
 from guidectl.protocol.messages import EdgeStatus
 
+pytestmark = pytest.mark.integration
+
 CODEC = get_codec()
 
 # CiA 301 v4.2 table 43 (predefined connection set), typed in independently of

@@ -22,7 +22,7 @@ from guidectl.protocol.messages import ActuatorCommand
 from guidectl.rig import load_profile
 
 CHANNEL = "vcan0"
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(60)]
 
 
 def _vcan_missing() -> str | None:

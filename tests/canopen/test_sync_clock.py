@@ -15,7 +15,7 @@ from guidectl.canopen import Cia402Actuator, Cia402Config
 from guidectl.canopen.clock import SyncClock
 from guidectl.errors import ConfigError
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 
 RATE_HZ = 500.0
 

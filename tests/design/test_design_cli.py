@@ -16,6 +16,7 @@ from guidectl.units import FT_PER_MIN
 KEYS = ("phase_margin_deg", "gain_margin_db", "crossover_hz")
 
 
+@pytest.mark.slow
 def test_cli_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["design", "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
@@ -57,6 +58,7 @@ def test_cli_json_keys(capsys: pytest.CaptureFixture[str]) -> None:
     assert d["rate_check"]["ok"] is True
 
 
+@pytest.mark.slow
 def test_cli_speed_units_rig_plot_and_text(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -53,7 +53,9 @@ def test_steady_state_web_shift_is_the_static_steering_factor() -> None:
     assert out.yL == pytest.approx(kc * span.length / p.guide.L1 * out.z, rel=0.01)
 
 
-@pytest.mark.parametrize("fidelity", ["second", "numeric", "first"])
+@pytest.mark.parametrize(
+    "fidelity", ["second", pytest.param("numeric", marks=pytest.mark.slow), "first"]
+)
 @pytest.mark.parametrize("wT1", [0.5, 2.0])
 def test_open_loop_steering_guide_matches_transfer_function(fidelity: str, wT1: float) -> None:
     """Oscillate the test guide (small amplitude), measure Y_L/Z; compare with Eq. 4.4.4
@@ -72,7 +74,7 @@ def test_open_loop_steering_guide_matches_transfer_function(fidelity: str, wT1: 
     assert math.degrees(np.angle(ratio / ref)) == pytest.approx(0.0, abs=1.0)
 
 
-@pytest.mark.parametrize("fidelity", ["second", "numeric"])
+@pytest.mark.parametrize("fidelity", ["second", pytest.param("numeric", marks=pytest.mark.slow)])
 def test_fixed_roller_and_exit_span(fidelity: str) -> None:
     """Guide locked: y_L/y_0 is Eq. 4.2.7 and y_2/y_L is Eq. 4.6.10."""
     p = quiet(fidelity)

@@ -21,6 +21,8 @@ import pytest
 from hil import SweepResult, fit_sweep, sweep
 from hil.sweep_results import POINT_COLUMNS, SweepPoint
 
+pytestmark = pytest.mark.slow
+
 POINTS = (0.5, 1.0, 2.0, 4.0, 8.0)
 SHORT = (0.5, 2.0, 8.0)
 HIGH = (1.0, 4.0, 8.0)
@@ -175,6 +177,7 @@ def test_closed_loop_matches_the_design(rig_factory: Any, tmp_path: Path) -> Non
     assert res.plot(tmp_path / "cl.png").stat().st_size > 10_000
 
 
+@pytest.mark.integration
 def test_realtime_sweep(rig_factory: Any, tmp_path: Path) -> None:
     rig = rig_factory("shelton1968-oversteer", noise=True, clock="realtime")
     res = _sweep(rig, "steering-guide", (8.0,), tmp_path)

@@ -21,6 +21,7 @@ class Interrupt:
             raise KeyboardInterrupt
 
 
+@pytest.mark.integration
 def test_killed_sweep_keeps_its_points_and_resumes(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -22,7 +22,8 @@ from hil.experiments import DEFAULT_PROFILES
 from hil.fit import IDEAL_FIDELITIES as FIT_IDEAL
 from hil.plans import SweepSettings
 
-pytestmark = pytest.mark.timeout(1800)  # a sweep takes 30-160 s on a loaded 2-core machine
+# a sweep takes 30-160 s on a loaded 2-core machine
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 SEEDS = (1, 2, 3)
 FIXED_ROLLER = SweepSettings(level=5e-3, max_amplitude=20e-3, rate_fraction=1.0)

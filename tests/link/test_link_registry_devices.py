@@ -36,6 +36,7 @@ def test_kinds():
         assert issubclass(cls, RigLink) and cls.kind == kind
 
 
+@pytest.mark.integration
 def test_registry_is_lazy():
     code = (
         "import sys, guidectl.link\n"
@@ -79,6 +80,7 @@ def test_unknown_message_names_are_protocol_errors():
         assert link.stats.tx_messages == 0
 
 
+@pytest.mark.integration
 def test_device_contracts_over_a_link():
     link, rig = open_pair("virtual")
     try:

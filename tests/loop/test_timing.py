@@ -104,6 +104,7 @@ def test_bad_priorities_are_refused_by_name():
         LoopConfig(rt_priority=0)
 
 
+@pytest.mark.integration
 def test_the_os_refusing_fifo_is_a_clear_error():
     # an unprivileged process (uid nobody: no CAP_SYS_NICE, RLIMIT_RTPRIO 0) is refused
     code = (

@@ -30,6 +30,8 @@ from guidectl.rig.virtual import VirtualRig
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 CODEC = get_codec()
+_RIG: dict[can.BusABC, dict[str, Any]] = {}
+"""Where each bystander's rig listens (a second client, e.g. an attacker, connects there)."""
 
 
 @contextlib.contextmanager
@@ -43,9 +45,9 @@ def _guided_rig(
     """
     with VirtualRig("socketcand", clock="realtime", extra_args=rig_args or []) as rig:
         cfg = rig.link_config()
-        bystander = can.Bus(
-            interface="socketcand", host=cfg["host"], port=cfg["port"], channel=cfg["channel"]
-        )
+        where = {"host": cfg["host"], "port": cfg["port"], "channel": cfg["channel"]}
+        bystander = can.Bus(interface="socketcand", **where)
+        _RIG[bystander] = where
         run = subprocess.Popen(
             [
                 sys.executable, "-m", "guidectl.cli.main", "run",
@@ -155,3 +157,84 @@ def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_it
     assert any(s == "running" for t, s in states if t > resumed_at)
     names = [f["name"] for f in json.loads(out.strip().splitlines()[-1])["faults"]]
     assert "rig_fault" in names and "rig_recovered" in names
+
+
+def _attack(attacker: can.BusABC, seconds: float) -> int:
+    """A hostile node for ``seconds``: spoofed slider feedback at 30 mm, a guiding head at
+    +100 mm 'valid' (twice its band), the rig's heartbeat in fault, and a flood of
+    ActuatorCommand-shaped frames; about 4 frames a millisecond. Returns the frames sent."""
+    sent = 0
+    end = time.monotonic() + seconds
+    counter = 0
+    frames = [
+        ("SliderFeedback", lambda c: {"Stroke": 30_000, "Status": "ok", "Counter": c % 16}),
+        ("EdgeSensor3", lambda c: {"Position": 100_000, "Status": "valid", "Counter": c % 16}),
+        ("RigHeartbeat", lambda c: {"State": "fault", "Counter": c % 16, "UptimeMs": c}),
+    ]
+    while time.monotonic() < end:
+        for name, signals in frames:
+            frame_id, data = CODEC.encode(name, signals(counter))
+            with contextlib.suppress(can.CanError):
+                attacker.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=True))
+                sent += 1
+        counter += 1
+        time.sleep(0.001)
+    return sent
+
+
+def test_a_hostile_node_never_drives_the_guide_past_its_limits_and_the_loop_recovers(tmp_path):
+    """A third python-can client on the socketcand bus spoofs the slider at 30 mm, a head
+    at twice its band and the rig's heartbeat in fault, for 1 s, while ``guidectl run``
+    guides. The bystander (a fourth connection) sees every ActuatorCommand: none has a set
+    point past the loop's limits (the travel intersected with the slack-edge angle at the
+    rig's tension); the run names the fault; within 2 s of the attack's end the loop
+    commands an enabled drive again and the web is back at the guide point."""
+    from guidectl.loop.config import LoopConfig
+    from guidectl.loop.policy import AngleLimits
+    from guidectl.rig import load_profile
+
+    profile = load_profile()
+    limits = AngleLimits(profile, profile.guide(), LoopConfig())
+    limits.update(profile.machine_speed, profile.machine_tension)
+    lo_um, hi_um = limits.lo * 1e6, limits.hi * 1e6
+    commands: list[tuple[float, float, bool]] = []
+    truth: list[tuple[float, float]] = []
+    attack_from = attack_to = first_command = None
+    with _guided_rig(tmp_path, ["--duration", "8"]) as (run, bystander):
+        t0 = time.monotonic()
+        while run.poll() is None and time.monotonic() - t0 < 90:
+            decoded = _decoded(bystander, 0.05)
+            if decoded is not None:
+                name, signals, stamp = decoded
+                if name == "ActuatorCommand":
+                    first_command = first_command or stamp
+                    commands.append(
+                        (stamp, float(signals["StrokeSetpoint"]), bool(signals["Enable"]))
+                    )
+                elif name == "SimTruth":
+                    truth.append((stamp, float(signals["TrueEdge3"])))
+            if attack_from is None and first_command and time.time() > first_command + 2:
+                attacker = can.Bus(interface="socketcand", **_RIG[bystander])
+                try:
+                    attack_from = time.time()
+                    _attack(attacker, 1.0)
+                    attack_to = time.time()
+                finally:
+                    attacker.shutdown()
+        out, err = run.communicate(timeout=60)
+    assert attack_from is not None and attack_to is not None, err
+    assert run.returncode == 0, err
+    assert commands, "the bystander saw no command"
+    past = [(t, s) for t, s, enabled in commands if enabled and not lo_um - 1 <= s <= hi_um + 1]
+    assert not past, f"{len(past)} enabled commands past ({lo_um:.0f}, {hi_um:.0f}) um: {past[:5]}"
+    summary = json.loads(out.strip().splitlines()[-1])
+    names = {f["name"] for f in summary["faults"]}
+    assert "feedback_implausible" in names, names
+    # back within 2 s of the attack's end (the frames' own timestamps): enabled, and the
+    # web at the guide point again (true edge within 0.5 mm) for the rest of the run
+    end = commands[-1][0]  # the run's last command disables the drive (a clean stop)
+    after = [(t, s, e) for t, s, e in commands if attack_to + 2.0 < t < end - 0.05]
+    disabled = [t - attack_to for t, _, e in after if not e]
+    assert after and not disabled, (disabled[:3], len(disabled), summary["faults"])
+    late = [abs(y) for t, y in truth if t > attack_to + 2.0]
+    assert late and max(late) < 500, max(late)

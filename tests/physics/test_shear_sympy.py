@@ -46,6 +46,7 @@ def derived() -> dict[str, sp.Expr]:
     }
 
 
+@pytest.mark.slow
 def test_symbolic_end_functions_match_implementation(derived: dict[str, sp.Expr]) -> None:
     rng = random.Random(7)
     k, phi = derived["k"], derived["phi"]
@@ -59,6 +60,7 @@ def test_symbolic_end_functions_match_implementation(derived: dict[str, sp.Expr]
         assert static.curvature_factor(u, p) == pytest.approx(kc, rel=1e-10)
 
 
+@pytest.mark.slow
 def test_symbolic_static_curvature_factor_is_the_errata_form(derived: dict[str, sp.Expr]) -> None:
     """The static limit of the dynamic BVP gives ERRATA's 2.4.17 identically."""
     k, phi = derived["k"], derived["phi"]
@@ -68,6 +70,7 @@ def test_symbolic_static_curvature_factor_is_the_errata_form(derived: dict[str, 
     assert diff == 0
 
 
+@pytest.mark.slow
 def test_symbolic_no_shear_limits(derived: dict[str, sp.Expr]) -> None:
     """phi -> 0 gives Eqs. 4.1.13 (corrected) and 4.1.24, and g1 = g2 = 0."""
     k, phi = derived["k"], derived["phi"]

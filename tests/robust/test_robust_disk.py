@@ -130,6 +130,7 @@ def test_atomic_write_keeps_the_old_file(tmp_path: Path) -> None:
     assert target.read_text() == "old" and _leftovers(tmp_path) == []
 
 
+@pytest.mark.integration
 def test_atomic_write_on_a_full_tmpfs() -> None:
     with tmpfs() as d:
         atomic_write_text(d / "a.txt", "old")
@@ -155,6 +156,7 @@ def test_plot_fake_enospc_leaves_no_png(tmp_path: Path) -> None:
     assert not out.exists() and _leftovers(tmp_path) == []
 
 
+@pytest.mark.integration
 def test_plot_full_tmpfs_leaves_no_png() -> None:
     with tmpfs() as d:
         _fill(d, leave=4096)
@@ -164,6 +166,7 @@ def test_plot_full_tmpfs_leaves_no_png() -> None:
         assert not (d / "bode.png").exists() and _leftovers(d) == []
 
 
+@pytest.mark.integration
 def test_plot_cli_full_tmpfs_one_error_line() -> None:
     with tmpfs() as d:
         _fill(d, leave=4096)
@@ -254,6 +257,7 @@ def test_sweep_resume_after_a_failure_at_every_write_point(tmp_path: Path, kind:
         assert all(h["status"] != "running" for h in doc["history"])  # the dead run: stale
 
 
+@pytest.mark.integration
 def test_sweep_writer_on_a_full_tmpfs() -> None:
     with tmpfs("64k") as d:
         out = d / "sweep"
@@ -274,6 +278,7 @@ def test_sweep_writer_on_a_full_tmpfs() -> None:
         assert _json_indices(out) == [0, 1, 2] and _csv_indices(out) == [0, 1, 2]
 
 
+@pytest.mark.integration
 def test_killed_writer_reads_back_stale(tmp_path: Path) -> None:
     code = (
         "import os, sys; from hil.sweep_results import ResultWriter; "
@@ -372,6 +377,7 @@ def test_bench_fake_enospc_leaves_no_partial_files(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.integration
 def test_guidectl_run_keeps_guiding_on_a_full_disk_and_reports_the_lost_rows():
     """The cycle log fills a 64 KiB disk within a second; the loop guides on, says so
     once, and the summary counts the rows that could not be written."""

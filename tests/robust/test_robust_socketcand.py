@@ -256,6 +256,7 @@ def test_200_non_reading_clients_do_not_starve_a_good_client() -> None:
     assert after >= 0.9 * base, (base, after)
 
 
+@pytest.mark.integration
 def test_firmware_sim_exit_with_stdin_stops_cleanly_on_sigterm() -> None:
     """VirtualRig starts the sim with --exit-with-stdin and stops it with SIGTERM: before
     the fix every stop aborted (rc -6, "Fatal Python error: _enter_buffered_busy")."""

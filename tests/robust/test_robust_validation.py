@@ -107,6 +107,7 @@ def _cli(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str]:
         ("hil.cli", "sweep", "--experiment", "fixed-roller", "--out", "x", "--seed", "-1"),
     ],
 )
+@pytest.mark.integration
 def test_cli_refuses_without_traceback(args: tuple[str, ...]) -> None:
     r = _cli(*args)
     assert r.returncode == 2, r.stderr
@@ -116,6 +117,7 @@ def test_cli_refuses_without_traceback(args: tuple[str, ...]) -> None:
 # -- rig profiles -----------------------------------------------------------------------------
 
 
+@pytest.mark.integration
 def test_profile_not_utf8(tmp_path: Path) -> None:
     p = tmp_path / "latin1.toml"
     p.write_bytes("[rig]\nname = \"M\xfcller\"\n".encode("latin-1"))
@@ -274,6 +276,7 @@ def test_sweep_frequencies_bounded() -> None:
         _frequencies([1.0] * 101, None)
 
 
+@pytest.mark.integration
 def test_a_failed_run_leaves_no_virtual_rig_log_behind() -> None:
     """A ``with VirtualRig`` block that fails logs the rig's last lines and removes its
     stderr file from the temp directory (it used to stay, one per failed run)."""
@@ -297,6 +300,7 @@ def _logged_rows(log_dir: Path) -> int:
     return max(0, sum(1 for line in lines if line and not line.startswith("#")) - 1)
 
 
+@pytest.mark.integration
 def test_lockstep_without_duration_runs_until_interrupted(tmp_path: Path) -> None:
     """``guidectl run --lockstep`` with no ``--duration`` runs until Ctrl-C, as the README
     says (it used to die at once with an OverflowError), then stops cleanly."""
