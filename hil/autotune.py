@@ -31,6 +31,7 @@ import numpy as np
 
 from guidectl.design import design_for_profile, profile_from_fit
 from guidectl.errors import ConfigError
+from guidectl.inputs import read_input_text
 from guidectl.link import open_link
 from guidectl.rig.profile import DEFAULT_PROFILE, load_profile
 from guidectl.rig.virtual import VirtualRig
@@ -88,7 +89,7 @@ class AutotuneResult:
 def _profile_text(rig: str) -> str:
     path = Path(rig)
     if path.suffix == ".toml" or path.exists():
-        return path.read_text(encoding="utf-8")
+        return read_input_text(path, "profile")
     res = resources.files("guidectl.rig") / "profiles" / f"{rig}.toml"
     if not res.is_file():
         load_profile(rig)  # raises the profile module's error for an unknown name

@@ -48,6 +48,7 @@ import numpy as np
 
 from guidectl.atomicio import atomic_write_text
 from guidectl.errors import ConfigError, ExperimentError
+from guidectl.inputs import parse_toml, read_input_text
 from guidectl.jsonsafe import json_safe
 from guidectl.plots import save_figure
 from guidectl.rig.profile import _SCHEMA, RigProfile, load_profile, parse_profile
@@ -144,6 +145,9 @@ CONTROLLERS = ("design", "simc-pi", "zn-pid")
 FIDELITIES = ("first", "second", "numeric")
 DISTURBANCE_PARTS = ("steps", "sine", "splice", "camber")
 RUN_KEYS = ("controller", "fidelity", "noise", "disturbance")
+MAX_RUNS = 100_000
+"""Largest campaign (grid points x seeds): ~11 days of 10 s runs on one core."""
+
 _CAMPAIGN_KEYS = ("name", "scenario", "duration", "seed", "seeds", "metrics_from", "rig")
 
 METRICS = (
@@ -343,7 +347,7 @@ def _profile_text(rig: str) -> tuple[str, str]:
     path = Path(rig)
     if path.suffix == ".toml" or path.exists():
         try:
-            return path.read_text(encoding="utf-8"), str(path)
+            return read_input_text(path, "profile"), str(path)
         except OSError as exc:
             raise ConfigError(f"rig profile {rig!r}: cannot read ({exc.strerror})") from exc
     load_profile(rig)  # a clear error for an unknown name
@@ -366,13 +370,13 @@ def _scenario_text(name: str, base: Path) -> tuple[str, str]:
     elif not path.is_absolute():
         path = base / path
     sc = load_scenario(path)  # errors name the file and key
-    return path.read_text(encoding="utf-8"), sc.name
+    return read_input_text(path, "scenario"), sc.name
 
 
 def _read_toml(p: Path) -> tuple[str, dict[str, Any]]:
     try:
-        text = p.read_text(encoding="utf-8")
-        return text, tomllib.loads(text)
+        text = read_input_text(p, "campaign spec")
+        return text, parse_toml(text, str(p))
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read ({exc.strerror})") from exc
     except tomllib.TOMLDecodeError as exc:
@@ -401,6 +405,11 @@ def _campaign_section(camp: dict[str, Any], where: str, base_dir: Path) -> dict[
     }
     if scenario == "run" and not 0 < times["duration"] <= 3600:
         raise ConfigError(f"{where}.campaign.duration must lie in (0, 3600] s")
+    if scenario == "run" and not 0 <= times["metrics_from"] < times["duration"]:
+        raise ConfigError(
+            f"{where}.campaign.metrics_from must lie in [0, duration) = [0, "
+            f"{times['duration']:g}) s (got {times['metrics_from']:g} s): no sample to score"
+        )
     seed, seeds = camp.get("seed", 0), camp.get("seeds", 1)
     for key, v, lo in (("seed", seed, 0), ("seeds", seeds, 1)):
         if isinstance(v, bool) or not isinstance(v, int) or v < lo:
@@ -451,11 +460,23 @@ def load_spec(path: str | Path) -> CampaignSpec:
                 f"{where}: unknown section [{section}]; expected campaign, grid, random"
             )
     c = _campaign_section(dict(data.get("campaign", {})), where, p.parent)
-    grid: dict[str, tuple[Any, ...]] = {}
-    for key, values in data.get("grid", {}).items():
-        w = f"{where}.grid.{key}"
+    raw_grid = data.get("grid", {})
+    if not isinstance(raw_grid, dict):
+        raise ConfigError(f"{where}: [grid] must be a table of lists")
+    # counted before anything is expanded or parsed: a campaign of 10^9 runs is refused
+    # here, not enumerated in memory
+    runs = c["seeds"]
+    for key, values in raw_grid.items():
         if not isinstance(values, list) or not values:
-            raise ConfigError(f"{w} must be a non-empty list")
+            raise ConfigError(f"{where}.grid.{key} must be a non-empty list")
+        runs *= len(values)
+    if runs > MAX_RUNS:
+        raise ConfigError(
+            f"{where}: {runs} runs (grid points x seeds); at most {MAX_RUNS} in one campaign"
+        )
+    grid: dict[str, tuple[Any, ...]] = {}
+    for key, values in raw_grid.items():
+        w = f"{where}.grid.{key}"
         grid[key] = tuple(_parse_value(key, v, f"{w}[{i}]") for i, v in enumerate(values))
     random = {
         key: _parse_draw(key, raw, f"{where}.random.{key}")

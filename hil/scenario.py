@@ -52,6 +52,7 @@ from typing import Any, ClassVar, Self
 import numpy as np
 
 from guidectl.errors import ConfigError
+from guidectl.inputs import load_toml
 from guidectl.loop.config import EVENTS, GuideSource, Mode, StaleAction
 from guidectl.loop.engine import GuideLoop
 from guidectl.protocol.messages import FAULT_CHANNELS, FaultCode, SimControl, SimWeb
@@ -747,7 +748,7 @@ def load_scenario(path: str | Path) -> Scenario:
 
 def _read(p: Path) -> dict[str, Any]:
     try:
-        return tomllib.loads(p.read_text(encoding="utf-8"))
+        return load_toml(p, "scenario")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read ({exc.strerror})") from exc
     except UnicodeDecodeError as exc:

@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 
 from guidectl.atomicio import Opener, atomic_open, atomic_write_text
 from guidectl.errors import ConfigError, ExperimentError
+from guidectl.inputs import load_json
 from guidectl.jsonsafe import json_safe
 from hil.kinds import Experiment
 
@@ -281,8 +282,8 @@ class ResultWriter:
         if not path.exists():
             return None
         try:
-            doc = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError) as exc:
+            doc = load_json(path, "stored sweep")
+        except (OSError, ValueError) as exc:
             raise ExperimentError(f"{path}: cannot read the stored sweep ({exc})") from exc
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise ExperimentError(f"{path}: not a {FORMAT} file")

@@ -46,6 +46,7 @@ from importlib import resources
 from typing import Any
 
 from guidectl.errors import ConfigError
+from guidectl.inputs import load_toml
 from guidectl.units import parse_quantity
 
 __all__ = [
@@ -244,8 +245,7 @@ def load_canopen_config(
 ) -> tuple[Cia402Config | None, CanopenSensorConfig | None]:
     """Read ``[cia402]`` and ``[canopen_sensor]`` (either may be absent) from a TOML file."""
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        data = load_toml(path, "CANopen settings")
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise ConfigError(f"cannot read CANopen settings {os.fspath(path)!r}: {exc}") from exc
     unknown = sorted(set(data) - {"cia402", "canopen_sensor"})

@@ -170,12 +170,13 @@ def _sweep_profile(directory: str, rig: str | None) -> RigProfile:
     """The rig a sweep ran on, from its ``sweep.json`` header; with ``--rig``, that
     profile, once it is checked to be the sweep's rig (a design for one rig from a sweep
     on another would be for neither)."""
-    import json
     from pathlib import Path
 
     path = Path(directory) / "sweep.json"
+    from guidectl.inputs import load_json
+
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = load_json(path, "stored sweep")
     except (OSError, ValueError) as exc:
         raise ConfigError(f"from-sweep: cannot read {path}: {exc}") from exc
     header = doc.get("header") if isinstance(doc, dict) else None

@@ -45,7 +45,12 @@ class Command(enum.StrEnum):
 def _finite(value: Any, what: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise BadValueError(f"{what} must be a number (got {value!r})")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer of hundreds of digits
+        raise BadValueError(
+            f"{what} must be finite (got an integer of {len(str(value))} digits)"
+        ) from None
     if not math.isfinite(v):
         raise BadValueError(f"{what} must be finite (got {value!r})")
     return v
@@ -55,9 +60,7 @@ def _within(value: Any, what: str, unit: str, bound: float, why: str) -> float:
     """``value`` (in ``unit``, milli-SI) checked to lie within ``±bound``; in SI units."""
     v = _finite(value, f"{what} ({unit})")
     if abs(v) > bound:
-        raise BadValueError(
-            f"{what} must lie within ±{bound:.4g} {unit}, {why} (got {v:g} {unit})"
-        )
+        raise BadValueError(f"{what} must lie within ±{bound:.4g} {unit}, {why} (got {v:g} {unit})")
     return v * 1e-3
 
 

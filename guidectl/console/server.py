@@ -70,6 +70,7 @@ from guidectl.console.plots import bode_plots, bokeh_version, bokehjs_dir, live_
 from guidectl.console.rules import BadValueError, Command
 from guidectl.console.view import LoopView
 from guidectl.errors import ConfigError, GuidectlError
+from guidectl.inputs import InputFileError, parse_json
 
 __all__ = ["ConsoleServer", "check_bind", "listen", "new_token"]
 
@@ -83,10 +84,24 @@ def _json(obj: Any, status_code: int = 200, **headers: str) -> JSONResponse:
     return JSONResponse(clean(obj), status_code=status_code, headers=headers or None)
 
 
+MAX_BODY = 64 * 1024
+"""Largest request body read, bytes (a command is a few dozen)."""
+
+
 async def _body(request: Request) -> Any:
-    """The request's JSON body, or the 422 answer to one that is not JSON."""
+    """The request's JSON body, or the 413/422 answer to one that is too large, too deep
+    or not JSON."""
+    chunks: list[bytes] = []
+    size = 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > MAX_BODY:
+            return _json({"error": f"body over {MAX_BODY} bytes"}, 413)
+        chunks.append(chunk)
     try:
-        return json.loads(await request.body() or b"null")
+        return parse_json(b"".join(chunks) or b"null", "body")
+    except InputFileError as exc:
+        return _json({"error": str(exc)}, 422)
     except (ValueError, UnicodeDecodeError) as exc:
         return _json({"error": f"body is not JSON: {exc}"}, 422)
 

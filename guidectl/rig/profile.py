@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from guidectl.errors import ConfigError, PhysicsInputError, RigProfileError
+from guidectl.inputs import InputFileError, parse_toml, read_input_text
 from guidectl.physics.kinematics import DoubleSlider
 from guidectl.physics.span import Span
 from guidectl.units import parse_quantity
@@ -353,14 +354,11 @@ def load_profile(profile: str | Path | None = None) -> RigProfile:
     path = Path(name)
     if path.suffix == ".toml" or path.exists():
         try:
-            text = path.read_text(encoding="utf-8")
+            text = read_input_text(path, "profile")
+        except InputFileError as exc:
+            raise RigProfileError(str(exc)) from None
         except OSError as exc:
             raise RigProfileError(f"rig profile {name!r}: cannot read ({exc.strerror})") from exc
-        except UnicodeDecodeError as exc:
-            raise RigProfileError(
-                f"{path}: not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset "
-                f"{exc.start}); save the profile as UTF-8"
-            ) from None
         source = str(path)
     else:
         res = resources.files("guidectl.rig") / "profiles" / f"{name}.toml"
@@ -377,7 +375,9 @@ def load_profile(profile: str | Path | None = None) -> RigProfile:
 def parse_profile(text: str, source: str = "<string>") -> RigProfile:
     """Parse the TOML text of a rig profile (see :func:`load_profile`)."""
     try:
-        data = tomllib.loads(text)
+        data = parse_toml(text, source)
+    except InputFileError as exc:
+        raise RigProfileError(str(exc)) from None
     except tomllib.TOMLDecodeError as exc:
         raise RigProfileError(f"{source}: not valid TOML: {exc}") from exc
     for section in data:

@@ -90,6 +90,14 @@ def test_spec_expansion_units_and_seeds(tmp_path: Path) -> None:
         ('[campaign]\nscenario = "no-such-scenario"\n', "unknown scenario"),
         ('[campaign]\nduration = "1 s"\n[extra]\n', "unknown section"),
         ('[campaign]\nduration = "1 s"\nseeds = 0\n', "seeds must be"),
+        ('[campaign]\nduration = "1 s"\nseeds = 1000000000\n', "at most 100000"),
+        (
+            '[campaign]\nduration = "1 s"\n[grid]\n'
+            f"speed = [{', '.join(['1.0'] * 1000)}]\nseed_x = [{', '.join(['1'] * 1000)}]\n",
+            "1000000 runs",
+        ),
+        ('[campaign]\nduration = "1 s"\nmetrics_from = "2 s"\n', "no sample to score"),
+        ("[campaign]\nduration = '1 s'\n" + "x = " + "[" * 5000 + "]" * 5000, "nested"),
     ],
 )
 def test_bad_specs_get_one_clear_error(tmp_path: Path, text: str, match: str) -> None:

@@ -140,3 +140,13 @@ def test_rules_round_trip_and_check() -> None:
         again.validate(Command.RECORD, True)
     with pytest.raises(BadValueError, match="controller must be one of a, b"):
         again.validate(Command.CONTROLLER, "c")
+
+
+def test_a_number_of_hundreds_of_digits_is_a_bad_value_not_an_overflow() -> None:
+    rules = ConsoleRules(
+        {"guide_point_mm": 5.0, "jog_mm_s": 10.0, "deadband_mm": 2.0}, ("a", "b"), False
+    )
+    with pytest.raises(BadValueError, match="402 digits"):
+        rules.validate(Command.GUIDE_POINT, 10**401)
+    with pytest.raises(BadValueError, match="within"):
+        rules.validate(Command.DEADBAND, 10**300)
