@@ -148,5 +148,5 @@ def test_a_number_of_hundreds_of_digits_is_a_bad_value_not_an_overflow() -> None
     )
     with pytest.raises(BadValueError, match="402 digits"):
         rules.validate(Command.GUIDE_POINT, 10**401)
-    with pytest.raises(BadValueError, match="within"):
+    with pytest.raises(BadValueError, match="must lie in"):
         rules.validate(Command.DEADBAND, 10**300)
