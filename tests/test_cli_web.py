@@ -49,3 +49,20 @@ def test_bad_input_is_one_clear_line(capsys: pytest.CaptureFixture[str]) -> None
     err = capsys.readouterr().err
     assert err.startswith("error: KL must be finite and > 0")
     assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["web", "bode", "--KL", "1e308", "--L-over-L1", "2"],
+        ["web", "static", "--KL", "1e5"],
+        ["web", "static", "--KL", "1e5", "--json"],
+    ],
+)
+def test_a_kl_where_the_functions_overflow_is_one_line_not_nan(
+    argv: list[str], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    assert err.startswith("error: --KL ") and "not finite" in err and len(err.splitlines()) == 1
+    assert "nan" not in out and "Traceback" not in err

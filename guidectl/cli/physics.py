@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import warnings
 
 import numpy as np
 
@@ -68,11 +69,18 @@ def _bode(args: argparse.Namespace) -> int:
             f"--wT1-min ({args.wT1_min:g}) must be below --wT1-max ({args.wT1_max:g})"
         )
     wT1 = np.logspace(math.log10(args.wT1_min), math.log10(args.wT1_max), args.points)
-    g1 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, order=1)
-    g2 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, shear=args.shear, order=2)
-    r1 = np.array([complex(g1(1j * w)) for w in wT1])
-    r2 = np.array([complex(g2(1j * w)) for w in wT1])
-    ssf = float(static.curvature_factor(args.KL, args.shear)) * args.L_over_L1
+    with np.errstate(all="ignore"), warnings.catch_warnings():  # an overflow is named below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        g1 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, order=1)
+        g2 = dynamics.steering_guide(args.KL, 1.0, args.L_over_L1, shear=args.shear, order=2)
+        r1 = np.array([complex(g1(1j * w)) for w in wT1])
+        r2 = np.array([complex(g2(1j * w)) for w in wT1])
+        ssf = float(static.curvature_factor(args.KL, args.shear)) * args.L_over_L1
+    if not (np.all(np.isfinite(r1)) and np.all(np.isfinite(r2)) and math.isfinite(ssf)):
+        raise ConfigError(
+            f"--KL {args.KL:g}: the transfer functions overflow in floating point there "
+            "(results not finite); the web's KL lies far below it (the thesis: 0.1-20)"
+        )
     if args.out:
         bode_figure(
             [
@@ -124,19 +132,14 @@ def _deg(z: complex) -> float:
 def _static(args: argparse.Namespace) -> int:
     rows = []
     for kl in args.KL:
-        ef = end_functions(kl, args.shear)
-        row = {
-            "KL": kl,
-            "shear": args.shear,
-            "Kc": float(static.curvature_factor(kl, args.shear)),
-            "NL_over_T_thetaL": float(static.normal_force_ratio(kl, args.shear)),
-            "M0_over_T_yL": float(static.max_moment_ratio(kl, args.shear)),
-            "yL_over_W_cr": float(static.critical_correction(kl, args.shear)),
-            "f1": float(ef.f1),
-            "f2": float(ef.f2),
-        }
-        if args.W_over_L is not None:
-            row["thetaL_cr_rad"] = float(static.critical_angle(kl, args.W_over_L, args.shear))
+        with np.errstate(all="ignore"):  # an overflow is found below, and named
+            row = _static_row(kl, args)
+        bad = [k for k, v in row.items() if isinstance(v, float) and not math.isfinite(v)]
+        if bad:
+            raise ConfigError(
+                f"--KL {kl:g}: {', '.join(bad)} overflow in floating point there (not "
+                "finite); the web's KL lies far below it (the thesis: 0.1-20)"
+            )
         rows.append(row)
     if args.json:
         emit_json({"rows": rows})
@@ -146,3 +149,21 @@ def _static(args: argparse.Namespace) -> int:
     for row in rows:
         print("  ".join(f"{row[k]:>16.6g}" for k in keys))
     return 0
+
+
+def _static_row(kl: float, args: argparse.Namespace) -> dict[str, float | bool]:
+    """One row of the Ch. II table for ``kl``."""
+    ef = end_functions(kl, args.shear)
+    row: dict[str, float | bool] = {
+        "KL": kl,
+        "shear": args.shear,
+        "Kc": float(static.curvature_factor(kl, args.shear)),
+        "NL_over_T_thetaL": float(static.normal_force_ratio(kl, args.shear)),
+        "M0_over_T_yL": float(static.max_moment_ratio(kl, args.shear)),
+        "yL_over_W_cr": float(static.critical_correction(kl, args.shear)),
+        "f1": float(ef.f1),
+        "f2": float(ef.f2),
+    }
+    if args.W_over_L is not None:
+        row["thetaL_cr_rad"] = float(static.critical_angle(kl, args.W_over_L, args.shear))
+    return row
