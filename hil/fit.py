@@ -402,6 +402,12 @@ def _problem(
         skew = False
     if 2 * int(np.sum(ok)) <= len(names):
         raise ExperimentError(f"{int(np.sum(ok))} points cannot determine {len(names)} parameters")
+    distinct = len(np.unique(w[ok]))
+    if 2 * distinct <= len(names):
+        raise ExperimentError(
+            f"{distinct} distinct frequencies (of {int(np.sum(ok))} points) cannot determine "
+            f"{len(names)} parameters ({', '.join(names)})"
+        )
     rel_noise = res.column("mag_err_db")[ok] / (20.0 / math.log(10.0))
     rel_noise = np.where(np.isfinite(rel_noise), rel_noise, 0.0)
     theory = res.header.get("theory", {})

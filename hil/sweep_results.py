@@ -230,6 +230,21 @@ POINT_COLUMNS: tuple[str, ...] = tuple(f.name for f in fields(SweepPoint))
 are empty where they do not apply)."""
 
 
+_POSITIVE = ("wT1", "freq_hz", "omega_rad_s", "mag")
+"""Fields of a stored point that, where present and not null, must be positive numbers."""
+
+
+def _check_point(point: Mapping[str, Any], where: str) -> None:
+    for key in (*_POSITIVE, "phase_deg"):
+        v = point.get(key)
+        if v is None:
+            continue
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise ExperimentError(f"{where}: {key} must be a number (got {v!r})")
+        if key in _POSITIVE and not (math.isfinite(v) and v > 0) and not math.isnan(v):
+            raise ExperimentError(f"{where}: {key} must be positive (got {v!r})")
+
+
 def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
@@ -471,12 +486,21 @@ class SweepResult:
         Raises
         ------
         ExperimentError
-            If ``out`` holds no sweep.
+            If ``out`` holds no sweep, or one whose header or points are not what a sweep
+            writes (a point's frequency or magnitude not a positive number, names it).
         """
         doc = ResultWriter.load(out)
         if doc is None:
             raise ExperimentError(f"{out}: no {JSON_NAME} here")
-        return cls(doc["header"], list(doc.get("points", [])), doc.get("status", "?"), Path(out))
+        header, points = doc.get("header"), doc.get("points", [])
+        where = Path(out) / JSON_NAME
+        if not isinstance(header, dict):
+            raise ExperimentError(f"{where}: no header (not a sweep this tool wrote)")
+        if not isinstance(points, list) or not all(isinstance(p, dict) for p in points):
+            raise ExperimentError(f"{where}: 'points' must be a list of points")
+        for i, point in enumerate(points):
+            _check_point(point, f"{where}: point {point.get('index', i)}")
+        return cls(header, list(points), doc.get("status", "?"), Path(out))
 
     def sweep_points(self) -> list[SweepPoint]:
         """The points as typed :class:`SweepPoint` objects.
