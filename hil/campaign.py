@@ -940,11 +940,38 @@ class Progress:
             self.stream.flush()
 
 
+def check_scheduler(address: str) -> str:
+    """A Dask scheduler address, ``tcp://HOST:PORT`` (or ``tls://``); else one clear error.
+
+    Raises
+    ------
+    ConfigError
+        If ``address`` is not such a URL.
+    """
+    from urllib.parse import urlsplit
+
+    try:
+        u = urlsplit(address)
+        port = u.port
+    except ValueError:
+        port = None
+        u = urlsplit("")
+    if u.scheme not in ("tcp", "tls") or not u.hostname or port is None or not 0 < port < 65536:
+        raise ConfigError(
+            f"--scheduler must be a Dask scheduler's address, tcp://HOST:PORT (got {address!r})"
+        )
+    return address
+
+
 def _cluster(scheduler: str | None, workers: int | None) -> tuple[Any, Any, int]:
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
-        client = Client(scheduler, timeout="20s")
+        check_scheduler(scheduler)
+        try:
+            client = Client(scheduler, timeout="20s")
+        except OSError as exc:  # nothing listens there, or it does not answer in time
+            raise ExperimentError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
         return client, None, len(client.scheduler_info().get("workers", {}))
     if not log.isEnabledFor(logging.INFO):  # distributed logs its life cycle at INFO
         logging.getLogger("distributed").setLevel(logging.WARNING)
@@ -1293,6 +1320,8 @@ def campaign_command(args: Any) -> int:
 
     if args.workers is not None and args.workers < 0:
         raise ConfigError(f"--workers must be >= 0 (got {args.workers})")
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler)  # before anything is written
     res = run_campaign(
         args.spec,
         args.out,

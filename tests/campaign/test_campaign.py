@@ -250,3 +250,12 @@ def test_another_spec_in_the_same_out_is_refused(tmp_path: Path) -> None:
     run_campaign(other, tmp_path / "o", workers=0, plot=False)
     with pytest.raises(ConfigError, match="another campaign"):
         run_campaign(spec, tmp_path / "o", workers=0)
+
+
+@pytest.mark.parametrize("address", ["not a url", "127.0.0.1:8786", "tcp://host", "http://a:1"])
+def test_a_scheduler_that_is_no_address_is_one_error(address: str) -> None:
+    from hil.campaign import check_scheduler
+
+    with pytest.raises(ConfigError, match="tcp://HOST:PORT"):
+        check_scheduler(address)
+    assert check_scheduler("tcp://127.0.0.1:8786") == "tcp://127.0.0.1:8786"
