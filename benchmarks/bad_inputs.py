@@ -53,6 +53,10 @@ class Case:
     files: dict[str, bytes] = field(default_factory=dict)
     timeout: float = 90.0
     tag: str = ""
+    specials: dict[str, str] = field(default_factory=dict)
+    """Paths made as something other than a regular file: ``fifo``, ``dir``, ``device``
+    (a private /dev/full, made with mknod as root; a FIFO otherwise), ``symlink`` (to a
+    regular file ``real``), ``huge`` (a sparse file over the 16 MiB input cap)."""
 
 
 @dataclass
@@ -403,8 +407,116 @@ def cli_cases() -> list[Case]:
     return cases
 
 
+def _sweep_json(change: dict[str, object] | None = None, header: bool = True) -> bytes:
+    points = []
+    for i in range(4):
+        pt: dict[str, object] = {
+            "index": i, "wT1": 0.5 * (i + 1), "freq_hz": 0.4 * (i + 1),
+            "omega_rad_s": 2.5 * (i + 1), "mag": 1.0 / (i + 1), "phase_deg": -10.0 * i,
+        }  # fmt: skip
+        pt.update(change or {})
+        points.append(pt)
+    doc: dict[str, object] = {"format": "hil-sweep/1", "status": "complete", "points": points}
+    if header:
+        doc["header"] = {"experiment": "fixed-roller", "plan": {}}
+    return json.dumps(doc).encode()
+
+
+def hostile_file_cases() -> list[Case]:
+    """Issue 21: every file a command reads or writes, made hostile -- FIFOs, device
+    nodes, directories, symlinks, files over the cap, deep nesting, wrong encodings,
+    values where the physics overflows, campaigns too large to enumerate."""
+    g, h = GUIDECTL, HIL
+    profile = _profile_text()
+    deep_toml = ("x = " + "[" * 5000 + "]" * 5000 + "\n").encode()
+    cases: list[Case] = []
+    readers = [
+        ("design --rig", (*g, "design", "--rig", "in.toml")),
+        ("run --rig", (*g, "run", "--lockstep", "--duration", "0.1", "--rig", "in.toml")),
+        ("firmware-sim --rig", (*SIM, "--rig", "in.toml")),
+        ("sweep --rig", (*h, "sweep", "--experiment", "fixed-roller", "--out", "o", "--rig",
+                         "in.toml")),
+        ("bench scenario", (*h, "bench", "in.toml", "--out", "o")),
+        ("campaign spec", (*h, "campaign", "in.toml", "--out", "o")),
+        ("run --canopen", (*g, "run", "--actuator", "cia402", "--canopen", "in.toml")),
+    ]  # fmt: skip
+    for label, argv in readers:
+        for kind in ("fifo", "dir", "device", "huge"):
+            # (a directory of scenarios is a feature of bench: an empty one is refused)
+            cases.append(Case(f"{label} is a {kind}", argv, specials={"in.toml": kind},
+                              timeout=60))  # fmt: skip
+        cases.append(Case(f"{label} nested 5000 deep", argv, {"in.toml": deep_toml},
+                          timeout=60))  # fmt: skip
+        cases.append(Case(f"{label} UTF-16", argv, {"in.toml": profile.encode("utf-16")},
+                          timeout=60))  # fmt: skip
+    for kind in ("fifo", "dir", "device", "huge"):
+        cases.append(Case(f"fit sweep.json is a {kind}", (*h, "fit", "s"),
+                          specials={"s/sweep.json": kind}, timeout=60))  # fmt: skip
+    fits = {
+        "negative frequency": _sweep_json({"wT1": -1.0, "freq_hz": -1.0, "omega_rad_s": -1.0}),
+        "string magnitude": _sweep_json({"mag": "big"}),
+        "negative magnitude": _sweep_json({"mag": -1.0}),
+        "four identical points": _sweep_json({"wT1": 1.0, "freq_hz": 1.0, "omega_rad_s": 5.0}),
+        "no header": _sweep_json(header=False),
+        "UTF-16": _sweep_json().decode().encode("utf-16"),
+        "nested 100000 deep": b"[" * 100_000 + b"]" * 100_000,
+    }
+    for label, data in fits.items():
+        cases.append(Case(f"fit {label}", (*h, "fit", "s"), {"s/sweep.json": data}, timeout=60))
+    writers = [
+        ("design --plot", (*g, "design", "--plot", "out.png")),
+        ("web bode --out", (*g, "web", "bode", "--KL", "2", "--L-over-L1", "2", "--out",
+                            "out.png")),
+    ]  # fmt: skip
+    for label, argv in writers:
+        for kind in ("fifo", "dir", "device", "symlink"):
+            cases.append(Case(f"{label} onto a {kind}", argv, specials={"out.png": kind},
+                              timeout=60))  # fmt: skip
+    cases += [
+        Case("design --plot x.svgx", (*g, "design", "--plot", "x.svgx"), timeout=60),
+        Case("web bode --out x.pdf", (*g, "web", "bode", "--KL", "2", "--L-over-L1", "2",
+                                      "--out", "x.pdf"), timeout=60),  # fmt: skip
+        Case("web bode --KL 1e308", (*g, "web", "bode", "--KL", "1e308", "--L-over-L1", "2"),
+             timeout=60),  # fmt: skip
+        Case("web static --KL 1e5", (*g, "web", "static", "--KL", "1e5"), timeout=60),
+        Case("web static --KL 1e5 --json", (*g, "web", "static", "--KL", "1e5", "--json"),
+             timeout=60),  # fmt: skip
+        Case("run --cpu 99", (*g, "run", "--duration", "1", "--cpu", "99"), timeout=60),
+        Case("run --cpu 0 --lockstep", (*g, "run", "--lockstep", "--duration", "1", "--cpu",
+                                        "0"), timeout=60),  # fmt: skip
+        Case("console --can-port without --link", (*g, "console", "--can-port", "99999"),
+             timeout=60),  # fmt: skip
+        Case("console --can-port 99999", (*g, "console", "--link", "can", "--can-port",
+                                          "99999"), timeout=60),  # fmt: skip
+        Case('profile mounting_offset = "10 in"', (*g, "design", "--rig", "p.toml"),
+             {"p.toml": _replace_value(profile, "sensors", "mounting_offset",
+                                       '"10 in"').encode()}, timeout=60),  # fmt: skip
+        Case("sweep --resume on an empty dir", (*h, "sweep", "--experiment", "fixed-roller",
+                                                "--out", "empty", "--resume"),
+             specials={"empty": "dir"}, timeout=60),  # fmt: skip
+        Case("campaign --scheduler not a url", (*h, "campaign", "c.toml", "--out", "o",
+                                                "--scheduler", "not a url"),
+             {"c.toml": b'[campaign]\nduration = "1 s"\n'}, timeout=60),  # fmt: skip
+        Case("campaign --scheduler nobody there", (*h, "campaign", "c.toml", "--out", "o",
+                                                   "--scheduler", "tcp://127.0.0.1:1"),
+             {"c.toml": b'[campaign]\nduration = "1 s"\n'}, timeout=90),  # fmt: skip
+        Case("campaign 10^9 seeds", (*h, "campaign", "c.toml", "--out", "o"),
+             {"c.toml": b'[campaign]\nduration = "1 s"\nseeds = 1000000000\n'},
+             timeout=60),  # fmt: skip
+        Case("campaign 10^6 grid points", (*h, "campaign", "c.toml", "--out", "o"),
+             {"c.toml": ('[campaign]\nduration = "1 s"\n[grid]\nspeed = ['
+                         + ", ".join(["1.0"] * 1000) + "]\n" + "guide_point = ["
+                         + ", ".join(['"1 um"'] * 1000) + "]\n").encode()},
+             timeout=60),  # fmt: skip
+        Case("campaign metrics_from after the end", (*h, "campaign", "c.toml", "--out", "o"),
+             {"c.toml": b'[campaign]\nduration = "1 s"\nmetrics_from = "5 s"\n'},
+             timeout=60),  # fmt: skip
+    ]
+    return cases
+
+
 def all_cases() -> list[Case]:
-    return cli_cases() + profile_cases() + scenario_cases()
+    return cli_cases() + profile_cases() + scenario_cases() + hostile_file_cases()
 
 
 # -- running -----------------------------------------------------------------------------------
@@ -424,12 +536,35 @@ def classify(rc: int | None, stderr: str) -> tuple[str, str]:
     return "other", last
 
 
+def _make_special(p: Path, kind: str) -> None:
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if kind == "fifo":
+        os.mkfifo(p)
+    elif kind == "dir":
+        p.mkdir()
+    elif kind == "device":
+        try:  # a private /dev/full (1, 7): never the machine's own node
+            os.mknod(p, 0o20666, os.makedev(1, 7))
+        except PermissionError:
+            os.mkfifo(p)
+    elif kind == "symlink":
+        (p.parent / "real").write_bytes(b"keep")
+        p.symlink_to(p.parent / "real")
+    elif kind == "huge":
+        with p.open("wb") as f:
+            f.truncate(17 * 1024 * 1024)  # sparse
+    else:
+        raise ValueError(kind)
+
+
 def run_case(case: Case) -> Outcome:
     with tempfile.TemporaryDirectory(prefix="bad-input-") as tmp:
         for name, data in case.files.items():
             p = Path(tmp) / name
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_bytes(data)
+        for name, kind in case.specials.items():
+            _make_special(Path(tmp) / name, kind)
         env = dict(os.environ, PYTHONPATH=str(ROOT), MPLBACKEND="Agg")
         t0 = time.monotonic()
         proc = subprocess.Popen(

@@ -79,16 +79,12 @@ def check_output_path(path: str | Path, *, follow_symlinks: bool = False) -> Pat
     ------
     OutputPathError
         If the path exists and is not a regular file, or is a symbolic link and
-        ``follow_symlinks`` is false, or its directory does not exist.
+        ``follow_symlinks`` is false (a new path is fine; its folder is the caller's).
     """
     target = Path(path)
     try:
         st = os.lstat(target)
     except FileNotFoundError:
-        if not target.parent.is_dir():
-            raise OutputPathError(
-                f"{target}: its directory {target.parent} does not exist"
-            ) from None
         return target
     if stat.S_ISLNK(st.st_mode):
         if not follow_symlinks:

@@ -13,6 +13,7 @@ catch either::
     ├── LinkError           (OSError)      the rig link failed
     │   └── LinkTimeoutError (TimeoutError) nothing arrived in time
     ├── ExperimentError     (RuntimeError) a sweep / bench plan could not run
+    │   └── StoredSweepError (ValueError)  a stored sweep that is not what a sweep writes
     ├── SchedulingError     (PermissionError) the OS refused the real-time scheduling
     └── OutputPathError     (OSError)      an output path that is no regular file (a device
                                            node, a FIFO, a symlink, a directory)
@@ -59,6 +60,11 @@ class LinkTimeoutError(LinkError, TimeoutError):
 
 class ExperimentError(GuidectlError, RuntimeError):
     """An experiment plan could not be executed."""
+
+
+class StoredSweepError(ExperimentError, ValueError):
+    """A stored sweep (``sweep.json``) whose header or points are not what a sweep writes;
+    names the file, the point and the key."""
 
 
 class SchedulingError(GuidectlError, PermissionError):

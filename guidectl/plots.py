@@ -14,8 +14,8 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
-from guidectl.atomicio import Opener, atomic_open  # noqa: E402
-from guidectl.errors import ConfigError  # noqa: E402
+from guidectl.atomicio import Opener, atomic_open, check_output_path  # noqa: E402
+from guidectl.errors import ConfigError, OutputPathError  # noqa: E402
 
 
 def save_figure(fig: Figure, path: str | Path, *, dpi: int = 110, opener: Opener = open) -> Path:
@@ -42,6 +42,11 @@ def save_figure(fig: Figure, path: str | Path, *, dpi: int = 110, opener: Opener
         If the file cannot be written (a full disk: no 0-byte or partial PNG is left).
     """
     target = Path(path)
+    try:
+        check_output_path(target)  # a device node or a FIFO says so, whatever its name
+    except OutputPathError:
+        plt.close(fig)
+        raise
     if target.suffix.lower() != ".png":
         plt.close(fig)
         raise ConfigError(f"{target}: a plot is written as PNG; name it *.png")

@@ -971,7 +971,7 @@ def _cluster(scheduler: str | None, workers: int | None) -> tuple[Any, Any, int]
         try:
             client = Client(scheduler, timeout="20s")
         except OSError as exc:  # nothing listens there, or it does not answer in time
-            raise ExperimentError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+            raise ConfigError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
         return client, None, len(client.scheduler_info().get("workers", {}))
     if not log.isEnabledFor(logging.INFO):  # distributed logs its life cycle at INFO
         logging.getLogger("distributed").setLevel(logging.WARNING)

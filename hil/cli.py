@@ -213,6 +213,11 @@ def sweep_command(args: argparse.Namespace) -> int:
     """``hil sweep``."""
     settings = _settings(args)
     link = _link_config(args)
+    if args.resume and ResultWriter.load(args.out) is None:
+        raise ConfigError(
+            f"--resume: {args.out} holds no sweep to continue (no sweep.json); "
+            "drop --resume to start one"
+        )
     bar = None if args.no_progress else ProgressBar()
     old = signal.signal(signal.SIGTERM, _on_sigterm)  # a kill also shuts the rig down
     try:
@@ -405,7 +410,10 @@ def bench_command(args: argparse.Namespace) -> int:
     for t in targets:  # parse everything first: a typo fails before anything runs
         p = Path(t)
         if p.is_dir():
-            for f in sorted(p.glob("*.toml")):
+            found = sorted(p.glob("*.toml"))
+            if not found:
+                raise ConfigError(f"{p}: a directory of scenarios, but it holds no *.toml")
+            for f in found:
                 load_scenario(f)
         elif not p.exists():
             raise ConfigError(

@@ -64,7 +64,7 @@ from numpy.typing import NDArray
 from scipy import stats
 from scipy.optimize import least_squares
 
-from guidectl.errors import ConfigError, ExperimentError, PhysicsInputError
+from guidectl.errors import ConfigError, ExperimentError, PhysicsInputError, StoredSweepError
 from guidectl.physics import dynamics
 from guidectl.physics.mass import moment_ratios
 from guidectl.physics.static import curvature_factor
@@ -404,7 +404,7 @@ def _problem(
         raise ExperimentError(f"{int(np.sum(ok))} points cannot determine {len(names)} parameters")
     distinct = len(np.unique(w[ok]))
     if 2 * distinct <= len(names):
-        raise ExperimentError(
+        raise StoredSweepError(
             f"{distinct} distinct frequencies (of {int(np.sum(ok))} points) cannot determine "
             f"{len(names)} parameters ({', '.join(names)})"
         )

@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from guidectl.atomicio import Opener, atomic_open, atomic_write_text
-from guidectl.errors import ConfigError, ExperimentError
+from guidectl.errors import ConfigError, ExperimentError, StoredSweepError
 from guidectl.inputs import load_json
 from guidectl.jsonsafe import json_safe
 from hil.kinds import Experiment
@@ -240,9 +240,9 @@ def _check_point(point: Mapping[str, Any], where: str) -> None:
         if v is None:
             continue
         if isinstance(v, bool) or not isinstance(v, int | float):
-            raise ExperimentError(f"{where}: {key} must be a number (got {v!r})")
+            raise StoredSweepError(f"{where}: {key} must be a number (got {v!r})")
         if key in _POSITIVE and not (math.isfinite(v) and v > 0) and not math.isnan(v):
-            raise ExperimentError(f"{where}: {key} must be positive (got {v!r})")
+            raise StoredSweepError(f"{where}: {key} must be positive (got {v!r})")
 
 
 def _now() -> str:
@@ -299,7 +299,7 @@ class ResultWriter:
         try:
             doc = load_json(path, "stored sweep")
         except (OSError, ValueError) as exc:
-            raise ExperimentError(f"{path}: cannot read the stored sweep ({exc})") from exc
+            raise StoredSweepError(f"{path}: cannot read the stored sweep ({exc})") from exc
         if not isinstance(doc, dict) or doc.get("format") != FORMAT:
             raise ExperimentError(f"{path}: not a {FORMAT} file")
         if doc.get("status") == "running" and not _writer_alive(doc.get("history") or []):
@@ -495,9 +495,9 @@ class SweepResult:
         header, points = doc.get("header"), doc.get("points", [])
         where = Path(out) / JSON_NAME
         if not isinstance(header, dict):
-            raise ExperimentError(f"{where}: no header (not a sweep this tool wrote)")
+            raise StoredSweepError(f"{where}: no header (not a sweep this tool wrote)")
         if not isinstance(points, list) or not all(isinstance(p, dict) for p in points):
-            raise ExperimentError(f"{where}: 'points' must be a list of points")
+            raise StoredSweepError(f"{where}: 'points' must be a list of points")
         for i, point in enumerate(points):
             _check_point(point, f"{where}: point {point.get('index', i)}")
         return cls(header, list(points), doc.get("status", "?"), Path(out))

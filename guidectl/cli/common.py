@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from guidectl.errors import GuidectlError
+from guidectl.errors import GuidectlError, OutputPathError
 
 __all__ = [
     "SEED_MAX",
@@ -159,7 +159,7 @@ def run_main(
         if getattr(args, "debug", False):
             raise
         print(f"error: {exc}", file=sys.stderr)
-        return 2 if isinstance(exc, ValueError) else 1
+        return 2 if isinstance(exc, ValueError | OutputPathError) else 1
     except OSError as exc:
         # a file the user named cannot be written or read (missing folder, a file where
         # a folder should be, no permission, disk full): the user's to fix, no traceback

@@ -100,6 +100,11 @@ def _check(args: argparse.Namespace, profile: RigProfile) -> tuple[float, str]:
     check_bind(args.bind, args.allow_remote)
     if not 0 <= args.port <= 65535:
         raise ConfigError(f"--port must lie in [0, 65535] (got {args.port})")
+    if args.can_port is not None:
+        if args.link != "can":
+            raise ConfigError("--can-port is the socketcand port of a real rig: add --link can")
+        if not 1 <= args.can_port <= 65535:
+            raise ConfigError(f"--can-port must lie in [1, 65535] (got {args.can_port})")
     # guidectl run's --controller: "design" (its new name) or "pi-lead" is the design
     first = "pi-lead" if args.controller in ("design", "pi-lead") else args.controller
     if first not in CONTROLLERS:

@@ -6,6 +6,7 @@ import argparse
 import contextlib
 import datetime as dt
 import math
+import os
 import signal
 import sys
 from collections.abc import Callable, Iterator
@@ -396,6 +397,12 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
             raise ConfigError(f"--node-id must lie in 1..127 (got {args.node_id})")
     if args.sched_fifo is not None and args.lockstep:
         raise ConfigError("--rt-priority is for a loop in real time, not --lockstep")
+    if args.cpu is not None:
+        if args.lockstep:
+            raise ConfigError("--cpu pins a loop in real time, not --lockstep")
+        usable = sorted(os.sched_getaffinity(0))
+        if args.cpu not in usable:
+            raise ConfigError(f"--cpu {args.cpu}: this process may run on CPUs {usable} only")
     if args.trigger is None:
         args.trigger = "sync" if args.actuator == "cia402" else "clock"
     if args.trigger == "sync" and args.actuator != "cia402":

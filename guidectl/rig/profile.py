@@ -440,6 +440,13 @@ def _check_consistency(p: RigProfile) -> None:
             raise RigProfileError(f"{src}: tolerances.{key} must be below 50 %")
     if p.guide_ramp_angle >= math.pi / 4:
         raise RigProfileError(f"{src}: guide.ramp_angle must be below 45 deg")
+    offset = p.sensors_mounting_offset
+    if offset is not None and not abs(offset) <= 0.25 * p.sensors_proportional_band:
+        raise RigProfileError(
+            f"{src}: sensors.mounting_offset must lie within a quarter of the head's "
+            f"proportional band (±{0.25 * p.sensors_proportional_band * 1e3:.4g} mm; got "
+            f"{offset * 1e3:.4g} mm): a head mounted that far off sees no edge"
+        )
     try:
         p.guide()
         p.entering_span()

@@ -96,8 +96,7 @@ def test_a_symlink_is_followed_only_when_asked(tmp_path: Path) -> None:
     assert check_output_path(link, follow_symlinks=True) == (tmp_path / "real.png").resolve()
     new = tmp_path / "new.png"
     assert check_output_path(new) == new and check_output_path(tmp_path / "real.png")
-    with pytest.raises(OutputPathError, match="does not exist"):
-        check_output_path(tmp_path / "no" / "such" / "dir.png")
+    assert check_output_path(tmp_path / "no" / "such" / "dir.png")  # the writer makes folders
 
 
 def test_a_plot_not_named_png_is_refused(
