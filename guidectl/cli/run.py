@@ -454,6 +454,7 @@ def run_command(args: argparse.Namespace) -> int:
                 "events": port.drive_events,
             }
         summary["can_log"] = None if frame_log is None else str(frame_log.path)
+        summary["can_frames"] = None if frame_log is None else frame_log.report()
         summary["rig"] = rig_info
     return _report(summary, args, config, out)
 
@@ -486,6 +487,15 @@ def _report(summary: dict[str, Any], args: argparse.Namespace, cfg: LoopConfig, 
             f"loop p99 lateness {summary['loop']['p99_us']:.0f} us, overruns "
             f"{summary['loop']['overruns']}; {_events_text(summary['faults'])}; log {out}"
         )
+    rows, frames = summary.get("log_rows") or {}, summary.get("can_frames") or {}
+    if rows.get("rows_lost") or frames.get("frames_lost"):
+        why = rows.get("error") or frames.get("error")
+        print(
+            f"warning: the logs could not keep everything ({why}): "
+            f"{rows.get('rows_lost', 0)} cycle-log rows and {frames.get('frames_lost', 0)} "
+            "CAN frames not logged; the guide ran on",
+            file=sys.stderr,
+        )
     if no_data:
         print(
             "error: no guiding-sensor reading arrived during the run: is the rig running"
@@ -496,7 +506,7 @@ def _report(summary: dict[str, Any], args: argparse.Namespace, cfg: LoopConfig, 
     return 0
 
 
-_NOT_FAULTS = ("_recovered", "_retry", "_off_limit")
+_NOT_FAULTS = ("_recovered", "_retry", "_off_limit", "_plausible")
 
 
 def _events_text(events: list[dict[str, Any]]) -> str:

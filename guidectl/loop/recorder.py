@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import logging
@@ -221,6 +222,10 @@ class FrameRecorder:
         ``.asc`` (recommended) or ``.blf``.
     block : int
         Frames per flush (ASC).
+
+    A write that fails (a full disk) never reaches the guide: the recorder logs one warning,
+    stops writing and counts the frames it could not log (:meth:`report`), as the cycle log
+    does with its rows.
     """
 
     def __init__(self, path: str | Path, block: int = 500) -> None:
@@ -231,6 +236,8 @@ class FrameRecorder:
         self.block = block
         self._pending = 0
         self.frames = 0
+        self.frames_lost = 0
+        self.write_error: OSError | None = None
 
     def record(self, arbitration_id: int, data: bytes, timestamp: float, is_rx: bool) -> None:
         """Log one frame (``is_rx`` False for the frames the controller sent)."""
@@ -244,12 +251,30 @@ class FrameRecorder:
         )
         with self._lock:
             if self._writer is None:
+                if self.write_error is not None:
+                    self.frames_lost += 1
                 return
-            self._writer.on_message_received(msg)
-            self.frames += 1
-            self._pending += 1
-            if self._pending >= self.block:
-                self._flush_locked()
+            try:
+                self._writer.on_message_received(msg)
+                self.frames += 1
+                self._pending += 1
+                if self._pending >= self.block:
+                    self._flush_locked()
+            except (OSError, ValueError) as exc:  # ValueError: a file closed under it
+                self._fail(exc)
+
+    def _fail(self, exc: Exception) -> None:
+        """Stop writing after the first failed write: one warning, then frames counted."""
+        err = exc if isinstance(exc, OSError) else OSError(str(exc))
+        self.write_error = err
+        self.frames_lost += 1 + self._pending  # this one and the unflushed ones
+        self.frames -= self._pending
+        self._pending = 0
+        log.warning("CAN log %s: %s; the frames from here on are not logged", self.path, err)
+        writer, self._writer = self._writer, None
+        with contextlib.suppress(Exception):
+            if writer is not None:
+                writer.stop()
 
     def _flush_locked(self) -> None:
         self._pending = 0
@@ -258,8 +283,22 @@ class FrameRecorder:
             f.flush()
 
     def close(self) -> None:
-        """Finish the file (idempotent)."""
+        """Finish the file (idempotent; a failing disk is reported, not raised)."""
         with self._lock:
             if self._writer is not None:
-                self._writer.stop()
+                try:
+                    self._writer.stop()
+                except (OSError, ValueError) as exc:
+                    self._writer = None
+                    self._fail(exc)
                 self._writer = None
+
+    def report(self) -> dict[str, Any]:
+        """``can_log`` of the run summary: path, frames written and lost, the error."""
+        with self._lock:
+            return {
+                "path": str(self.path),
+                "frames_written": self.frames,
+                "frames_lost": self.frames_lost,
+                "error": None if self.write_error is None else str(self.write_error),
+            }

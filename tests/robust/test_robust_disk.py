@@ -402,3 +402,29 @@ def test_guidectl_run_keeps_guiding_on_a_full_disk_and_reports_the_lost_rows():
     assert rows["rows_lost"] > 0 and rows["error"] is not None
     assert rows["rows_written"] + rows["rows_lost"] >= 4990  # every cycle accounted for
     assert summary["error_mm"]["samples"] > 4900  # the guide did not stop
+
+
+@pytest.mark.integration
+def test_the_can_log_on_a_full_disk_never_stops_the_guide():
+    """Both logs on a 64 KiB disk, the CAN log the larger: one warning each, the frames and
+    rows that could not be written counted in the summary, the loop guiding on, the
+    summary printed (the CAN log writer printed ~3 500 tracebacks and the run exited 2)."""
+    import json
+    import sys
+
+    with tmpfs("64k") as disk:
+        r = subprocess.run(
+            [
+                sys.executable, "-m", "guidectl.cli.main", "run", "--lockstep",
+                "--duration", "6", "--json", "--can-log", "asc", "--log-dir", str(disk),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) < 10, r.stderr[-2000:]
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    frames = summary["can_frames"]
+    assert frames["frames_lost"] > 0 and frames["error"] is not None
+    assert summary["error_mm"]["samples"] > 5900  # the guide did not stop
