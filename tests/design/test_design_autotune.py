@@ -15,7 +15,6 @@ from hil.autotune import autotune
 
 
 @pytest.mark.integration
-@pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_autotune_recovers_a_stiffer_web_and_meets_its_prediction(tmp_path) -> None:
     text = (resources.files("guidectl.rig") / "profiles" / "shelton1968.toml").read_text()
@@ -39,7 +38,6 @@ def test_autotune_recovers_a_stiffer_web_and_meets_its_prediction(tmp_path) -> N
 
 
 @pytest.mark.integration
-@pytest.mark.slow
 @pytest.mark.timeout(1200)
 def test_autotune_on_the_machine_rig_recovers_its_drawn_truth_and_meets_its_prediction(
     tmp_path,
