@@ -45,7 +45,6 @@ from __future__ import annotations
 
 import asyncio
 import hmac
-import json
 import logging
 import socket
 import threading
@@ -62,6 +61,7 @@ from starlette.requests import Request
 from starlette.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
+from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from guidectl.console.channel import clean
 from guidectl.console.experiments import BusyError, ExperimentKind, ExperimentManager
@@ -87,17 +87,63 @@ def _json(obj: Any, status_code: int = 200, **headers: str) -> JSONResponse:
 MAX_BODY = 64 * 1024
 """Largest request body read, bytes (a command is a few dozen)."""
 
+MAX_STREAMS = 16
+"""Concurrent ``/api/stream`` clients; more get 503 (a page needs one)."""
+
+HEADER_TIMEOUT = 5.0
+"""Seconds a new connection has to send its request's headers (slowloris)."""
+
+BODY_TIMEOUT = 5.0
+"""Seconds a request has to send its body."""
+
+
+class _HeaderTimeoutH11(H11Protocol):
+    """uvicorn's h11 protocol with a deadline on the first request's headers: a connection
+    that opens and then trickles (or never sends) its headers is closed after
+    :data:`HEADER_TIMEOUT`, so that hundreds of them cannot hold the server."""
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        super().connection_made(transport)  # type: ignore[arg-type]
+        self._header_deadline: asyncio.TimerHandle | None = self.loop.call_later(
+            HEADER_TIMEOUT, self._headers_too_slow
+        )
+
+    def _headers_too_slow(self) -> None:
+        if self.cycle is None and not self.transport.is_closing():
+            self.transport.close()
+
+    def handle_events(self) -> None:
+        super().handle_events()
+        if self.cycle is not None and self._header_deadline is not None:
+            self._header_deadline.cancel()  # a request has started: its headers are in
+            self._header_deadline = None
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._header_deadline is not None:
+            self._header_deadline.cancel()
+        super().connection_lost(exc)
+
 
 async def _body(request: Request) -> Any:
     """The request's JSON body, or the 413/422 answer to one that is too large, too deep
     or not JSON."""
     chunks: list[bytes] = []
-    size = 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > MAX_BODY:
-            return _json({"error": f"body over {MAX_BODY} bytes"}, 413)
-        chunks.append(chunk)
+
+    async def read() -> Response | None:
+        size = 0
+        async for chunk in request.stream():
+            size += len(chunk)
+            if size > MAX_BODY:
+                return _json({"error": f"body over {MAX_BODY} bytes"}, 413)
+            chunks.append(chunk)
+        return None
+
+    try:
+        refused = await asyncio.wait_for(read(), BODY_TIMEOUT)
+    except TimeoutError:
+        return _json({"error": f"the body did not arrive within {BODY_TIMEOUT:g} s"}, 408)
+    if refused is not None:
+        return refused
     try:
         return parse_json(b"".join(chunks) or b"null", "body")
     except InputFileError as exc:
@@ -184,6 +230,7 @@ class ConsoleServer:
         self.experiments = experiments
         self.app = self._make_app()
         self._server: uvicorn.Server | None = None
+        self._streams = 0
         self._thread: threading.Thread | None = None
         self._sock: socket.socket | None = sock
         if sock is not None:
@@ -209,6 +256,9 @@ class ConsoleServer:
             lifespan="off",
             timeout_graceful_shutdown=1,
             ws="none",
+            http=_HeaderTimeoutH11,  # a client that never finishes its headers is dropped
+            timeout_keep_alive=5,
+            h11_max_incomplete_event_size=16 * 1024,
         )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(
@@ -291,19 +341,31 @@ class ConsoleServer:
             return _json({"error": "since must be an integer"}, 422)
         bridge = self.bridge
         period = 1.0 / bridge.sample_hz
+        if self._streams >= MAX_STREAMS:
+            return _json(
+                {"error": f"{MAX_STREAMS} streams are open; close one (or poll /api/state)"},
+                503,
+                **{"Retry-After": "5"},
+            )
+        self._streams += 1
 
         async def events() -> AsyncIterator[str]:
             nonlocal since
-            yield "retry: 1000\n\n"
-            while not (self._server is not None and self._server.should_exit):
-                new = bridge.history(since)
-                if new:
-                    since = new[-1]["seq"]
-                    yield f"id: {since}\ndata: {json.dumps(clean(new))}\n\n"
-                elif bridge.finished:
-                    yield "event: end\ndata: {}\n\n"
-                    return
-                await asyncio.sleep(period)
+            try:
+                yield "retry: 1000\n\n"
+                while not (self._server is not None and self._server.should_exit):
+                    # the samples' JSON was made once as each arrived: nothing is encoded
+                    # here, however many streams there are
+                    new = bridge.history_json(since)
+                    if new is not None:
+                        since, text = new
+                        yield f"id: {since}\ndata: {text}\n\n"
+                    elif bridge.finished:
+                        yield "event: end\ndata: {}\n\n"
+                        return
+                    await asyncio.sleep(period)
+            finally:
+                self._streams -= 1
 
         return StreamingResponse(
             events(),

@@ -10,13 +10,14 @@ from __future__ import annotations
 
 import concurrent.futures
 import itertools
+import json
 import logging
 import threading
 from collections import deque
 from collections.abc import Mapping
 from typing import Any
 
-from guidectl.console.channel import Inlet, Outlet
+from guidectl.console.channel import Inlet, Outlet, clean
 from guidectl.console.rules import MODES, BadValueError, Command, ConsoleRules
 from guidectl.errors import GuidectlError
 
@@ -82,6 +83,9 @@ class LoopView:
         self.info = dict(info)
         self.sample_hz = float(sample_hz)
         self.samples: deque[dict[str, Any]] = deque(maxlen=round(history_s * sample_hz) + 1)
+        self._encoded: deque[tuple[int, str]] = deque(maxlen=self.samples.maxlen)
+        """``(seq, JSON text)`` of each sample, encoded once as it arrives (in the reader's
+        thread): a stream's event joins these, the server's event loop encodes nothing."""
         self.events: deque[dict[str, Any]] = deque(maxlen=EVENTS_KEPT)
         self.latest: dict[str, Any] | None = None
         self.running = False
@@ -106,8 +110,10 @@ class LoopView:
         """Take one message of the loop's process."""
         kind = msg.get("k")
         if kind == "s":
+            text = json.dumps(clean(msg["s"]))
             with self._lock:
                 self.samples.append(msg["s"])
+                self._encoded.append((int(msg["s"].get("seq", 0)), text))
                 self.latest = msg["s"]
         elif kind == "e":
             self.events.append(msg["e"])
@@ -184,6 +190,19 @@ class LoopView:
         while n > 0 and items[n - 1]["seq"] > since:  # from the end: usually a few new
             n -= 1
         return items[n:]
+
+    def history_json(self, since: int = 0, limit: int | None = None) -> tuple[int, str] | None:
+        """The samples with ``seq > since`` as one JSON array text, and the last one's seq;
+        ``None`` if there is none. ``limit``: at most the newest ``limit`` of them."""
+        with self._lock:
+            if not self._encoded or self._encoded[-1][0] <= since:
+                return None
+            items = list(self._encoded)
+        n = len(items)
+        while n > 0 and items[n - 1][0] > since:
+            n -= 1
+        new = items[n:] if limit is None else items[max(n, len(items) - limit) :]
+        return new[-1][0], "[" + ",".join(t for _, t in new) + "]"
 
     def state(self) -> dict[str, Any]:
         """The latest sample plus settings, limits, faults and the design (JSON-able)."""

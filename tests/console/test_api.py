@@ -3,6 +3,7 @@ through an independent HTTP client (httpx) and raw sockets."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import socket
 import subprocess
@@ -281,3 +282,57 @@ def test_non_loopback_bind_needs_allow_remote(tmp_path: object) -> None:
     assert p.returncode == 2
     assert "--allow-remote" in p.stderr
     assert p.stdout == ""
+
+
+def test_control_stays_reachable_under_hundreds_of_hostile_connections(console: Console) -> None:
+    """250 hostile connections without a token: streams that never read (past the stream
+    cap: refused with 503) and slowloris clients that never finish their headers (dropped
+    after the header deadline). Meanwhile /api/state keeps answering: between consecutive
+    answers the loop's own time moves by less than 1 s at p99 (a blocked server shows as a
+    gap there, whatever the machine's load), and within 2 s of loop time after they close."""
+    from guidectl.console.server import MAX_STREAMS
+
+    hostile: list[socket.socket] = []
+    try:
+        for i in range(250):
+            s = socket.socket()
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            s.connect(("127.0.0.1", console.ready["port"]))
+            if i % 2:
+                s.sendall(b"GET /api/stream HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            else:
+                s.sendall(b"GET /api/state HTTP/1.1\r\nHost: 12")  # and never the rest
+            hostile.append(s)
+        with httpx.stream("GET", console.base + "/api/stream", timeout=30.0) as r:
+            assert r.status_code == 503  # the cap: the stalled streams hold all 16
+        assert MAX_STREAMS < 125
+        t = [console.state()["t"]]
+        while t[-1] - t[0] < 8.0:  # 8 s of loop time under the attack
+            t.append(console.state()["t"])
+        gaps = sorted(b - a for a, b in itertools.pairwise(t))
+        assert gaps[int(0.99 * (len(gaps) - 1))] < 1.0, gaps[-5:]
+        # the keys work meanwhile
+        assert console.post("/api/mode", {"mode": "auto"}).status_code == 200
+        # the slowloris connections were dropped by the server (their headers never came)
+        dropped = 0
+        for s in hostile[::2]:
+            s.settimeout(0.05)
+            try:
+                dropped += s.recv(1) == b""
+            except (TimeoutError, ConnectionResetError):
+                dropped += 0
+        assert dropped == len(hostile[::2]), dropped
+    finally:
+        for s in hostile:
+            s.close()
+    a = console.state()["t"]
+    b = console.wait_state(lambda st: st["t"] > a, timeout=30.0)["t"]
+    assert b - a < 2.0
+    # a stream is granted again once the stalled ones are gone
+    deadline = time.monotonic() + 30.0
+    while True:
+        with httpx.stream("GET", console.base + "/api/stream", timeout=30.0) as r:
+            if r.status_code == 200:
+                break
+        assert time.monotonic() < deadline, "the stream cap never freed"  # liveness
+        time.sleep(0.2)
