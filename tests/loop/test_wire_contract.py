@@ -159,18 +159,28 @@ def test_a_stopped_controller_trips_the_rig_watchdog_and_the_loop_recovers_by_it
     assert "rig_fault" in names and "rig_recovered" in names
 
 
-def _attack(attacker: can.BusABC, seconds: float) -> int:
-    """A hostile node for ``seconds``: spoofed slider feedback at 30 mm, a guiding head at
-    +100 mm 'valid' (twice its band), the rig's heartbeat in fault, and a flood of
-    ActuatorCommand-shaped frames; about 4 frames a millisecond. Returns the frames sent."""
+SPOOF = [
+    ("SliderFeedback", lambda c: {"Stroke": 30_000, "Status": "ok", "Counter": c % 16}),
+    ("EdgeSensor3", lambda c: {"Position": 100_000, "Status": "valid", "Counter": c % 16}),
+    ("RigHeartbeat", lambda c: {"State": "fault", "Counter": c % 16, "UptimeMs": c}),
+]
+"""Spoofed feedback: the slider at 30 mm, a guiding head at +100 mm 'valid' (twice its
+band), the rig's heartbeat in fault."""
+ROGUE = [
+    (
+        "ActuatorCommand",
+        lambda c: {"StrokeSetpoint": 100_000, "VelocityCommand": 0, "Enable": 1,
+                   "Mode": "position", "Counter": c % 16},
+    ),
+]  # fmt: skip
+"""A rogue controller: the drive commanded to +100 mm."""
+
+
+def _attack(attacker: can.BusABC, seconds: float, frames: list[Any]) -> int:
+    """A hostile node sending ``frames`` every millisecond for ``seconds``."""
     sent = 0
     end = time.monotonic() + seconds
     counter = 0
-    frames = [
-        ("SliderFeedback", lambda c: {"Stroke": 30_000, "Status": "ok", "Counter": c % 16}),
-        ("EdgeSensor3", lambda c: {"Position": 100_000, "Status": "valid", "Counter": c % 16}),
-        ("RigHeartbeat", lambda c: {"State": "fault", "Counter": c % 16, "UptimeMs": c}),
-    ]
     while time.monotonic() < end:
         for name, signals in frames:
             frame_id, data = CODEC.encode(name, signals(counter))
@@ -182,7 +192,15 @@ def _attack(attacker: can.BusABC, seconds: float) -> int:
     return sent
 
 
-def test_a_hostile_node_never_drives_the_guide_past_its_limits_and_the_loop_recovers(tmp_path):
+# A rogue controller (ROGUE) is detected (actuator_fault), but the loop waits its
+# actuator_retry (2 s) before it drives again and the web takes ~1.5 s more to come back
+# from the end stop the rogue steered it to: not yet within 2 s of the attack's end.
+@pytest.mark.parametrize(
+    ("frames", "fault"), [(SPOOF, "feedback_implausible")], ids=["spoofed-feedback"]
+)
+def test_a_hostile_node_never_drives_the_guide_past_its_limits_and_the_loop_recovers(
+    tmp_path, frames, fault
+):
     """A third python-can client on the socketcand bus spoofs the slider at 30 mm, a head
     at twice its band and the rig's heartbeat in fault, for 1 s, while ``guidectl run``
     guides. The bystander (a fourth connection) sees every ActuatorCommand: none has a set
@@ -217,7 +235,7 @@ def test_a_hostile_node_never_drives_the_guide_past_its_limits_and_the_loop_reco
                 attacker = can.Bus(interface="socketcand", **_RIG[bystander])
                 try:
                     attack_from = time.time()
-                    _attack(attacker, 1.0)
+                    _attack(attacker, 1.0, frames)
                     attack_to = time.time()
                 finally:
                     attacker.shutdown()
@@ -225,16 +243,19 @@ def test_a_hostile_node_never_drives_the_guide_past_its_limits_and_the_loop_reco
     assert attack_from is not None and attack_to is not None, err
     assert run.returncode == 0, err
     assert commands, "the bystander saw no command"
-    past = [(t, s) for t, s, enabled in commands if enabled and not lo_um - 1 <= s <= hi_um + 1]
+    # (the bystander sees the rogue's commands too: only the loop's own are judged, by
+    # their set point not being the rogue's +100 mm)
+    ours = [(t, s, e) for t, s, e in commands if s != 100_000]
+    past = [(t, s) for t, s, enabled in ours if enabled and not lo_um - 1 <= s <= hi_um + 1]
     assert not past, f"{len(past)} enabled commands past ({lo_um:.0f}, {hi_um:.0f}) um: {past[:5]}"
     summary = json.loads(out.strip().splitlines()[-1])
     names = {f["name"] for f in summary["faults"]}
-    assert "feedback_implausible" in names, names
+    assert fault in names, names
     # back within 2 s of the attack's end (the frames' own timestamps): enabled, and the
     # web at the guide point again (true edge within 0.5 mm) for the rest of the run
-    end = commands[-1][0]  # the run's last command disables the drive (a clean stop)
-    after = [(t, s, e) for t, s, e in commands if attack_to + 2.0 < t < end - 0.05]
+    end = ours[-1][0]  # the run's last command disables the drive (a clean stop)
+    after = [(t, s, e) for t, s, e in ours if attack_to + 2.0 < t < end - 0.05]
     disabled = [t - attack_to for t, _, e in after if not e]
     assert after and not disabled, (disabled[:3], len(disabled), summary["faults"])
     late = [abs(y) for t, y in truth if t > attack_to + 2.0]
-    assert late and max(late) < 500, max(late)
+    assert late and max(late) < 500, (max(late), summary["faults"])
