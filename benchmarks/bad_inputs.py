@@ -515,8 +515,41 @@ def hostile_file_cases() -> list[Case]:
     return cases
 
 
+def campaign_grid_cases() -> list[Case]:
+    """Every rig-profile parameter a campaign can vary, given values no parser may take:
+    no quantity, the wrong kind of quantity, a boolean, an empty list."""
+    from guidectl.rig.profile import _SCHEMA
+
+    wrong_kind = {"length": '"3 kg"', "speed": '"3 in"', "force": '"3 s"', "time": '"3 N"'}
+    cases = []
+    for section, keys in _SCHEMA.items():
+        for key, (dim, _required) in keys.items():
+            if dim == "text":
+                continue
+            wrong = wrong_kind.get(dim, '"3 furlongs"')
+            values = ['["fast"]', "[true]", "[]", f"[{wrong}]"]
+            for v in values:
+                spec = f'[campaign]\nduration = "0.05 s"\n[grid]\n"{section}.{key}" = {v}\n'
+                cases.append(
+                    Case(
+                        f"campaign grid {section}.{key} = {v}",
+                        (*HIL, "campaign", "c.toml", "--out", "o", "--workers", "0"),
+                        {"c.toml": spec.encode()},
+                        timeout=60,
+                        tag="grid",
+                    )
+                )
+    return cases
+
+
 def all_cases() -> list[Case]:
-    return cli_cases() + profile_cases() + scenario_cases() + hostile_file_cases()
+    return (
+        cli_cases()
+        + profile_cases()
+        + scenario_cases()
+        + hostile_file_cases()
+        + campaign_grid_cases()
+    )
 
 
 # -- running -----------------------------------------------------------------------------------
