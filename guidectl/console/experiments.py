@@ -205,9 +205,7 @@ def bench_args(body: Any, library: Mapping[str, Path]) -> list[str]:
     """``hil bench`` arguments for a request body (all but ``--out``)."""
     b = _check_fields(body, ("scenarios", "name"), ["scenarios"])
     names = b["scenarios"]
-    if isinstance(names, str):
-        names = [names]
-    if not isinstance(names, list) or not names:
+    if not isinstance(names, list) or not names:  # a string is no list: ["splice"], not "splice"
         raise BadValueError(f"scenarios must be a list of scenario names (got {names!r})")
     for n in names:
         if n not in library:
@@ -406,7 +404,7 @@ class ExperimentManager:
             n = len(body.get("points") or body.get("freqs") or []) or None
         else:
             args = bench_args(body, self.library)
-            n = len(body["scenarios"]) if isinstance(body["scenarios"], list) else 1
+            n = len(body["scenarios"])
         with self._lock:
             if (busy := self.running) is not None:
                 raise BusyError(f"experiment {busy.id} is running; cancel it or wait")

@@ -150,3 +150,15 @@ def test_a_number_of_hundreds_of_digits_is_a_bad_value_not_an_overflow() -> None
         rules.validate(Command.GUIDE_POINT, 10**401)
     with pytest.raises(BadValueError, match="must lie in"):
         rules.validate(Command.DEADBAND, 10**300)
+
+
+def test_a_bench_request_names_its_scenarios_in_a_list() -> None:
+    from pathlib import Path
+
+    from guidectl.console.experiments import bench_args
+
+    library = {"splice": Path("/x/splice.toml"), "speed-ramp": Path("/x/speed-ramp.toml")}
+    assert bench_args({"scenarios": ["splice"]}, library)[:2] == ["bench", "/x/splice.toml"]
+    for bad in ("splice", [], ["splice", "splice"], ["nope"], {"a": 1}):
+        with pytest.raises(BadValueError, match="scenario"):
+            bench_args({"scenarios": bad}, library)
