@@ -24,12 +24,31 @@ settings.register_profile("guidectl-ci", derandomize=True, database=None, print_
 
 
 # -- the tiers ---------------------------------------------------------------------------
-# ``pytest`` runs the fast tier: unit and in-process tests (pyproject's addopts deselect the
-# rest). ``pytest -m integration`` runs the cross-process, browser and CANopen tests,
-# ``pytest -m slow`` the long numerical checks and sweeps. A test of the fast tier that
-# starts a process belongs to the integration tier: it fails here, naming the marker, so the
-# fast tier stays fast and in-process as the suite grows.
+# ``pytest`` runs the fast tier: unit and in-process tests. ``pytest -m integration`` runs
+# the cross-process, browser and CANopen tests, ``pytest -m slow`` the long numerical checks
+# and sweeps. Named tests (``pytest tests/console/test_browser.py``, a node id) run whatever
+# their tier. A test of the fast tier that starts a process belongs to the integration
+# tier: it fails here, naming the marker, so the fast tier stays fast and in-process.
 _REAL_POPEN_INIT = subprocess.Popen.__init__
+TIERS = ("integration", "slow")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Without ``-m`` and without test paths, deselect the integration and slow tiers."""
+    if config.option.markexpr or config.args_source == pytest.Config.ArgsSource.ARGS:
+        return
+    keep, dropped = [], []
+    for item in items:
+        (dropped if any(item.get_closest_marker(t) for t in TIERS) else keep).append(item)
+    if dropped:
+        config.hook.pytest_deselected(items=dropped)
+        items[:] = keep
+
+
+def pytest_report_header(config: pytest.Config) -> str | None:
+    if config.option.markexpr or config.args_source == pytest.Config.ArgsSource.ARGS:
+        return None
+    return "tier: fast (pytest -m integration / pytest -m slow run the others)"
 
 
 @pytest.fixture(autouse=True)
