@@ -94,6 +94,10 @@ def _replace_value(text: str, section: str, key: str, new: str | None) -> str:
     return "\n".join(out) + "\n"
 
 
+VALID_AFTER_ALL = {("servo", "friction", '"0 N"')}
+"""Generated values that are good input for that key: a frictionless slider is a rig."""
+
+
 def profile_cases() -> list[Case]:
     from guidectl.rig.profile import _SCHEMA
 
@@ -116,6 +120,8 @@ def profile_cases() -> list[Case]:
                 continue
             for i, v in enumerate(bad_for.get(dim, [])[:2] if section != "machine" else
                                   bad_for.get(dim, [])):  # fmt: skip
+                if (section, key, v) in VALID_AFTER_ALL:
+                    continue
                 text = _replace_value(base, section, key, v)
                 if text == base:
                     continue
