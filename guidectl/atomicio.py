@@ -28,6 +28,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "check_output_path",
+    "file_kind",
     "fsync_dir",
 ]
 
@@ -93,17 +94,23 @@ def check_output_path(path: str | Path, *, follow_symlinks: bool = False) -> Pat
             )
         return check_output_path(target.resolve(), follow_symlinks=False)
     if not stat.S_ISREG(st.st_mode):
-        kind = (
-            "a directory"
-            if stat.S_ISDIR(st.st_mode)
-            else "a FIFO"
-            if stat.S_ISFIFO(st.st_mode)
-            else "a socket"
-            if stat.S_ISSOCK(st.st_mode)
-            else "a device node"
+        raise OutputPathError(
+            f"{target}: {file_kind(st.st_mode)}; results are written to regular files only"
         )
-        raise OutputPathError(f"{target}: {kind}; results are written to regular files only")
     return target
+
+
+def file_kind(mode: int) -> str:
+    """What a file that is not a regular file is, for a message ("a FIFO", ...)."""
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISLNK(mode):
+        return "a symbolic link"
+    return "a device node"
 
 
 @contextlib.contextmanager

@@ -16,6 +16,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+from guidectl.atomicio import file_kind
 from guidectl.errors import ConfigError
 
 __all__ = [
@@ -70,16 +71,9 @@ def read_input_text(path: str | os.PathLike[str], what: str = "input file") -> s
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):
-            kind = (
-                "a directory"
-                if stat.S_ISDIR(st.st_mode)
-                else "a FIFO"
-                if stat.S_ISFIFO(st.st_mode)
-                else "a socket"
-                if stat.S_ISSOCK(st.st_mode)
-                else "a device node"
+            raise InputFileError(
+                f"{p}: the {what} must be a regular file, not {file_kind(st.st_mode)}"
             )
-            raise InputFileError(f"{p}: the {what} must be a regular file, not {kind}")
         if st.st_size > MAX_INPUT_BYTES:
             raise InputFileError(
                 f"{p}: the {what} is {st.st_size} bytes; at most {MAX_INPUT_BYTES} are read"
