@@ -66,8 +66,14 @@ def read_input_text(path: str | os.PathLike[str], what: str = "input file") -> s
         If it cannot be opened (missing, no permission), with the file name.
     """
     p = Path(path)
-    # O_NONBLOCK: opening a FIFO with no writer would otherwise wait for ever
-    fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    st0 = os.stat(p)  # before opening: opening some device nodes has side effects
+    if not stat.S_ISREG(st0.st_mode):
+        raise InputFileError(
+            f"{p}: the {what} must be a regular file, not {file_kind(st0.st_mode)}"
+        )
+    # O_NONBLOCK: a FIFO put there since the stat must not wait for a writer for ever
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOCTTY", 0)
+    fd = os.open(p, flags)
     try:
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):

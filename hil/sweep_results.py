@@ -241,6 +241,10 @@ def _check_point(point: Mapping[str, Any], where: str) -> None:
             continue
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise StoredSweepError(f"{where}: {key} must be a number (got {v!r})")
+        try:
+            v = float(v)
+        except OverflowError:  # an integer of hundreds of digits
+            raise StoredSweepError(f"{where}: {key} is too large a number") from None
         if key in _POSITIVE and not (math.isfinite(v) and v > 0) and not math.isnan(v):
             raise StoredSweepError(f"{where}: {key} must be positive (got {v!r})")
 

@@ -400,7 +400,7 @@ def _check_args(args: argparse.Namespace, profile: RigProfile) -> float:
     if args.cpu is not None:
         if args.lockstep:
             raise ConfigError("--cpu pins a loop in real time, not --lockstep")
-        usable = sorted(os.sched_getaffinity(0))
+        usable = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         if args.cpu not in usable:
             raise ConfigError(f"--cpu {args.cpu}: this process may run on CPUs {usable} only")
     if args.trigger is None:

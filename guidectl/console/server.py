@@ -97,30 +97,62 @@ BODY_TIMEOUT = 5.0
 """Seconds a request has to send its body."""
 
 
+class _CountedStream(StreamingResponse):
+    """A stream that holds one of the server's :data:`MAX_STREAMS` places while it is
+    served, whichever way it ends (even cancelled before its first chunk)."""
+
+    def __init__(self, owner: Any, content: Any, **kw: Any) -> None:
+        super().__init__(content, **kw)
+        self._owner = owner
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        self._owner._streams += 1
+        try:
+            await super().__call__(scope, receive, send)
+        finally:
+            self._owner._streams -= 1
+
+
 class _HeaderTimeoutH11(H11Protocol):
-    """uvicorn's h11 protocol with a deadline on the first request's headers: a connection
-    that opens and then trickles (or never sends) its headers is closed after
-    :data:`HEADER_TIMEOUT`, so that hundreds of them cannot hold the server."""
+    """uvicorn's h11 protocol with a deadline on every request's headers: a connection that
+    opens (or finishes a response) and then trickles, or never sends, the next request's
+    headers is closed after :data:`HEADER_TIMEOUT`, so that hundreds of them cannot hold
+    the server (slowloris). uvicorn's own keep-alive timer is cancelled by any byte."""
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         super().connection_made(transport)  # type: ignore[arg-type]
-        self._header_deadline: asyncio.TimerHandle | None = self.loop.call_later(
-            HEADER_TIMEOUT, self._headers_too_slow
-        )
+        self._header_deadline: asyncio.TimerHandle | None = None
+        self._waiting_since: object = self.cycle  # the cycle before the awaited request
+        self._arm()
+
+    def _arm(self) -> None:
+        if self._header_deadline is not None:
+            self._header_deadline.cancel()
+        self._waiting_since = self.cycle
+        self._header_deadline = self.loop.call_later(HEADER_TIMEOUT, self._headers_too_slow)
 
     def _headers_too_slow(self) -> None:
-        if self.cycle is None and not self.transport.is_closing():
-            self.transport.close()
+        self._header_deadline = None
+        if self.cycle is self._waiting_since and not self.transport.is_closing():
+            self.transport.close()  # no new request's headers came in time
 
     def handle_events(self) -> None:
         super().handle_events()
-        if self.cycle is not None and self._header_deadline is not None:
+        if self._header_deadline is not None and self.cycle is not self._waiting_since:
             self._header_deadline.cancel()  # a request has started: its headers are in
             self._header_deadline = None
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        # no pipelined request started (the cycle is the finished one): wait for the next
+        cycle = self.cycle
+        if not self.transport.is_closing() and cycle is not None and cycle.response_complete:
+            self._arm()
 
     def connection_lost(self, exc: Exception | None) -> None:
         if self._header_deadline is not None:
             self._header_deadline.cancel()
+            self._header_deadline = None
         super().connection_lost(exc)
 
 
@@ -133,15 +165,19 @@ async def _body(request: Request) -> Any:
         size = 0
         async for chunk in request.stream():
             size += len(chunk)
-            if size > MAX_BODY:
-                return _json({"error": f"body over {MAX_BODY} bytes"}, 413)
+            if size > MAX_BODY:  # and close: the rest of the body is not read
+                return _json({"error": f"body over {MAX_BODY} bytes"}, 413, Connection="close")
             chunks.append(chunk)
         return None
 
     try:
         refused = await asyncio.wait_for(read(), BODY_TIMEOUT)
     except TimeoutError:
-        return _json({"error": f"the body did not arrive within {BODY_TIMEOUT:g} s"}, 408)
+        return _json(
+            {"error": f"the body did not arrive within {BODY_TIMEOUT:g} s"},
+            408,
+            Connection="close",
+        )
     if refused is not None:
         return refused
     try:
@@ -347,27 +383,24 @@ class ConsoleServer:
                 503,
                 **{"Retry-After": "5"},
             )
-        self._streams += 1
 
         async def events() -> AsyncIterator[str]:
             nonlocal since
-            try:
-                yield "retry: 1000\n\n"
-                while not (self._server is not None and self._server.should_exit):
-                    # the samples' JSON was made once as each arrived: nothing is encoded
-                    # here, however many streams there are
-                    new = bridge.history_json(since)
-                    if new is not None:
-                        since, text = new
-                        yield f"id: {since}\ndata: {text}\n\n"
-                    elif bridge.finished:
-                        yield "event: end\ndata: {}\n\n"
-                        return
-                    await asyncio.sleep(period)
-            finally:
-                self._streams -= 1
+            yield "retry: 1000\n\n"
+            while not (self._server is not None and self._server.should_exit):
+                # the samples' JSON was made once as each arrived: nothing is encoded
+                # here, however many streams there are
+                new = bridge.history_json(since)
+                if new is not None:
+                    since, text = new
+                    yield f"id: {since}\ndata: {text}\n\n"
+                elif bridge.finished:
+                    yield "event: end\ndata: {}\n\n"
+                    return
+                await asyncio.sleep(period)
 
-        return StreamingResponse(
+        return _CountedStream(
+            self,
             events(),
             media_type="text/event-stream",
             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"},

@@ -201,7 +201,7 @@ class LoopView:
         n = len(items)
         while n > 0 and items[n - 1][0] > since:
             n -= 1
-        new = items[n:] if limit is None else items[max(n, len(items) - limit) :]
+        new = items[n:] if limit is None else items[max(n, len(items) - max(1, limit)) :]
         return new[-1][0], "[" + ",".join(t for _, t in new) + "]"
 
     def state(self) -> dict[str, Any]:

@@ -251,8 +251,8 @@ class LinkPort:
             # beyond the head's band (or the slider's travel) with a measuring status: no
             # such reading exists, whoever sent it; never believed, however often it comes
             self.rejected[f"{name}:range"] += 1
-            self.implausible += 1
-            self.implausible_what = f"{name}:range"
+            self.implausible_what = f"{name}:range"  # the reason first: the loop reads
+            self.implausible += 1  # the count, then the reason (another thread)
             return
         if tr.value is not None:
             since = (counter - tr.counter_at_accept) % 16 or 16
@@ -270,8 +270,8 @@ class LinkPort:
             tr.refusals += 1
             self.rejected[f"{name}:{reason}"] += 1
             if reason == "jump":
-                self.implausible += 1
                 self.implausible_what = f"{name}:jump"
+                self.implausible += 1
             return
         tr.refusals = 0
         tr.value, tr.status, tr.counter_at_accept = value, status, counter

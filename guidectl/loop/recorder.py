@@ -256,18 +256,22 @@ class FrameRecorder:
                 return
             try:
                 self._writer.on_message_received(msg)
-                self.frames += 1
-                self._pending += 1
-                if self._pending >= self.block:
-                    self._flush_locked()
             except (OSError, ValueError) as exc:  # ValueError: a file closed under it
-                self._fail(exc)
+                self._fail(exc, this_frame=True)
+                return
+            self.frames += 1
+            self._pending += 1
+            if self._pending >= self.block:
+                try:
+                    self._flush_locked()
+                except (OSError, ValueError) as exc:
+                    self._fail(exc)
 
-    def _fail(self, exc: Exception) -> None:
+    def _fail(self, exc: Exception, this_frame: bool = False) -> None:
         """Stop writing after the first failed write: one warning, then frames counted."""
         err = exc if isinstance(exc, OSError) else OSError(str(exc))
         self.write_error = err
-        self.frames_lost += 1 + self._pending  # this one and the unflushed ones
+        self.frames_lost += int(this_frame) + self._pending  # it and the unflushed ones
         self.frames -= self._pending
         self._pending = 0
         log.warning("CAN log %s: %s; the frames from here on are not logged", self.path, err)
@@ -290,7 +294,7 @@ class FrameRecorder:
                     self._writer.stop()
                 except (OSError, ValueError) as exc:
                     self._writer = None
-                    self._fail(exc)
+                    self._fail(exc)  # the unflushed frames are lost, no more
                 self._writer = None
 
     def report(self) -> dict[str, Any]:

@@ -336,3 +336,38 @@ def test_control_stays_reachable_under_hundreds_of_hostile_connections(console: 
                 break
         assert time.monotonic() < deadline, "the stream cap never freed"  # liveness
         time.sleep(0.2)
+
+
+def test_a_keep_alive_connection_that_trickles_its_next_request_is_dropped(
+    console: Console,
+) -> None:
+    """The header deadline holds for every request of a connection, not only its first:
+    one quick request, then the next one's headers never finished -> closed by the server
+    (uvicorn's own keep-alive timer is cancelled by any byte that arrives)."""
+    from guidectl.console.server import HEADER_TIMEOUT
+
+    s = socket.create_connection(("127.0.0.1", console.ready["port"]))
+    try:
+        s.sendall(b"GET /api/state HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+        s.settimeout(30.0)
+        first = s.recv(65536)
+        assert first.startswith(b"HTTP/1.1 200"), first[:80]
+        s.sendall(b"GET /api/state HTTP/1.1\r\n")
+        deadline = time.monotonic() + 10 * HEADER_TIMEOUT
+        closed = False
+        while not closed and time.monotonic() < deadline:  # liveness: 10x the deadline
+            s.sendall(b"X")  # a byte now and then, as a slowloris client does
+            s.settimeout(1.0)
+            try:
+                while s.recv(65536):  # the rest of anything it sent, then the end
+                    pass
+                closed = True
+            except TimeoutError:
+                continue
+            except (ConnectionResetError, BrokenPipeError):
+                closed = True
+        assert closed, "the connection was never closed"
+    except BrokenPipeError:
+        pass  # closed while we were sending: what the test wants
+    finally:
+        s.close()
