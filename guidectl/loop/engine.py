@@ -582,12 +582,13 @@ def _finite(what: str, value: float) -> float:
 
 
 def _flags(f: Faults) -> str:
-    if not (f.web_lost or f.saturated or f.actuator or f.rig_off):
+    if not (f.web_lost or f.saturated or f.actuator or f.rig_off or f.implausible):
         return ""
     names = (
         ("web_lost", f.web_lost),
         ("saturated", f.saturated),
         ("actuator_fault", f.actuator),
         ("rig_fault", f.rig_off),
+        ("feedback_implausible", f.implausible),
     )
     return "|".join(n for n, on in names if on)
