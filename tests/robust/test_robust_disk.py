@@ -377,23 +377,32 @@ def test_bench_fake_enospc_leaves_no_partial_files(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(180)
+def _run_on_a_full_disk(
+    duration: str, can_log: str, timeout: float
+) -> subprocess.CompletedProcess[str]:
+    """``guidectl run --lockstep --json`` with its logs on a 64 KiB tmpfs."""
+    import sys
+
+    with tmpfs("64k") as disk:
+        return subprocess.run(
+            [
+                sys.executable, "-m", "guidectl.cli.main", "run", "--lockstep",
+                "--duration", duration, "--json", "--can-log", can_log,
+                "--log-dir", str(disk),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )  # fmt: skip
+
+
 @pytest.mark.integration
 def test_guidectl_run_keeps_guiding_on_a_full_disk_and_reports_the_lost_rows():
     """The cycle log fills a 64 KiB disk within a second; the loop guides on, says so
     once, and the summary counts the rows that could not be written."""
     import json
-    import sys
 
-    with tmpfs("64k") as disk:
-        r = subprocess.run(
-            [
-                sys.executable, "-m", "guidectl.cli.main", "run", "--lockstep",
-                "--duration", "5", "--json", "--can-log", "none", "--log-dir", str(disk),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=150,
-        )
+    r = _run_on_a_full_disk("5", "none", timeout=150)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
     assert r.stderr.count("can no longer be written") == 1
@@ -410,18 +419,8 @@ def test_the_can_log_on_a_full_disk_never_stops_the_guide():
     rows that could not be written counted in the summary, the loop guiding on, the
     summary printed (the CAN log writer printed ~3 500 tracebacks and the run exited 2)."""
     import json
-    import sys
 
-    with tmpfs("64k") as disk:
-        r = subprocess.run(
-            [
-                sys.executable, "-m", "guidectl.cli.main", "run", "--lockstep",
-                "--duration", "6", "--json", "--can-log", "asc", "--log-dir", str(disk),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=300,
-        )  # fmt: skip
+    r = _run_on_a_full_disk("6", "asc", timeout=300)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "Traceback" not in r.stderr and len(r.stderr.splitlines()) < 10, r.stderr[-2000:]
     summary = json.loads(r.stdout.strip().splitlines()[-1])
